@@ -1,0 +1,5 @@
+# eq. 3: base reward - beta (L' - L*) 1{L' >= L*}, on every step.
+kind: stress
+base: elapsed               # elapsed | task_duration
+beta: 100.0
+threshold: ${oc.select:scenario.stress.threshold,0.6}

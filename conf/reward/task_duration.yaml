@@ -1,0 +1,2 @@
+# The paper's literal eq. 2: r = -duration of the assigned task (rest: -rest length).
+kind: task_duration

@@ -1,0 +1,13 @@
+# Paper 2: N(mean_i, 0.2), one folder per episode.
+name: high_variance
+iterations: 1
+operator_model:
+  kind: gaussian
+  sigma: 0.2
+  sigma_mode: absolute
+  truncate_frac: 0.1
+stress:
+  enabled: false
+train:
+  episodes: 6000
+  eps_anneal_iterations: 2600

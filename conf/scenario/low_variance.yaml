@@ -1,0 +1,13 @@
+# Paper 1: N(mean_i, 0.05), one folder per episode.
+name: low_variance
+iterations: 1
+operator_model:
+  kind: gaussian
+  sigma: 0.05
+  sigma_mode: absolute      # absolute (minutes) | relative (sigma * mean_i)
+  truncate_frac: 0.1        # truncated below at 10% of the task mean
+stress:
+  enabled: false
+train:
+  episodes: 6000            # training length (episodes), SPEC §6
+  eps_anneal_iterations: 2600   # epsilon 1 -> 0.05 over this many folders

@@ -1,0 +1,10 @@
+# Beyond the paper: per-task lognormal matching the measured mean and sd (task 12: sd 0.1).
+name: measured
+iterations: 1
+operator_model:
+  kind: lognormal
+stress:
+  enabled: false
+train:
+  episodes: 6000
+  eps_anneal_iterations: 2600

@@ -1,0 +1,9 @@
+"""hrc_torchrl: human-aware task scheduling for human-robot collaborative assembly, in TorchRL."""
+
+from hrc_torchrl.assembly import Assembly, AssemblyError, ConfigError, load_assembly
+from hrc_torchrl.env import HRCSchedulingEnv
+from hrc_torchrl.factory import make_env
+
+__all__ = ["Assembly", "AssemblyError", "ConfigError", "HRCSchedulingEnv", "load_assembly",
+           "make_env"]
+__version__ = "0.1.0"

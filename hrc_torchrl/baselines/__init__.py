@@ -1,0 +1,1 @@
+"""Non-learning schedulers and exact solvers."""
