@@ -1,9 +1,30 @@
-# Entry config of `python -m hrc_torchrl.train`. Groups mirror the pipeline stages.
+# Entry config of `python -m hrc_torchrl.train`. Groups mirror the pipeline stages:
+# problem (assembly, scenario, reward) -> env -> collector -> buffer -> network -> loss -> optim
+# -> logger / checkpoint. Table II (SPEC §6) values are the defaults.
 defaults:
   - assembly: folder
   - scenario: high_variance
-  - reward: elapsed
+  - reward: auto
   - env: default
+  - collector: default
+  - buffer: default
+  - network: mlp
+  - loss: ddqn
+  - optim: adam
+  - train: default
+  - logger: wandb
+  - checkpoint: default
   - _self_
 
-seed: 0
+seed: 0                     # drives env, exploration, network init and replay sampling
+resume: null                # run directory or checkpoint file to continue from
+run_name: ${scenario.name}-ddqn-s${seed}-${now:%Y%m%d-%H%M%S}
+
+hydra:
+  run:
+    dir: outputs/train/${scenario.name}/${now:%Y-%m-%d_%H-%M-%S}-s${seed}
+  sweep:
+    dir: multirun/train/${now:%Y-%m-%d_%H-%M-%S}
+    subdir: ${hydra.job.num}-${scenario.name}-s${seed}
+  job:
+    chdir: false

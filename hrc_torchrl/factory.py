@@ -95,7 +95,8 @@ def make_env(
 ) -> HRCSchedulingEnv:
     """Build ``HRCSchedulingEnv`` for a named scenario from ``conf/``.
 
-    ``reward`` defaults to ``stress`` for the stress scenario and ``elapsed`` otherwise.
+    ``reward`` defaults to ``auto``: the scenario's ``default_reward`` (``stress`` for the stress
+    scenario, ``elapsed`` otherwise).
     ``overrides`` are raw Hydra overrides (``["scenario.stress.eta=0.2"]``); other keyword
     arguments set ``env.<key>`` (``obs_mode="extended"``, ``log_schedule=True``, ...) or are passed
     to the env constructor (``allow_idle``, ``operator_model``).
@@ -103,7 +104,7 @@ def make_env(
     if scenario not in _group_choices("scenario"):
         raise ConfigError(f"scenario={scenario!r}: unknown scenario; expected one of "
                           f"{_group_choices('scenario')}")
-    reward = reward or ("stress" if scenario == "stress" else "elapsed")
+    reward = reward or "auto"
     ctor = {k: env_overrides.pop(k) for k in ("allow_idle", "operator_model")
             if k in env_overrides}
     ovs = [f"scenario={scenario}", f"reward={reward}"]

@@ -1,5 +1,5 @@
 # Simulator settings (the scenario and reward groups hold the model).
-num_envs: 64                # parallel episodes in the batched env
+num_envs: 32                # parallel episodes in the batched env
 obs_mode: paper             # paper (SPEC Table I) | extended (adds clocks and progress)
 device: cpu                 # cpu | cuda
 log_schedule: false         # record (task, agent, start, end) for Gantt charts

@@ -1,6 +1,7 @@
 # Paper 1: N(mean_i, 0.05), one folder per episode.
 name: low_variance
 iterations: 1
+default_reward: elapsed          # the reward used by reward=auto (the default)
 operator_model:
   kind: gaussian
   sigma: 0.05

@@ -1,7 +1,8 @@
 # Paper 4: N(mean_i, 0.05) with the stress model of SPEC §4, 15 folders per episode.
-# Use with reward=stress (eq. 3): python -m hrc_torchrl.train scenario=stress reward=stress
+# Its default reward (reward=auto) is eq. 3 (`stress`): python -m hrc_torchrl.train scenario=stress
 name: stress
 iterations: 15
+default_reward: stress          # the reward used by reward=auto (the default)
 operator_model:
   kind: gaussian
   sigma: 0.05

@@ -422,3 +422,105 @@ def brute_force_makespan(assembly: Assembly, operator_times: Sequence[float] | n
                 if pos[COBOT] == len(c_order) and pos[OPERATOR] == len(o_order):
                     best = min(best, max(end))
     return best
+
+
+# ---- batched list execution and fixed-allocation solves (evaluation helpers) -----------------
+def _list_topological_order(assembly: Assembly, orders: Orders) -> list[int]:
+    """A topological order of the graph "agent list chains + precedence", or ValueError on a
+    cycle (the lists deadlock)."""
+    n = assembly.num_tasks
+    succ: list[list[int]] = [[] for _ in range(n)]
+    indeg = [0] * n
+    edges = list(assembly.precedence)
+    for order in orders:
+        edges += list(zip(order[:-1], order[1:], strict=True))
+    for a, b in edges:
+        succ[a].append(b)
+        indeg[b] += 1
+    ready = [i for i in range(n) if indeg[i] == 0]
+    out: list[int] = []
+    while ready:
+        i = ready.pop()
+        out.append(i)
+        for j in succ[i]:
+            indeg[j] -= 1
+            if indeg[j] == 0:
+                ready.append(j)
+    if len(out) < n:
+        stuck = ", ".join(_label(assembly, i) for i in range(n) if indeg[i] > 0)
+        raise ValueError(f"orders deadlock because of precedence (tasks never ready: {stuck})")
+    return out
+
+
+def execute_orders_batch(assembly: Assembly, cobot_order: Sequence[int],
+                         operator_order: Sequence[int], operator_times: np.ndarray
+                         ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """:func:`execute_orders` for a batch of operator times ``[E, T]``, vectorised over rows.
+
+    Returns ``(makespan [E], start [E, T], end [E, T])`` in minutes (float64). A task starts at
+    max(end of the previous task in its agent's list, end of its predecessors); the lists are
+    walked once in a topological order of "list chains + precedence", so the cost is O(T) numpy
+    operations on length-E vectors.
+    """
+    orders = _check_orders(assembly, cobot_order, operator_order)
+    t = np.asarray(operator_times, dtype=np.float64)
+    n = assembly.num_tasks
+    if t.ndim != 2 or t.shape[1] != n:
+        raise ValueError(f"operator_times: expected shape [E, {n}], got {t.shape}")
+    op = list(orders[OPERATOR])
+    if op and not (np.isfinite(t[:, op]) & (t[:, op] >= 0)).all():
+        raise ValueError("operator_times: expected finite non-negative times for every task in "
+                         "the operator's order")
+    topo = _list_topological_order(assembly, orders)
+    preds = _predecessors(assembly)
+    prev: dict[int, int] = {}
+    agent_of: dict[int, int] = {}
+    for agent, order in enumerate(orders):
+        for p, i in enumerate(order):
+            agent_of[i] = agent
+            if p:
+                prev[i] = order[p - 1]
+    cob = assembly.cobot_times()
+    E = t.shape[0]
+    start = np.zeros((E, n), dtype=np.float64)
+    end = np.zeros((E, n), dtype=np.float64)
+    for i in topo:
+        ready = end[:, prev[i]].copy() if i in prev else np.zeros(E)
+        for j in preds[i]:
+            np.maximum(ready, end[:, j], out=ready)
+        start[:, i] = ready
+        end[:, i] = ready + (cob[i] if agent_of[i] == COBOT else t[:, i])
+    return end.max(axis=1), start, end
+
+
+def restrict_allocation(assembly: Assembly, operator_tasks: Sequence[int]) -> Assembly:
+    """The assembly with every common task fixed to one agent: common task indices in
+    ``operator_tasks`` go to the operator, the other common tasks to the cobot."""
+    from dataclasses import replace
+
+    to_op = {int(i) for i in operator_tasks}
+    common = set(assembly.common_tasks)
+    bad = to_op - set(assembly.operator_tasks)
+    if bad:
+        raise ValueError(f"operator_tasks: the operator may not do "
+                         f"{', '.join(_label(assembly, i) for i in sorted(bad))}")
+    tasks = []
+    for i, task in enumerate(assembly.tasks):
+        if i in common:
+            if i in to_op:
+                task = replace(task, cobot_time=None)
+            else:
+                task = replace(task, operator_mean=None, operator_sd=None)
+        tasks.append(task)
+    return replace(assembly, tasks=tuple(tasks))
+
+
+def solve_fixed_allocation(assembly: Assembly, operator_tasks: Sequence[int],
+                           operator_times: Sequence[float] | np.ndarray, **kw: object) -> Schedule:
+    """:func:`solve_schedule` with the allocation of the common tasks fixed (the operator does
+    the common task indices in ``operator_tasks``, the cobot the rest): the best orders for it."""
+    restricted = restrict_allocation(assembly, operator_tasks)
+    op = np.asarray(operator_times, dtype=np.float64).copy()
+    not_op = [i for i in range(assembly.num_tasks) if i not in set(restricted.operator_tasks)]
+    op[not_op] = np.nan
+    return solve_schedule(restricted, op, **kw)

@@ -54,12 +54,13 @@ class HRCSchedulingEnv(EnvBase):
     The operator's sampled durations are never observed.
 
     Other outputs: ``"action_mask"`` bool ``[N, T+1]`` (valid actions; at a terminal state only
-    action 0 is set, as a placeholder: stepping a terminated env raises), ``"agent"`` int64 ``[N]``,
+    action 0 is set: a placeholder no-op that leaves the env frozen with reward 0, so a batch whose
+    episodes end at different steps can be stepped to the end; any other action there raises), ``"agent"`` int64 ``[N]``,
     and ``"episode"`` with running episode statistics (final at termination): ``total_time``
     ``[N]`` (minutes, rests included), ``iteration_times`` ``[N, I]`` (first assignment to last
     completion of each iteration), ``iteration_stress`` ``[N, I]`` (Λ when each iteration ended),
     ``num_rests``, ``num_steps``, ``steps_above_threshold`` ``[N]`` (decision steps, task or rest,
-    after which Λ ≥ Λ*).
+    after which Λ ≥ Λ*), ``episode_return`` ``[N]`` (sum of rewards so far).
 
     Action: ``Categorical(T+1)`` int64 ``[N]``; 0 = rest (valid only with stress enabled, at an
     iteration boundary, at most ``max_consecutive_rests`` in a row), ``k >= 1`` = task index
@@ -163,6 +164,7 @@ class HRCSchedulingEnv(EnvBase):
                 num_rests=Unbounded(shape=(N,), dtype=torch.int64, device=dev),
                 num_steps=Unbounded(shape=(N,), dtype=torch.int64, device=dev),
                 steps_above_threshold=Unbounded(shape=(N,), dtype=torch.int64, device=dev),
+                episode_return=Unbounded(shape=(N,), dtype=torch.float32, device=dev),
                 shape=(N,), device=dev),
             shape=(N,), device=dev,
         )
@@ -196,6 +198,7 @@ class HRCSchedulingEnv(EnvBase):
         self.num_rests = torch.zeros(N, dtype=i64, device=dev)
         self.num_steps = torch.zeros(N, dtype=i64, device=dev)
         self.steps_above = torch.zeros(N, dtype=i64, device=dev)
+        self.episode_return = torch.zeros(N, dtype=f32, device=dev)
         self.iteration_times = torch.zeros(N, I, dtype=f32, device=dev)
         self.iteration_stress = torch.zeros(N, I, dtype=f32, device=dev)
         self.op_times = torch.zeros(N, I, T, dtype=f32, device=dev)
@@ -222,7 +225,7 @@ class HRCSchedulingEnv(EnvBase):
         n = idx.numel()
         if n:
             self.op_times[idx] = self.operator_model.sample((n, self.iterations), self.rng)
-            for name in ("clock", "iter_start", "stress", "busy_start"):
+            for name in ("clock", "iter_start", "stress", "busy_start", "episode_return"):
                 getattr(self, name)[idx] = 0.0
             for name in ("iter_index", "consecutive_rests", "num_rests", "num_steps",
                          "steps_above", "agent"):
@@ -249,8 +252,9 @@ class HRCSchedulingEnv(EnvBase):
         op_dur = self.op_times[ar, self.iter_index, k]
         dur = torch.where(agent == COBOT, self.cobot_time[k], op_dur)
         dur = torch.where(is_task, dur, torch.zeros_like(dur))
+        frozen = self.terminated.clone()  # terminated envs take action 0 as a no-op
         is_rest = ~is_task & self.at_boundary
-        is_idle = ~is_task & ~self.at_boundary
+        is_idle = ~is_task & ~self.at_boundary & ~frozen
         # -- assign a task
         starting = is_task & self.at_boundary  # the first assignment starts the next iteration
         self.iter_start = torch.where(starting, self.clock, self.iter_start)
@@ -281,6 +285,8 @@ class HRCSchedulingEnv(EnvBase):
         stress_after = self.stress.clone()
         self._advance()
         reward = self._reward(self.clock - clock_before, dur, is_rest, stress_after)
+        reward = torch.where(frozen.unsqueeze(-1), torch.zeros_like(reward), reward)
+        self.episode_return += reward.squeeze(-1)
         return self._output(reward=reward)
 
     # ------------------------------------------------------------------ dynamics
@@ -394,10 +400,13 @@ class HRCSchedulingEnv(EnvBase):
             raise ValueError(f"HRCSchedulingEnv.step: action shape {tuple(action.shape)}, expected "
                              f"({self.num_envs},)")
         action = action.reshape(self.num_envs).long()
-        if bool(self.terminated.any()):
-            bad = self.terminated.nonzero().squeeze(-1).tolist()
-            raise ValueError(f"HRCSchedulingEnv.step: env indices {bad[:10]} are terminated; "
-                             "reset them (or use step_and_maybe_reset) before stepping")
+        stale = self.terminated & (action != 0)
+        if bool(stale.any()):
+            bad = stale.nonzero().squeeze(-1).tolist()
+            raise ValueError(f"HRCSchedulingEnv.step: env indices {bad[:10]} are terminated and got "
+                             f"actions {action[stale][:10].tolist()}; a terminated env only takes "
+                             "the placeholder action 0 (a no-op); reset it (or use "
+                             "step_and_maybe_reset) to start a new episode")
         in_range = (action >= 0) & (action < self.A)
         ok = in_range & self.mask.gather(1, action.clamp(0, self.A - 1).unsqueeze(-1)).squeeze(-1)
         if not bool(ok.all()):
@@ -443,6 +452,7 @@ class HRCSchedulingEnv(EnvBase):
                 "num_rests": self.num_rests.clone(),
                 "num_steps": self.num_steps.clone(),
                 "steps_above_threshold": self.steps_above.clone(),
+                "episode_return": self.episode_return.clone(),
             }, batch_size=[N], device=self.device),
             "done": term.clone(),
             "terminated": term,

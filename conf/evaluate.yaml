@@ -1,0 +1,54 @@
+# Entry config of `python -m hrc_torchrl.evaluate` (SPEC §6): every scheduler on the same folders.
+#   python -m hrc_torchrl.evaluate scenario=high_variance checkpoint=PATH
+# Same groups as config.yaml. Reward: with a stress scenario and no `reward=` override the
+# evaluation switches to reward=stress (eq. 3) so that `return` is the paper's; the config.yaml
+# written next to the results is the one actually used.
+defaults:
+  - assembly: folder
+  - scenario: high_variance
+  - reward: elapsed
+  - env: default
+  - _self_
+
+seed: 0                 # env seed (unused by the replayed folders; kept for the factory)
+episodes: 1000          # evaluation folders (episodes), the same for every scheduler
+eval_seed: 10000        # seeds the sampled folders; disjoint from training seeds (< 10000)
+checkpoint: null        # trained policy (hrc_torchrl.learners.checkpoint.load_policy); null = no `rl`
+device: cpu             # device of the eval envs and of the loaded policy
+max_envs: 1000          # folders simulated at once per scheduler (memory bound)
+
+# Which to run, in table order; inapplicable ones are skipped with a note (clairvoyant: setup 1
+# only; static_rest: stress setup only; rl: needs a checkpoint).
+schedulers: [static, static_rest, static_saa, dispatch, random, rl, clairvoyant]
+
+static_saa:
+  samples: 2000         # folders of the sample average approximation
+  seed: 20000           # disjoint from eval_seed and training seeds
+  max_candidates: 256   # with precedence: enumerate allocations up to this many, else local search
+dispatch:
+  rule: replan          # replan (re-solve on expected times at each decision) | greedy
+random:
+  seed: 30000
+clairvoyant:
+  time_limit_s: 10.0    # per folder, CP-SAT path only (precedence / many common tasks)
+bootstrap:
+  resamples: 10000      # paired difference vs static: percentile bootstrap of the mean
+  confidence: 0.95
+  seed: 40000
+
+output:
+  csv: true             # episodes.csv, one row per folder and scheduler
+  figures: true
+  gantt: [static, dispatch, rl]   # Gantt charts for these schedulers (if run)
+  gantt_episode: 0      # which folder
+  gantt_iterations: 2   # setup 2: draw the first n iterations only (null = all)
+  print_table: true
+
+hydra:
+  run:
+    dir: outputs/evaluate/${scenario.name}/${now:%Y-%m-%d_%H-%M-%S}
+  sweep:
+    dir: multirun/evaluate/${now:%Y-%m-%d_%H-%M-%S}
+    subdir: ${hydra.job.num}
+  job:
+    chdir: false

@@ -1,0 +1,5 @@
+# Double DQN (online argmax, target value), masked in action selection and in the target.
+gamma: 1.0
+double_dqn: true
+loss_function: l2           # l2 | l1 | smooth_l1
+tau: 0.001                  # SoftUpdate: target <- (1 - tau) target + tau online

@@ -1,0 +1,11 @@
+# Training length and exploration (SPEC §6), taken from the scenario by default.
+episodes: ${scenario.train.episodes}
+eps_init: 1.0
+eps_end: 0.05
+eps_anneal_iterations: ${scenario.train.eps_anneal_iterations}   # folders; converted to frames
+eval_every_frames: 20000    # greedy evaluation during training (0 disables)
+eval_episodes: 200
+eval_seed: 1000003          # evaluation folders: disjoint from the training seed
+final_eval_episodes: 1000   # evaluation of the final greedy policy (written to eval_summary.json)
+progress_bar: true
+num_threads: null           # torch intra-op threads (null = torch default)

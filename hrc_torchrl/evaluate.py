@@ -1,0 +1,281 @@
+"""Evaluation entry point (SPEC §6): every applicable scheduler on the same sampled folders.
+
+    python -m hrc_torchrl.evaluate scenario=high_variance checkpoint=PATH
+    python -m hrc_torchrl.evaluate scenario=stress episodes=200
+
+Writes into the Hydra run dir: ``results.json`` (statistics per scheduler, paired differences
+vs ``static`` with bootstrap CIs, gaps to ``clairvoyant``), ``episodes.csv`` (one row per folder
+and scheduler), the figures (``boxplot_total_time.png``; setup 2: ``iteration_time.png``,
+``iteration_stress.png``; ``gantt_<scheduler>.png``) and ``config.yaml`` (the resolved config
+actually used), all atomically; prints a markdown summary table. Without a checkpoint only the
+non-learning schedulers run. :func:`evaluate` is the same pipeline callable without Hydra.
+"""
+
+from __future__ import annotations
+
+import platform
+import sys
+import time
+from collections.abc import Callable
+from datetime import datetime, timezone
+from pathlib import Path
+
+import hydra
+import numpy as np
+from omegaconf import DictConfig, OmegaConf
+
+from hrc_torchrl.assembly import AssemblyError, ConfigError, default_conf_dir
+from hrc_torchrl.baselines import schedulers as sch
+from hrc_torchrl.evaluation import figures, io, report
+from hrc_torchrl.evaluation.runner import (
+    EpisodeResults,
+    applicable,
+    run_clairvoyant,
+    run_gantt,
+    run_scheduler,
+    sample_folders,
+    scenario_model,
+)
+from hrc_torchrl.factory import assembly_from_cfg
+
+
+def _int(cfg: DictConfig, key: str, minimum: int | None = None) -> int:
+    v = OmegaConf.select(cfg, key)
+    if not isinstance(v, int) or isinstance(v, bool) or (minimum is not None and v < minimum):
+        need = f"an integer >= {minimum}" if minimum is not None else "an integer"
+        raise ConfigError(f"{key}: expected {need}, got {v!r}")
+    return v
+
+
+def validate(cfg: DictConfig) -> list[str]:
+    """Check the evaluation keys before any work; return the requested scheduler names."""
+    _int(cfg, "episodes", 1)
+    _int(cfg, "eval_seed")
+    _int(cfg, "max_envs", 1)
+    names = cfg.get("schedulers")
+    if names is None or isinstance(names, str) or not all(isinstance(n, str) for n in names):
+        raise ConfigError(f"schedulers: expected a list of names from "
+                          f"{list(sch.SCHEDULER_NAMES)}, got {names!r}")
+    unknown = [n for n in names if n not in sch.SCHEDULER_NAMES]
+    if unknown:
+        raise ConfigError(f"schedulers: unknown scheduler(s) {unknown}; expected names from "
+                          f"{list(sch.SCHEDULER_NAMES)}")
+    if len(names) == 0:
+        raise ConfigError("schedulers: expected at least one scheduler")
+    ckpt = cfg.get("checkpoint")
+    if ckpt is not None:
+        if not isinstance(ckpt, str) or not Path(ckpt).exists():
+            raise ConfigError(f"checkpoint: file not found: {ckpt!r}")
+    rule = OmegaConf.select(cfg, "dispatch.rule", default="replan")
+    if rule not in sch.DispatchScheduler.RULES:
+        raise ConfigError(f"dispatch.rule: expected one of {list(sch.DispatchScheduler.RULES)}, "
+                          f"got {rule!r}")
+    return list(dict.fromkeys(names))
+
+
+def _build(name: str, cfg: DictConfig, assembly, nominal, policy, policy_obs_mode):
+    """Scheduler object and extra report info for ``name``."""
+    if name in ("static", "static_rest"):
+        return sch.static_scheduler(assembly, schedule=nominal,
+                                    rest_at_threshold=name == "static_rest"), {}
+    if name == "static_saa":
+        s = cfg.static_saa
+        sched, res = sch.static_saa_scheduler(
+            assembly, scenario_model(cfg, assembly), samples=int(s.samples), seed=int(s.seed),
+            max_candidates=int(s.get("max_candidates", 256)))
+        info = {"saa": {"operator_common_ids": [assembly.tasks[i].id for i in res.operator_common],
+                        "sample_mean": res.sample_mean, "nominal_sample_mean": res.nominal_mean,
+                        "samples": res.samples, "method": res.method,
+                        "candidates": res.candidates}}
+        return sched, info
+    if name == "dispatch":
+        return sch.DispatchScheduler(rule=cfg.dispatch.rule), {"rule": cfg.dispatch.rule}
+    if name == "random":
+        return sch.RandomScheduler(seed=int(cfg.random.seed)), {}
+    if name == "rl":
+        return sch.PolicyScheduler(policy, obs_mode=policy_obs_mode), {"obs_mode": policy_obs_mode}
+    if name == "clairvoyant":
+        return sch.Clairvoyant(time_limit_s=float(cfg.clairvoyant.time_limit_s)), {}
+    raise ConfigError(f"unknown scheduler {name!r}")
+
+
+def evaluate(cfg: DictConfig, out_dir: str | Path, *, policy: Callable | None = None,
+             policy_obs_mode: str = "paper", log: Callable[[str], None] = print) -> dict:
+    """Run the evaluation of ``cfg`` (conf/evaluate.yaml) and write the outputs into ``out_dir``.
+
+    ``policy`` is the module the ``rl`` scheduler wraps (already loaded). Returns the content of
+    ``results.json``.
+    """
+    t_start = time.perf_counter()
+    names = validate(cfg)
+    out = Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    episodes, seed = int(cfg.episodes), int(cfg.eval_seed)
+    iterations = int(cfg.scenario.get("iterations", 1))
+    threshold = float(OmegaConf.select(cfg, "scenario.stress.threshold", default=0.6))
+    device = str(cfg.get("device", "cpu"))
+    skipped = {}
+    run_names = []
+    for n in names:
+        ok, why = applicable(n, cfg, policy is not None)
+        if ok:
+            run_names.append(n)
+        else:
+            skipped[n] = why
+            log(f"note: skipping {n}: {why}")
+    if not run_names:
+        raise ConfigError(f"schedulers: none of {names} applies to scenario "
+                          f"{cfg.scenario.name!r} ({skipped})")
+
+    assembly = assembly_from_cfg(cfg)
+    times = sample_folders(cfg, episodes, seed)
+    nominal = sch.nominal_schedule(assembly)
+    results: dict[str, EpisodeResults] = {}
+    objects = {}
+    for n in run_names:
+        t0 = time.perf_counter()
+        obj, info = _build(n, cfg, assembly, nominal, policy, policy_obs_mode)
+        setup_s = time.perf_counter() - t0
+        if getattr(obj, "is_policy", True):
+            res = run_scheduler(cfg, obj, times, device=device, max_envs=int(cfg.max_envs))
+        else:
+            res = run_clairvoyant(cfg, obj, times)
+        res.op_times = None
+        res.info = {**info, "setup_s": setup_s}
+        res.wall_s += setup_s
+        results[n], objects[n] = res, obj
+        log(f"{n}: {episodes} episodes in {res.wall_s:.2f} s")
+
+    stats = {n: report.scheduler_stats(r, results, threshold=threshold,
+                                       bootstrap=cfg.bootstrap, iterations=iterations)
+             for n, r in results.items()}
+    ids = assembly.task_ids
+    payload = {
+        "meta": {
+            "scenario": cfg.scenario.name, "assembly": assembly.name,
+            "reward": OmegaConf.to_container(cfg.reward, resolve=True),
+            "episodes": episodes, "eval_seed": seed, "iterations": iterations,
+            "threshold": threshold, "schedulers": run_names, "skipped": skipped,
+            "checkpoint": cfg.get("checkpoint"), "device": device,
+            "nominal": {"makespan": nominal.makespan, "optimal": nominal.optimal,
+                        "cobot_order_ids": [ids[i] for i in nominal.cobot_order],
+                        "operator_order_ids": [ids[i] for i in nominal.operator_order]},
+            "units": "minutes",
+            "created": datetime.now(timezone.utc).isoformat(timespec="seconds"),
+            "versions": _versions(),
+        },
+        "stats": stats,
+    }
+    io.write_text(out / "config.yaml", OmegaConf.to_yaml(cfg, resolve=True))
+    if cfg.output.get("csv", True):
+        header, rows = report.episode_rows(results, iterations)
+        io.write_csv(out / "episodes.csv", header, rows)
+    if cfg.output.get("figures", True):
+        payload["figures"] = _figures(cfg, out, results, objects, times, nominal, assembly,
+                                      iterations, threshold, device)
+    payload["meta"]["wall_s"] = time.perf_counter() - t_start
+    io.write_json(out / "results.json", payload)
+    table = report.markdown_table(stats, iterations)
+    payload["table"] = table
+    if cfg.output.get("print_table", True):
+        log(f"\n{cfg.scenario.name}: {episodes} folders, eval_seed {seed}, total time [min]\n")
+        log(table)
+        log(f"\nresults in {out}")
+    return payload
+
+
+def _figures(cfg, out, results, objects, times, nominal, assembly, iterations, threshold,
+             device) -> list[str]:
+    written = []
+    scen = cfg.scenario.name
+    written.append(figures.boxplot_total_time(
+        {n: r.total_time for n, r in results.items()}, out / "boxplot_total_time.png",
+        title=f"{scen}: total time per folder ({len(times)} folders)",
+        reference=nominal.makespan if iterations == 1 else None))
+    pol = {n: r for n, r in results.items() if r.is_policy}
+    if iterations > 1 and pol:
+        from hrc_torchrl.evaluation.metrics import iteration_profile
+
+        written.append(figures.iteration_profile_plot(
+            {n: iteration_profile(r.iteration_times) for n, r in pol.items()},
+            out / "iteration_time.png", ylabel="iteration time [min]",
+            title=f"{scen}: median ± IQR per iteration"))
+        written.append(figures.iteration_profile_plot(
+            {n: iteration_profile(r.iteration_stress) for n, r in pol.items()},
+            out / "iteration_stress.png", ylabel="stress Λ at iteration end",
+            title=f"{scen}: median ± IQR per iteration", threshold=threshold))
+    ep = int(cfg.output.get("gantt_episode", 0))
+    if not 0 <= ep < len(times):
+        raise ConfigError(f"output.gantt_episode: expected 0..{len(times) - 1}, got {ep}")
+    common_ids = [assembly.tasks[i].id for i in assembly.common_tasks]
+    for n in cfg.output.get("gantt", []) or []:
+        if n not in pol:
+            continue
+        rows, total = run_gantt(cfg, objects[n], times, ep, device=device)
+        written.append(figures.gantt_chart(
+            rows, out / f"gantt_{n}.png", common_ids=common_ids,
+            max_iterations=cfg.output.get("gantt_iterations") if iterations > 1 else None,
+            title=f"{scen}, folder {ep}, {n}: total {total:.3f} min (hatched: common tasks)"))
+    return [p.name for p in written]
+
+
+def _versions() -> dict:
+    import tensordict
+    import torch
+    import torchrl
+
+    return {"python": platform.python_version(), "torch": torch.__version__,
+            "torchrl": torchrl.__version__, "tensordict": tensordict.__version__,
+            "numpy": np.__version__}
+
+
+def _resolve_reward(cfg: DictConfig, task_overrides: list[str], log=print) -> None:
+    """Stress scenario without a ``reward=`` override: evaluate with reward=stress (eq. 3)."""
+    stress_on = bool(OmegaConf.select(cfg, "scenario.stress.enabled", default=False))
+    overridden = any(o.lstrip("+~").split("=")[0].split(".")[0] == "reward"
+                     for o in task_overrides)
+    if stress_on and not overridden and cfg.reward.get("kind") != "stress":
+        OmegaConf.set_struct(cfg, False)
+        cfg.reward = OmegaConf.load(default_conf_dir() / "reward" / "stress.yaml")
+        log("note: stress scenario: using reward=stress (eq. 3) for the returns; pass reward=... "
+            "to choose another")
+
+
+def _load_policy(cfg: DictConfig, log=print):
+    try:
+        from hrc_torchrl.learners.checkpoint import load_policy
+    except ImportError as exc:
+        raise ConfigError(f"checkpoint: cannot load policies: hrc_torchrl.learners.checkpoint is "
+                          f"not available ({exc})") from None
+    policy, train_cfg = load_policy(str(cfg.checkpoint), str(cfg.get("device", "cpu")))
+    obs_mode = OmegaConf.select(train_cfg, "env.obs_mode", default="paper")
+    train_scen = OmegaConf.select(train_cfg, "scenario.name")
+    if train_scen is not None and train_scen != cfg.scenario.name:
+        log(f"note: the policy was trained on scenario {train_scen!r}, evaluated on "
+            f"{cfg.scenario.name!r}")
+    train_rew = OmegaConf.select(train_cfg, "reward.kind")
+    if train_rew is not None and train_rew != cfg.reward.get("kind"):
+        log(f"note: the policy was trained with reward {train_rew!r}; returns use "
+            f"{cfg.reward.get('kind')!r}")
+    return policy, obs_mode
+
+
+@hydra.main(config_path="../conf", config_name="evaluate", version_base="1.3")
+def main(cfg: DictConfig) -> None:
+    from hydra.core.hydra_config import HydraConfig
+
+    hc = HydraConfig.get()
+    try:
+        validate(cfg)
+        _resolve_reward(cfg, list(hc.overrides.task))
+        policy, obs_mode = (None, "paper")
+        if cfg.get("checkpoint") is not None:
+            policy, obs_mode = _load_policy(cfg)
+        evaluate(cfg, hc.runtime.output_dir, policy=policy, policy_obs_mode=obs_mode)
+    except (ConfigError, AssemblyError) as exc:
+        print(f"error: {exc}", file=sys.stderr)
+        sys.exit(2)
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,27 @@
+"""Evaluation on common random numbers (SPEC §6): running schedulers (:mod:`.runner`),
+statistics (:mod:`.metrics`), the report (:mod:`.report`), figures (:mod:`.figures`) and atomic
+result files (:mod:`.io`)."""
+
+from hrc_torchrl.evaluation.io import atomic_write, write_csv, write_json, write_text
+from hrc_torchrl.evaluation.metrics import (
+    boxplot_outliers,
+    clairvoyant_gap,
+    cvar,
+    iteration_profile,
+    paired_difference,
+    summary,
+)
+from hrc_torchrl.evaluation.runner import (
+    EpisodeResults,
+    ReplayBank,
+    run_clairvoyant,
+    run_gantt,
+    run_scheduler,
+    sample_folders,
+)
+
+__all__ = [
+    "EpisodeResults", "ReplayBank", "atomic_write", "boxplot_outliers", "clairvoyant_gap", "cvar",
+    "iteration_profile", "paired_difference", "run_clairvoyant", "run_gantt", "run_scheduler",
+    "sample_folders", "summary", "write_csv", "write_json", "write_text",
+]

@@ -1,0 +1,198 @@
+"""Running schedulers on common random numbers (SPEC §6).
+
+The evaluation folders are sampled once (:func:`sample_folders`: ``[E, I, T]`` operator times
+from the scenario's model with a ``torch.Generator`` seeded by the evaluation seed). Every
+scheduler then gets its own env (``allow_idle`` for open-loop lists, the ``obs_mode`` a learned
+policy was trained on) with ``num_envs = E`` whose operator model replays those times
+(:class:`ReplayBank`), is reset once and runs every episode to termination
+(:func:`run_scheduler`), so all schedulers see identical folders and every comparison is paired.
+
+Episodes end at different steps while the env refuses to step a terminated sub-env; the runner
+therefore steps with ``step_and_maybe_reset``: a finished env records its first episode and then
+runs throw-away episodes on nominal times (never recorded) until the last env finishes.
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass, field
+
+import numpy as np
+import torch
+from omegaconf import DictConfig, OmegaConf
+
+from hrc_torchrl.assembly import Assembly
+from hrc_torchrl.baselines.schedulers import Clairvoyant, Scheduler
+from hrc_torchrl.factory import assembly_from_cfg, make_env_from_cfg
+from hrc_torchrl.operator_models import OperatorTimeBank, OperatorTimeModel, make_operator_model
+
+
+class ReplayBank(OperatorTimeBank):
+    """:class:`OperatorTimeBank` that, once its ``E`` episodes are handed out, returns nominal
+    times (the means) for the throw-away episodes of envs that finished early."""
+
+    def sample(self, shape, generator):
+        n, iters = shape
+        left = max(0, self.times.shape[0] - self.cursor)
+        take = min(n, left)
+        parts = []
+        if take:
+            parts.append(super().sample((take, iters), generator))
+        if n > take:
+            nominal = self.expected_times().to(self.device)
+            parts.append(nominal.expand(n - take, iters, -1).clone())
+        return torch.cat(parts, dim=0)
+
+
+@dataclass
+class EpisodeResults:
+    """Per-folder results of one scheduler (numpy, minutes); ``optimal`` only for clairvoyant."""
+
+    name: str
+    total_time: np.ndarray  # [E]
+    iteration_times: np.ndarray | None = None  # [E, I]
+    iteration_stress: np.ndarray | None = None  # [E, I]
+    num_rests: np.ndarray | None = None  # [E]
+    num_steps: np.ndarray | None = None  # [E]
+    steps_above_threshold: np.ndarray | None = None  # [E]
+    returns: np.ndarray | None = None  # [E], sum of the env's rewards
+    optimal: np.ndarray | None = None  # [E] bool (clairvoyant)
+    op_times: torch.Tensor | None = None  # [E, I, T] the env's times after the reset (CRN check)
+    wall_s: float = 0.0
+    info: dict = field(default_factory=dict)
+
+    @property
+    def is_policy(self) -> bool:
+        return self.returns is not None
+
+
+def scenario_model(cfg: DictConfig, assembly: Assembly | None = None) -> OperatorTimeModel:
+    assembly = assembly or assembly_from_cfg(cfg)
+    return make_operator_model(assembly, OmegaConf.to_container(cfg.scenario.operator_model,
+                                                                resolve=True))
+
+
+def sample_folders(cfg: DictConfig, episodes: int, seed: int) -> torch.Tensor:
+    """Operator times ``[E, I, T]`` float32 for the evaluation, from the scenario's model."""
+    if not (isinstance(episodes, int) and episodes >= 1):
+        raise ValueError(f"episodes: expected a positive integer, got {episodes!r}")
+    model = scenario_model(cfg)
+    gen = torch.Generator(device=model.device).manual_seed(int(seed))
+    return model.sample((episodes, int(cfg.scenario.get("iterations", 1))), gen).cpu()
+
+
+def _env_cfg(cfg: DictConfig, obs_mode: str | None) -> DictConfig:
+    if obs_mode is None or obs_mode == cfg.env.get("obs_mode", "paper"):
+        return cfg
+    cfg = cfg.copy()
+    OmegaConf.set_struct(cfg, False)
+    cfg.env.obs_mode = obs_mode
+    return cfg
+
+
+def make_eval_env(cfg: DictConfig, scheduler, times: torch.Tensor, *, log_schedule: bool = False,
+                  device: str = "cpu"):
+    """The env for ``scheduler`` replaying ``times [E, I, T]`` (num_envs = E)."""
+    assembly = assembly_from_cfg(cfg)
+    bank = ReplayBank(assembly, times, device=device)
+    return make_env_from_cfg(_env_cfg(cfg, scheduler.obs_mode), num_envs=int(times.shape[0]),
+                             seed=0, device=device, operator_model=bank,
+                             allow_idle=scheduler.needs_idle, log_schedule=log_schedule)
+
+
+def run_scheduler(cfg: DictConfig, scheduler: Scheduler, times: torch.Tensor, *,
+                  device: str = "cpu", max_envs: int | None = None,
+                  check_actions: bool = False) -> EpisodeResults:
+    """Run ``scheduler`` on every folder of ``times [E, I, T]`` (in chunks of ``max_envs``)."""
+    t0 = time.perf_counter()
+    E = int(times.shape[0])
+    chunk = E if not max_envs else max(1, int(max_envs))
+    parts = [_run_chunk(cfg, scheduler, times[lo:lo + chunk], device, check_actions)
+             for lo in range(0, E, chunk)]
+    cat = {k: np.concatenate([p[k] for p in parts]) for k in parts[0] if k != "op_times"}
+    op = torch.cat([p["op_times"] for p in parts])
+    return EpisodeResults(name=scheduler.name, op_times=op, wall_s=time.perf_counter() - t0,
+                          **cat)
+
+
+def _run_chunk(cfg, scheduler, times, device, check_actions) -> dict:
+    env = make_eval_env(cfg, scheduler, times, device=device)
+    N = env.num_envs
+    td = env.reset()
+    op_times = env.op_times.clone().cpu()
+    scheduler.reset(env)
+    finished = torch.zeros(N, dtype=torch.bool)
+    returns = torch.zeros(N, dtype=torch.float64)
+    keys = ("total_time", "iteration_times", "iteration_stress", "num_rests", "num_steps",
+            "steps_above_threshold")
+    stats = {k: torch.zeros_like(td["episode", k]).cpu() for k in keys}
+    # Each iteration needs at most T assignments, T idles and the rests at its boundary.
+    max_rests = env.stress_cfg.max_consecutive_rests if env.stress_cfg.rest_enabled else 0
+    budget = env.iterations * (2 * env.T + max_rests + 2) + 10
+    steps = 0
+    while not bool(finished.all()):
+        if steps > budget:
+            raise RuntimeError(f"{scheduler.name}: {int((~finished).sum())} episodes did not "
+                               f"terminate within {budget} steps")
+        action = scheduler.act(td)
+        if check_actions:
+            ok = td["action_mask"].gather(1, action.unsqueeze(-1)).squeeze(-1)
+            if not bool(ok.all()):
+                raise AssertionError(f"{scheduler.name}: invalid action chosen")
+        td.set("action", action)
+        td, td_root = env.step_and_maybe_reset(td)
+        nxt = td["next"]
+        live = ~finished
+        returns += torch.where(live, nxt["reward"].squeeze(-1).cpu().double(), 0.0)
+        # "done" (== terminated, truncation never happens): the env's "terminated" entry is a
+        # view of its state, which the partial reset inside step_and_maybe_reset clears.
+        newly = nxt["done"].squeeze(-1).cpu().clone() & live
+        if bool(newly.any()):
+            ep = nxt["episode"]
+            for k in keys:
+                stats[k][newly] = ep[k].cpu()[newly]
+            finished |= newly
+        td = td_root
+        steps += 1
+    out = {k: v.numpy().astype(np.float64 if v.dtype.is_floating_point else np.int64)
+           for k, v in stats.items()}
+    out["returns"] = returns.numpy()
+    out["op_times"] = op_times
+    return out
+
+
+def run_clairvoyant(cfg: DictConfig, clairvoyant: Clairvoyant, times: torch.Tensor
+                    ) -> EpisodeResults:
+    t0 = time.perf_counter()
+    makespans, optimal = clairvoyant.solve(assembly_from_cfg(cfg), times)
+    return EpisodeResults(name=clairvoyant.name, total_time=makespans, optimal=optimal,
+                          wall_s=time.perf_counter() - t0)
+
+
+def run_gantt(cfg: DictConfig, scheduler: Scheduler, times: torch.Tensor, episode: int = 0,
+              device: str = "cpu") -> tuple[list[dict], float]:
+    """The logged schedule (``env.schedule(0)``) of ``scheduler`` on folder ``episode``, and that
+    episode's total time."""
+    env = make_eval_env(cfg, scheduler, times[episode:episode + 1], log_schedule=True,
+                        device=device)
+    td = env.reset()
+    scheduler.reset(env)
+    while not bool(td["terminated"].all()):
+        td.set("action", scheduler.act(td))
+        td = env.step(td)["next"]
+    return env.schedule(0), float(td["episode", "total_time"][0])
+
+
+def applicable(name: str, cfg: DictConfig, has_policy: bool) -> tuple[bool, str]:
+    """Whether scheduler ``name`` applies to the configured scenario, with the reason if not."""
+    iterations = int(cfg.scenario.get("iterations", 1))
+    stress = cfg.scenario.get("stress", {}) or {}
+    rest = bool(stress.get("enabled", False)) and bool(stress.get("allow_rest", True)) and int(
+        stress.get("max_consecutive_rests", 10)) > 0
+    if name == "clairvoyant" and iterations != 1:
+        return False, "clairvoyant is defined for setup 1 (one folder per episode) only"
+    if name == "static_rest" and not rest:
+        return False, "static_rest needs the stress setup (rest enabled)"
+    if name == "rl" and not has_policy:
+        return False, "no checkpoint given"
+    return True, ""

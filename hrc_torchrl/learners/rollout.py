@@ -1,0 +1,43 @@
+"""Running a policy on a batched env until every episode has terminated (evaluation helper).
+
+Each env of the batch runs exactly one episode: build the env with ``num_envs = episodes`` and an
+:class:`~hrc_torchrl.operator_models.OperatorTimeBank` for common random numbers. Envs whose
+episode has ended are stepped with the placeholder action 0 (a no-op) until all have ended.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+
+import torch
+from tensordict import TensorDictBase
+from torchrl.envs.utils import ExplorationType, set_exploration_type
+
+from hrc_torchrl.env import HRCSchedulingEnv
+
+
+def sample_eval_times(env: HRCSchedulingEnv, episodes: int, seed: int) -> torch.Tensor:
+    """Operator times ``[episodes, I, T]`` drawn from ``env``'s model with a dedicated seed."""
+    g = torch.Generator(device=env.device).manual_seed(int(seed))
+    return env.operator_model.sample((episodes, env.iterations), g)
+
+
+def run_to_termination(env: HRCSchedulingEnv,
+                       policy: Callable[[TensorDictBase], TensorDictBase],
+                       max_steps: int | None = None) -> TensorDictBase:
+    """Reset ``env`` once and step ``policy`` greedily until every episode has terminated.
+
+    ``policy`` reads the observation tensordict and writes ``"action"`` ``[N]``. Returns the final
+    ``episode`` statistics ``[N]`` (see :class:`HRCSchedulingEnv`).
+    """
+    limit = max_steps or 50 * env.iterations * (env.T + env.stress_cfg.max_consecutive_rests + 1)
+    td = env.reset()
+    with set_exploration_type(ExplorationType.DETERMINISTIC), torch.no_grad():
+        for _ in range(limit):
+            done = td["done"].squeeze(-1)
+            if bool(done.all()):
+                return td["episode"]
+            td = policy(td)
+            td.set("action", torch.where(done, torch.zeros_like(td["action"]), td["action"]))
+            td = env.step(td)["next"]
+    raise RuntimeError(f"run_to_termination: episodes still running after {limit} steps")

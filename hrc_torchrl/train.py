@@ -1,0 +1,365 @@
+"""Entry point: Double DQN training, ``python -m hrc_torchrl.train scenario=bimodal``.
+
+Leaves in the run directory: ``config.yaml`` (resolved config), ``metrics.csv`` (deterministic
+for a seed on CPU), ``timings.csv`` (steps/s, wall time), ``checkpoints/last.pt`` (every
+``checkpoint.every_frames``) and ``checkpoints/final.pt``, ``eval_summary.json`` (final greedy
+policy on ``train.final_eval_episodes`` evaluation folders), and ``wandb/`` (offline run).
+
+The loop (one screen, top to bottom): set ε -> collect a batch -> store -> k gradient updates
+(sample, loss, backward, clip, step, soft target update) -> log -> evaluate -> checkpoint.
+"""
+
+from __future__ import annotations
+
+import csv
+import json
+import math
+import random
+import signal
+import time
+from pathlib import Path
+from typing import Any
+
+import hydra
+import numpy as np
+import torch
+from omegaconf import DictConfig, OmegaConf
+from torchrl.collectors import Collector
+from torchrl.data import LazyTensorStorage, TensorDictReplayBuffer
+
+from hrc_torchrl.assembly import ConfigError, check_number, default_conf_dir
+from hrc_torchrl.factory import make_env_from_cfg
+from hrc_torchrl.learners.checkpoint import (
+    FORMAT,
+    atomic_torch_save,
+    check_compatible,
+    read_checkpoint,
+    validate_resume,
+)
+from hrc_torchrl.learners.dqn import epsilon_at, make_exploration, make_loss, make_qvalue_actor
+from hrc_torchrl.learners.rollout import run_to_termination, sample_eval_times
+from hrc_torchrl.operator_models import OperatorTimeBank
+from hrc_torchrl.run_logger import RunLogger
+
+BUFFER_KEYS = ("observation", "action_mask", "action", ("next", "observation"),
+               ("next", "action_mask"), ("next", "reward"), ("next", "done"),
+               ("next", "terminated"))
+
+
+def validate_train_cfg(cfg: DictConfig) -> None:
+    """Fail before any training starts, naming the bad key and value."""
+    def positive_int(key: str) -> int:
+        v = OmegaConf.select(cfg, key)
+        if not isinstance(v, int) or isinstance(v, bool) or v < 1:
+            raise ConfigError(f"{key}: expected a positive integer, got {v!r}")
+        return v
+
+    check_number("optim.lr", cfg.optim.lr, positive=True)
+    check_number("optim.updates_per_frame", cfg.optim.updates_per_frame, nonneg=True)
+    if cfg.optim.max_grad_norm is not None:
+        check_number("optim.max_grad_norm", cfg.optim.max_grad_norm, positive=True)
+    check_number("loss.gamma", cfg.loss.gamma, unit=True)
+    check_number("loss.tau", cfg.loss.tau, positive=True, unit=True)
+    for key in ("buffer.batch_size", "buffer.size", "collector.frames_per_batch",
+                "env.num_envs", "train.episodes", "train.eval_episodes",
+                "train.final_eval_episodes", "checkpoint.every_frames"):
+        positive_int(key)
+    for key in ("train.eps_init", "train.eps_end"):
+        check_number(key, OmegaConf.select(cfg, key), unit=True)
+    if cfg.collector.frames_per_batch % cfg.env.num_envs:
+        raise ConfigError(f"collector.frames_per_batch={cfg.collector.frames_per_batch} must be a "
+                          f"multiple of env.num_envs={cfg.env.num_envs}")
+    if cfg.buffer.batch_size > cfg.buffer.size:
+        raise ConfigError(f"buffer.batch_size={cfg.buffer.batch_size} exceeds buffer.size="
+                          f"{cfg.buffer.size}")
+    if cfg.train.eval_seed == cfg.seed:
+        raise ConfigError(f"train.eval_seed={cfg.train.eval_seed} equals seed={cfg.seed}; "
+                          "evaluation folders must be disjoint from training")
+    if cfg.env.device.startswith("cuda") and not torch.cuda.is_available():
+        raise ConfigError(f"env.device={cfg.env.device!r} but CUDA is not available")
+
+
+def seed_everything(seed: int) -> None:
+    random.seed(seed)
+    np.random.seed(seed % 2**32)
+    torch.manual_seed(seed)
+
+
+def rng_state(env) -> dict[str, Any]:
+    return {"torch": torch.get_rng_state(), "env": env.rng.get_state(),
+            "python": random.getstate(), "numpy": np.random.get_state()}
+
+
+def set_rng_state(state: dict[str, Any], env) -> None:
+    torch.set_rng_state(state["torch"])
+    env.rng.set_state(state["env"])
+    random.setstate(state["python"])
+    np.random.set_state(state["numpy"])
+
+
+def greedy_eval(actor, eval_env, times: torch.Tensor, threshold: float) -> dict[str, float]:
+    """Greedy policy on fixed folders (common random numbers across evaluations)."""
+    eval_env.operator_model = OperatorTimeBank(eval_env.assembly, times, device=eval_env.device)
+    ep = run_to_termination(eval_env, actor)
+    tt = ep["total_time"].double()
+    steps = ep["num_steps"].clamp(min=1).double()
+    return {
+        "eval_total_time_mean": float(tt.mean()),
+        "eval_total_time_p95": float(torch.quantile(tt, 0.95)),
+        "eval_return_mean": float(ep["episode_return"].double().mean()),
+        "eval_final_stress_mean": float(ep["iteration_stress"][:, -1].double().mean()),
+        "eval_steps_above_share": float((ep["steps_above_threshold"] / steps).mean()),
+        "eval_rests_mean": float(ep["num_rests"].double().mean()),
+    }
+
+
+class _StopRequested(Exception):
+    pass
+
+
+def train(cfg: DictConfig, run_dir: str | Path) -> dict[str, Any]:
+    """Train Double DQN as configured; return the final summary. See the module docstring."""
+    validate_train_cfg(cfg)
+    ckpt = None
+    run_dir = Path(run_dir)
+    if cfg.resume:
+        ckpt = read_checkpoint(cfg.resume, prefer=("last.pt",))
+        validate_resume(ckpt, cfg)
+        # continue in the original run directory so metrics and checkpoints stay in one place
+        ckpt_path = Path(ckpt["path"])
+        run_dir = ckpt_path.parent.parent if ckpt_path.parent.name == "checkpoints" \
+            else ckpt_path.parent
+    if cfg.train.num_threads:
+        torch.set_num_threads(int(cfg.train.num_threads))
+    seed = int(cfg.seed)
+    seed_everything(seed)
+    device = torch.device(cfg.env.device)
+    env = make_env_from_cfg(cfg, num_envs=cfg.env.num_envs, seed=seed)  # validates the problem
+    if ckpt is not None:
+        check_compatible(ckpt, env.obs_dim, env.A)
+    # nothing is written before the whole configuration has been validated
+    ckpt_dir = run_dir / "checkpoints"
+    ckpt_dir.mkdir(parents=True, exist_ok=True)
+    resolved = OmegaConf.to_container(cfg, resolve=True)
+    if ckpt is None:
+        (run_dir / "config.yaml").write_text(OmegaConf.to_yaml(cfg, resolve=True))
+    spec = env.action_spec_unbatched
+    actor = make_qvalue_actor(env.obs_dim, spec, cfg.network, device)
+    policy, egreedy = make_exploration(actor, spec, cfg.train.eps_init, device)
+    loss_module, target_updater = make_loss(actor, cfg.loss)
+    optim = torch.optim.Adam(loss_module.parameters(), lr=float(cfg.optim.lr))
+    buffer = TensorDictReplayBuffer(
+        storage=LazyTensorStorage(int(cfg.buffer.size), device=device),
+        batch_size=int(cfg.buffer.batch_size))
+    eval_env = make_env_from_cfg(cfg, num_envs=cfg.train.eval_episodes, seed=seed)
+    eval_times = sample_eval_times(eval_env, cfg.train.eval_episodes, cfg.train.eval_seed)
+    threshold = env.stress_cfg.threshold
+
+    counters = {"frames": 0, "episodes": 0, "updates": 0, "batches": 0, "wall_s": 0.0,
+                "update_credit": 0.0, "last_eval_frames": 0, "last_ckpt_frames": 0,
+                "last_log_frames": 0}
+    if ckpt is not None:
+        actor.load_state_dict(ckpt["actor"])
+        loss_module.load_state_dict(ckpt["loss"])
+        optim.load_state_dict(ckpt["optim"])
+        counters.update(ckpt["counters"])
+        set_rng_state(ckpt["rng"], env)
+        if ckpt.get("buffer") is not None:
+            buffer.load_state_dict(ckpt["buffer"])
+        RunLogger.truncate_after(run_dir / "metrics.csv", counters["frames"])
+        RunLogger.truncate_after(run_dir / "timings.csv", counters["frames"])
+        print(f"[hrc_torchrl] resumed from {ckpt['path']} at frame {counters['frames']}, "
+              f"episode {counters['episodes']}; writing to {run_dir}")
+
+    anneal_frames = int(cfg.train.eps_anneal_iterations) * env.T
+    target_episodes = int(cfg.train.episodes)
+    logger = RunLogger(run_dir, cfg.logger, resolved, str(cfg.run_name), resume=ckpt is not None)
+    timings_path = run_dir / "timings.csv"
+    timings_new = not (ckpt is not None and timings_path.exists())
+    timings_f = open(timings_path, "w" if timings_new else "a", newline="")
+    timings = csv.writer(timings_f)
+    if timings_new:
+        timings.writerow(["frames", "collect_sps", "update_sps", "wall_s"])
+
+    def save(name: str, with_buffer: bool) -> Path:
+        state = {
+            "format": FORMAT, "obs_dim": env.obs_dim, "num_actions": env.A,
+            "obs_mode": env.obs_mode, "num_tasks": env.T, "config": resolved,
+            "actor": actor.state_dict(), "loss": loss_module.state_dict(),
+            "optim": optim.state_dict(), "counters": dict(counters), "rng": rng_state(env),
+            "buffer": buffer.state_dict() if with_buffer and len(buffer) else None,
+        }
+        path = ckpt_dir / name
+        atomic_torch_save(state, path)
+        return path
+
+    collector = Collector(env, policy, frames_per_batch=int(cfg.collector.frames_per_batch),
+                          total_frames=-1, device=device,
+                          auto_register_policy_transforms=False)
+    bar = None
+    if cfg.train.progress_bar:
+        from tqdm.auto import tqdm
+        bar = tqdm(total=target_episodes, initial=min(counters["episodes"], target_episodes),
+                   unit="ep", dynamic_ncols=True)
+
+    stop = {"flag": False}
+    old_handler = signal.signal(signal.SIGTERM, lambda *_: stop.__setitem__("flag", True))
+    recent_tt: list[float] = []
+    recent_ret: list[float] = []
+    recent_above: list[float] = []
+    loss_val = q_mean = grad_norm = math.nan
+    t_start = time.perf_counter() - counters["wall_s"]
+    upf = float(cfg.optim.updates_per_frame)
+    max_norm = cfg.optim.max_grad_norm
+    try:
+        egreedy.eps.fill_(epsilon_at(counters["frames"], cfg.train.eps_init, cfg.train.eps_end,
+                                     anneal_frames))
+        t0 = time.perf_counter()
+        for batch in collector:
+            # ---- collect & store
+            t_collect = time.perf_counter() - t0
+            n = batch.numel()
+            counters["frames"] += n
+            counters["batches"] += 1
+            done = batch["next", "done"].squeeze(-1)
+            counters["episodes"] += int(done.sum())
+            if bool(done.any()):
+                ep = batch["next", "episode"][done]
+                recent_tt = (recent_tt + ep["total_time"].tolist())[-200:]
+                recent_ret = (recent_ret + ep["episode_return"].tolist())[-200:]
+                share = (ep["steps_above_threshold"] / ep["num_steps"].clamp(min=1)).tolist()
+                recent_above = (recent_above + share)[-200:]
+            buffer.extend(batch.select(*BUFFER_KEYS).reshape(-1))
+
+            # ---- gradient updates
+            t1 = time.perf_counter()
+            n_updates = 0
+            if counters["frames"] >= cfg.collector.init_random_frames and \
+                    len(buffer) >= cfg.buffer.batch_size:
+                counters["update_credit"] += upf * n
+                n_updates = int(counters["update_credit"])
+                counters["update_credit"] -= n_updates
+            for _ in range(n_updates):
+                sample = buffer.sample()
+                loss_td = loss_module(sample)
+                loss = loss_td["loss"]
+                if not torch.isfinite(loss):
+                    path = save("last.pt", with_buffer=False)
+                    raise FloatingPointError(
+                        f"non-finite loss ({float(loss)}) at frame {counters['frames']} (update "
+                        f"{counters['updates']}); last finite state saved to {path}")
+                optim.zero_grad(set_to_none=True)
+                loss.backward()
+                if max_norm is not None:
+                    grad_norm = float(torch.nn.utils.clip_grad_norm_(loss_module.parameters(),
+                                                                     float(max_norm)))
+                optim.step()
+                target_updater.step()
+                counters["updates"] += 1
+            if n_updates:
+                loss_val = float(loss.detach())
+                with torch.no_grad():
+                    q = actor(sample.select("observation", "action_mask"))
+                    q_mean = float(q["chosen_action_value"].mean())
+            t_update = time.perf_counter() - t1
+            eps = epsilon_at(counters["frames"], cfg.train.eps_init, cfg.train.eps_end,
+                             anneal_frames)
+            egreedy.eps.fill_(eps)
+            collector.update_policy_weights_()
+            counters["wall_s"] = time.perf_counter() - t_start
+            finished = counters["episodes"] >= target_episodes
+
+            # ---- evaluate, log, checkpoint
+            evaluated = False
+            if cfg.train.eval_every_frames and (
+                    counters["frames"] - counters["last_eval_frames"] >= cfg.train.eval_every_frames
+                    or finished):
+                last_eval: dict[str, float] = greedy_eval(actor, eval_env, eval_times, threshold)
+                counters["last_eval_frames"] = counters["frames"]
+                evaluated = True
+            log_due = counters["frames"] - counters["last_log_frames"] >= \
+                cfg.logger.log_every_frames
+            if log_due or finished or evaluated:
+                row = {"frames": counters["frames"], "episodes": counters["episodes"],
+                       "updates": counters["updates"], "epsilon": eps, "loss": loss_val,
+                       "q_mean": q_mean, "grad_norm": grad_norm,
+                       "train_total_time_mean": _mean(recent_tt),
+                       "train_return_mean": _mean(recent_ret),
+                       "train_stress_above_share": _mean(recent_above)}
+                if evaluated:
+                    row.update(last_eval)
+                speed = {"collect_sps": n / max(t_collect, 1e-9),
+                         "update_sps": n_updates / max(t_update, 1e-9) if n_updates else None,
+                         "wall_s": counters["wall_s"]}
+                logger.log({**row, **speed})
+                timings.writerow([counters["frames"], f"{speed['collect_sps']:.1f}",
+                                  f"{speed['update_sps']:.1f}" if speed["update_sps"] else "",
+                                  f"{counters['wall_s']:.2f}"])
+                timings_f.flush()
+                counters["last_log_frames"] = counters["frames"]
+            if bar is not None:
+                bar.update(min(counters["episodes"], target_episodes) - bar.n)
+                bar.set_postfix(frames=counters["frames"], eps=f"{eps:.3f}",
+                                loss=f"{loss_val:.3g}", time=f"{_mean(recent_tt):.3f}",
+                                sps=f"{n / max(t_collect + t_update, 1e-9):.0f}")
+            if counters["frames"] - counters["last_ckpt_frames"] >= cfg.checkpoint.every_frames:
+                counters["last_ckpt_frames"] = counters["frames"]
+                save("last.pt", with_buffer=bool(cfg.checkpoint.save_buffer))
+            if finished:
+                break
+            if stop["flag"]:
+                raise _StopRequested
+            t0 = time.perf_counter()
+    except (_StopRequested, KeyboardInterrupt):
+        path = save("last.pt", with_buffer=bool(cfg.checkpoint.save_buffer))
+        print(f"[hrc_torchrl] stopped at frame {counters['frames']}; resume with resume={path}")
+        raise SystemExit(130) from None
+    finally:
+        signal.signal(signal.SIGTERM, old_handler)
+        collector.shutdown()
+        if bar is not None:
+            bar.close()
+        timings_f.close()
+
+    save("last.pt", with_buffer=bool(cfg.checkpoint.save_buffer))
+    final_path = save("final.pt", with_buffer=False)
+    summary = final_summary(actor, cfg, counters, final_path)
+    _atomic_json(run_dir / "eval_summary.json", summary)
+    logger.log_summary({k: v for k, v in summary.items() if isinstance(v, (int, float))})
+    logger.close()
+    return summary
+
+
+def final_summary(actor, cfg: DictConfig, counters: dict, final_path: Path) -> dict[str, Any]:
+    """Greedy final policy on ``train.final_eval_episodes`` evaluation folders."""
+    n = int(cfg.train.final_eval_episodes)
+    env = make_env_from_cfg(cfg, num_envs=n, seed=int(cfg.seed))
+    times = sample_eval_times(env, n, cfg.train.eval_seed)
+    stats = greedy_eval(actor, env, times, env.stress_cfg.threshold)
+    return {"scenario": cfg.scenario.name, "seed": int(cfg.seed), "episodes_evaluated": n,
+            "eval_seed": int(cfg.train.eval_seed), "checkpoint": str(final_path),
+            "frames": counters["frames"], "train_episodes": counters["episodes"],
+            "updates": counters["updates"], "wall_s": round(counters["wall_s"], 2), **stats}
+
+
+def _mean(xs: list[float]) -> float:
+    return float(np.mean(xs)) if xs else math.nan
+
+
+def _atomic_json(path: Path, obj: Any) -> None:
+    tmp = path.with_suffix(path.suffix + ".tmp")
+    tmp.write_text(json.dumps(obj, indent=2))
+    tmp.replace(path)
+
+
+@hydra.main(config_path=str(default_conf_dir()), config_name="config", version_base="1.3")
+def main(cfg: DictConfig) -> float:
+    from hydra.core.hydra_config import HydraConfig
+
+    summary = train(cfg, HydraConfig.get().runtime.output_dir)
+    print(json.dumps(summary, indent=2))
+    return summary["eval_total_time_mean"]  # the objective of Hydra sweepers (Optuna)
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,228 @@
+"""Double DQN pipeline: target masking, determinism, W&B offline, resume, bad input."""
+
+from __future__ import annotations
+
+import csv
+import math
+from pathlib import Path
+
+import pytest
+import torch
+from tensordict import TensorDict
+
+from hrc_torchrl.assembly import ConfigError
+from hrc_torchrl.factory import compose_config, make_env
+from hrc_torchrl.learners.checkpoint import CheckpointError, read_checkpoint
+from hrc_torchrl.learners.dqn import epsilon_at, make_loss, make_qvalue_actor
+from hrc_torchrl.train import train
+
+TINY = [
+    "train.episodes=64", "env.num_envs=8", "collector.frames_per_batch=64",
+    "collector.init_random_frames=128", "buffer.batch_size=32", "optim.updates_per_frame=0.25",
+    "train.eval_every_frames=256", "train.eval_episodes=16", "train.final_eval_episodes=32",
+    "train.progress_bar=false", "checkpoint.every_frames=256", "logger=none",
+    "train.num_threads=1",
+]
+
+
+def tiny_cfg(*extra: str):
+    return compose_config(TINY + list(extra))
+
+
+def read_rows(path: Path) -> list[dict]:
+    with open(path, newline="") as f:
+        return list(csv.DictReader(f))
+
+
+# ----------------------------------------------------------------------------- masking in target
+def test_double_dqn_target_uses_best_valid_action_of_online_net():
+    torch.manual_seed(0)
+    env = make_env("high_variance", num_envs=1)
+    actor = make_qvalue_actor(env.obs_dim, env.action_spec_unbatched, {"num_cells": [16]})
+    loss_module, _ = make_loss(actor, {"gamma": 1.0, "double_dqn": True, "tau": 1e-3})
+    # make the target net differ from the online net, so "online argmax, target value" is testable
+    with torch.no_grad():
+        for p in loss_module.target_value_network_params.values(True, True):
+            p.add_(0.5 * torch.randn_like(p))
+    B, A = 64, env.A
+    obs, next_obs = torch.randn(B, env.obs_dim), torch.randn(B, env.obs_dim)
+
+    def q_values(params, x):
+        with params.to_module(actor):
+            return actor.module[0](TensorDict({"observation": x}, [B]))["action_value"]
+
+    with torch.no_grad():
+        q_online_next = q_values(loss_module.value_network_params, next_obs)
+        q_target_next = q_values(loss_module.target_value_network_params, next_obs)
+    # the unmasked online argmax is always forbidden in the next state
+    next_mask = torch.rand(B, A) < 0.5
+    next_mask[torch.arange(B), q_online_next.argmax(-1)] = False
+    next_mask[torch.arange(B), (q_online_next.argmax(-1) + 1) % A] = True
+    reward = torch.randn(B, 1)
+    done = torch.zeros(B, 1, dtype=torch.bool)
+    done[:8] = True
+    action = torch.randint(0, A, (B,))
+    batch = TensorDict({
+        "observation": obs, "action_mask": torch.ones(B, A, dtype=torch.bool), "action": action,
+        "next": {"observation": next_obs, "action_mask": next_mask, "reward": reward,
+                 "done": done, "terminated": done},
+    }, [B])
+    loss = loss_module(batch)["loss"]
+
+    masked = q_online_next.masked_fill(~next_mask, -math.inf)
+    best_valid = masked.argmax(-1)
+    assert not next_mask[torch.arange(B), q_online_next.argmax(-1)].any()
+    next_v = q_target_next.gather(1, best_valid[:, None]).squeeze(-1)
+    target = reward.squeeze(-1) + (~done.squeeze(-1)).float() * next_v
+    with torch.no_grad():
+        q_sa = q_values(loss_module.value_network_params, obs).gather(1, action[:, None]).squeeze(-1)
+    expected = ((q_sa - target) ** 2).mean()
+    torch.testing.assert_close(loss, expected, rtol=1e-5, atol=1e-6)
+    # and it is NOT the unmasked version
+    unmasked_v = q_target_next.gather(1, q_online_next.argmax(-1)[:, None]).squeeze(-1)
+    wrong = ((q_sa - (reward.squeeze(-1) + (~done.squeeze(-1)).float() * unmasked_v)) ** 2).mean()
+    assert not torch.isclose(loss, wrong)
+
+
+def test_epsilon_schedule_is_linear_then_flat():
+    assert epsilon_at(0, 1.0, 0.05, 1000) == 1.0
+    assert epsilon_at(500, 1.0, 0.05, 1000) == pytest.approx(0.525)
+    assert epsilon_at(1000, 1.0, 0.05, 1000) == pytest.approx(0.05)
+    assert epsilon_at(10**6, 1.0, 0.05, 1000) == pytest.approx(0.05)
+
+
+# ----------------------------------------------------------------------------- end to end
+def test_tiny_training_writes_outputs_and_is_deterministic(tmp_path):
+    s1 = train(tiny_cfg(), tmp_path / "a")
+    s2 = train(tiny_cfg(), tmp_path / "b")
+    for d in ("a", "b"):
+        run = tmp_path / d
+        for f in ("config.yaml", "metrics.csv", "timings.csv", "eval_summary.json",
+                  "checkpoints/last.pt", "checkpoints/final.pt"):
+            assert (run / f).is_file(), f
+    assert (tmp_path / "a/metrics.csv").read_text() == (tmp_path / "b/metrics.csv").read_text()
+    assert s1["eval_total_time_mean"] == s2["eval_total_time_mean"]
+    assert s1["train_episodes"] >= 64 and s1["updates"] > 0
+    rows = read_rows(tmp_path / "a/metrics.csv")
+    frames = [int(r["frames"]) for r in rows]
+    assert frames == sorted(set(frames))
+    assert any(r["eval_total_time_mean"] for r in rows)
+    # a different seed gives a different run
+    s3 = train(tiny_cfg("seed=1"), tmp_path / "c")
+    assert (tmp_path / "c/metrics.csv").read_text() != (tmp_path / "a/metrics.csv").read_text()
+    assert s3["seed"] == 1
+
+
+def test_stress_scenario_trains_with_stress_metrics(tmp_path):
+    s = train(tiny_cfg("scenario=stress", "train.episodes=8", "train.eval_episodes=4",
+                       "train.final_eval_episodes=4", "train.eval_every_frames=1024"),
+              tmp_path)
+    assert s["scenario"] == "stress"
+    assert s["eval_total_time_mean"] > 15 * 5.0  # 15 folders of at least ~6 minutes
+    assert 0.0 <= s["eval_steps_above_share"] <= 1.0
+
+
+def test_wandb_offline_run_holds_metrics(tmp_path, monkeypatch):
+    monkeypatch.setenv("WANDB_MODE", "offline")
+    monkeypatch.delenv("WANDB_API_KEY", raising=False)
+    train(tiny_cfg("logger=wandb"), tmp_path)
+    runs = list((tmp_path / "wandb").glob("offline-run-*"))
+    assert len(runs) == 1
+    data = b"".join(p.read_bytes() for p in runs[0].glob("run-*.wandb"))
+    for key in (b"eval_total_time_mean", b"loss", b"epsilon"):
+        assert key in data
+
+
+# ----------------------------------------------------------------------------- resume
+def test_interrupted_run_resumes_and_ends_where_uninterrupted_would(tmp_path, monkeypatch):
+    full = train(tiny_cfg("train.episodes=96"), tmp_path / "full")
+
+    import hrc_torchrl.train as train_mod
+
+    real_eval = train_mod.greedy_eval
+    calls = {"n": 0}
+
+    def interrupt_on_second_eval(*a, **kw):
+        calls["n"] += 1
+        if calls["n"] == 2:
+            raise KeyboardInterrupt
+        return real_eval(*a, **kw)
+
+    monkeypatch.setattr(train_mod, "greedy_eval", interrupt_on_second_eval)
+    with pytest.raises(SystemExit):
+        train(tiny_cfg("train.episodes=96"), tmp_path / "cut")
+    monkeypatch.setattr(train_mod, "greedy_eval", real_eval)
+    ckpt = read_checkpoint(tmp_path / "cut")
+    stopped_at = ckpt["counters"]["frames"]
+    assert 0 < stopped_at < full["frames"]
+    assert not (tmp_path / "cut/checkpoints/final.pt").exists()
+
+    resumed = train(tiny_cfg("train.episodes=96", f"resume={tmp_path / 'cut'}"),
+                    tmp_path / "elsewhere")
+    assert resumed["train_episodes"] == full["train_episodes"]
+    assert resumed["frames"] >= full["frames"]
+    assert resumed["updates"] > ckpt["counters"]["updates"]
+    assert (tmp_path / "cut/checkpoints/final.pt").is_file()
+    rows = read_rows(tmp_path / "cut/metrics.csv")
+    frames = [int(r["frames"]) for r in rows]
+    assert frames == sorted(set(frames)), "metrics rows duplicated or out of order after resume"
+    assert frames[-1] == resumed["frames"]
+
+
+# ----------------------------------------------------------------------------- bad input
+@pytest.mark.parametrize("override, match", [
+    ("optim.lr=0", "optim.lr"),
+    ("optim.lr=-1e-3", "optim.lr"),
+    ("buffer.batch_size=0", "buffer.batch_size"),
+    ("env.num_envs=0", "env.num_envs"),
+    ("collector.frames_per_batch=60", "multiple of env.num_envs"),
+    ("loss.tau=2", "loss.tau"),
+    ("train.eval_seed=0", "disjoint"),
+    ("scenario=stress scenario.stress.eta=1.5", "eta"),
+    ("scenario=stress scenario.stress.rate=0", "rate"),
+])
+def test_bad_config_fails_before_training(tmp_path, override, match):
+    with pytest.raises(ConfigError, match=match):
+        train(tiny_cfg(*override.split()), tmp_path)
+    assert not (tmp_path / "checkpoints" / "last.pt").exists()
+
+
+def test_unknown_scenario_or_reward_is_a_clear_error():
+    with pytest.raises(ConfigError, match="unknown scenario"):
+        compose_config(["scenario=nope"])
+    with pytest.raises(ConfigError, match="unknown reward"):
+        compose_config(["reward=nope"])
+
+
+def test_resume_errors(tmp_path):
+    with pytest.raises(CheckpointError, match="not found"):
+        train(tiny_cfg(f"resume={tmp_path / 'missing.pt'}"), tmp_path)
+    bad = tmp_path / "trunc.pt"
+    bad.write_bytes(b"PK\x03\x04 not really a checkpoint")
+    with pytest.raises(CheckpointError, match="unreadable"):
+        train(tiny_cfg(f"resume={bad}"), tmp_path)
+    run = tmp_path / "run"
+    train(tiny_cfg("train.episodes=16"), run)
+    before = (run / "checkpoints/last.pt").read_bytes()
+    with pytest.raises(ConfigError, match="obs_mode"):
+        train(tiny_cfg("env.obs_mode=extended", f"resume={run}"), tmp_path / "x")
+    with pytest.raises(ConfigError, match="scenario.name"):
+        train(tiny_cfg("scenario=bimodal", f"resume={run}"), tmp_path / "y")
+    assert (run / "checkpoints/last.pt").read_bytes() == before, "a refused resume wrote files"
+
+
+def test_non_finite_loss_stops_with_frame_and_saves(tmp_path, monkeypatch):
+    from torchrl.objectives import DQNLoss
+
+    real_forward = DQNLoss.forward
+
+    def nan_forward(self, td):
+        out = real_forward(self, td)
+        out.set("loss", out["loss"] * float("nan"))
+        return out
+
+    monkeypatch.setattr(DQNLoss, "forward", nan_forward)
+    with pytest.raises(FloatingPointError, match="at frame"):
+        train(tiny_cfg(), tmp_path)
+    ckpt = read_checkpoint(tmp_path)
+    assert all(torch.isfinite(v).all() for v in ckpt["actor"].values())
