@@ -13,7 +13,7 @@ defaults:
   - optim: adam
   - train: default
   - logger: wandb
-  - checkpoint: default
+  - checkpointing: default
   - _self_
 
 seed: 0                     # drives env, exploration, network init and replay sampling

@@ -1,21 +1,22 @@
 # Entry config of `python -m hrc_torchrl.evaluate` (SPEC §6): every scheduler on the same folders.
 #   python -m hrc_torchrl.evaluate scenario=high_variance checkpoint=PATH
-# Same groups as config.yaml. Reward: with a stress scenario and no `reward=` override the
-# evaluation switches to reward=stress (eq. 3) so that `return` is the paper's; the config.yaml
-# written next to the results is the one actually used.
+# Same groups as config.yaml; reward=auto is the scenario's own reward (eq. 3 for `stress`), so
+# `return` is the paper's. The config.yaml written next to the results is the one actually used.
 defaults:
   - assembly: folder
   - scenario: high_variance
-  - reward: elapsed
+  - reward: auto
   - env: default
   - _self_
 
 seed: 0                 # env seed (unused by the replayed folders; kept for the factory)
 episodes: 1000          # evaluation folders (episodes), the same for every scheduler
 eval_seed: 10000        # seeds the sampled folders; disjoint from training seeds (< 10000)
-checkpoint: null        # trained policy (hrc_torchrl.learners.checkpoint.load_policy); null = no `rl`
+checkpoint: null        # trained checkpoint (.pt or run dir) for `rl`; null = non-learning only
 device: cpu             # device of the eval envs and of the loaded policy
 max_envs: 1000          # folders simulated at once per scheduler (memory bound)
+num_threads: 1          # torch intra-op threads: the batched ops are small, extra threads only
+                        # contend (10x slower on a busy 2-core machine); null = torch's default
 
 # Which to run, in table order; inapplicable ones are skipped with a note (clairvoyant: setup 1
 # only; static_rest: stress setup only; rl: needs a checkpoint).
@@ -27,6 +28,9 @@ static_saa:
   max_candidates: 256   # with precedence: enumerate allocations up to this many, else local search
 dispatch:
   rule: replan          # replan (re-solve on expected times at each decision) | greedy
+  expected_times: model # model: Monte Carlo mean of the scenario's model | nominal: assembly means
+  samples: 20000        # Monte Carlo size for expected_times=model
+  seed: 25000
 random:
   seed: 30000
 clairvoyant:

@@ -3,6 +3,9 @@
 from hrc_torchrl.assembly import Assembly, AssemblyError, ConfigError, load_assembly
 from hrc_torchrl.env import HRCSchedulingEnv
 from hrc_torchrl.factory import make_env
+from hrc_torchrl.gym_env import register_envs as _register_envs
+
+_register_envs()  # gymnasium.make("hrc_torchrl/FolderAssembly-v0"); idempotent
 
 __all__ = ["Assembly", "AssemblyError", "ConfigError", "HRCSchedulingEnv", "load_assembly",
            "make_env"]

@@ -17,14 +17,14 @@ import platform
 import sys
 import time
 from collections.abc import Callable
-from datetime import datetime, timezone
+from datetime import UTC, datetime
 from pathlib import Path
 
 import hydra
 import numpy as np
 from omegaconf import DictConfig, OmegaConf
 
-from hrc_torchrl.assembly import AssemblyError, ConfigError, default_conf_dir
+from hrc_torchrl.assembly import AssemblyError, ConfigError
 from hrc_torchrl.baselines import schedulers as sch
 from hrc_torchrl.evaluation import figures, io, report
 from hrc_torchrl.evaluation.runner import (
@@ -52,6 +52,8 @@ def validate(cfg: DictConfig) -> list[str]:
     _int(cfg, "episodes", 1)
     _int(cfg, "eval_seed")
     _int(cfg, "max_envs", 1)
+    if cfg.get("num_threads") is not None:
+        _int(cfg, "num_threads", 1)
     names = cfg.get("schedulers")
     if names is None or isinstance(names, str) or not all(isinstance(n, str) for n in names):
         raise ConfigError(f"schedulers: expected a list of names from "
@@ -65,7 +67,11 @@ def validate(cfg: DictConfig) -> list[str]:
     ckpt = cfg.get("checkpoint")
     if ckpt is not None:
         if not isinstance(ckpt, str) or not Path(ckpt).exists():
-            raise ConfigError(f"checkpoint: file not found: {ckpt!r}")
+            raise ConfigError(f"checkpoint: file or run directory not found: {ckpt!r}")
+    expected = OmegaConf.select(cfg, "dispatch.expected_times", default="model")
+    if expected not in ("model", "nominal"):
+        raise ConfigError(f"dispatch.expected_times: expected 'model' or 'nominal', got "
+                          f"{expected!r}")
     rule = OmegaConf.select(cfg, "dispatch.rule", default="replan")
     if rule not in sch.DispatchScheduler.RULES:
         raise ConfigError(f"dispatch.rule: expected one of {list(sch.DispatchScheduler.RULES)}, "
@@ -89,7 +95,13 @@ def _build(name: str, cfg: DictConfig, assembly, nominal, policy, policy_obs_mod
                         "candidates": res.candidates}}
         return sched, info
     if name == "dispatch":
-        return sch.DispatchScheduler(rule=cfg.dispatch.rule), {"rule": cfg.dispatch.rule}
+        d = cfg.dispatch
+        means = None
+        if d.get("expected_times", "model") == "model":
+            means = sch.expected_operator_times(scenario_model(cfg, assembly),
+                                                samples=int(d.samples), seed=int(d.seed))
+        sched = sch.DispatchScheduler(rule=d.rule, operator_means=means)
+        return sched, {"rule": d.rule, "expected_times": d.get("expected_times", "model")}
     if name == "random":
         return sch.RandomScheduler(seed=int(cfg.random.seed)), {}
     if name == "rl":
@@ -161,7 +173,7 @@ def evaluate(cfg: DictConfig, out_dir: str | Path, *, policy: Callable | None = 
                         "cobot_order_ids": [ids[i] for i in nominal.cobot_order],
                         "operator_order_ids": [ids[i] for i in nominal.operator_order]},
             "units": "minutes",
-            "created": datetime.now(timezone.utc).isoformat(timespec="seconds"),
+            "created": datetime.now(UTC).isoformat(timespec="seconds"),
             "versions": _versions(),
         },
         "stats": stats,
@@ -180,6 +192,11 @@ def evaluate(cfg: DictConfig, out_dir: str | Path, *, policy: Callable | None = 
     if cfg.output.get("print_table", True):
         log(f"\n{cfg.scenario.name}: {episodes} folders, eval_seed {seed}, total time [min]\n")
         log(table)
+        if iterations > 1:
+            log("\nper-iteration median (IQR) of the iteration time [min]\n")
+            log(report.iteration_table(stats, "iteration_time"))
+            log("\nper-iteration median (IQR) of the stress Λ at iteration end\n")
+            log(report.iteration_table(stats, "iteration_stress"))
         log(f"\nresults in {out}")
     return payload
 
@@ -208,14 +225,15 @@ def _figures(cfg, out, results, objects, times, nominal, assembly, iterations, t
     if not 0 <= ep < len(times):
         raise ConfigError(f"output.gantt_episode: expected 0..{len(times) - 1}, got {ep}")
     common_ids = [assembly.tasks[i].id for i in assembly.common_tasks]
+    shown = cfg.output.get("gantt_iterations") if iterations > 1 else None
+    part = f", first {shown} of {iterations} iterations" if shown and shown < iterations else ""
     for n in cfg.output.get("gantt", []) or []:
         if n not in pol:
             continue
         rows, total = run_gantt(cfg, objects[n], times, ep, device=device)
         written.append(figures.gantt_chart(
-            rows, out / f"gantt_{n}.png", common_ids=common_ids,
-            max_iterations=cfg.output.get("gantt_iterations") if iterations > 1 else None,
-            title=f"{scen}, folder {ep}, {n}: total {total:.3f} min (hatched: common tasks)"))
+            rows, out / f"gantt_{n}.png", common_ids=common_ids, max_iterations=shown,
+            title=f"{scen}, folder {ep}, {n}: total {total:.3f} min{part} (hatched: common)"))
     return [p.name for p in written]
 
 
@@ -229,25 +247,16 @@ def _versions() -> dict:
             "numpy": np.__version__}
 
 
-def _resolve_reward(cfg: DictConfig, task_overrides: list[str], log=print) -> None:
-    """Stress scenario without a ``reward=`` override: evaluate with reward=stress (eq. 3)."""
-    stress_on = bool(OmegaConf.select(cfg, "scenario.stress.enabled", default=False))
-    overridden = any(o.lstrip("+~").split("=")[0].split(".")[0] == "reward"
-                     for o in task_overrides)
-    if stress_on and not overridden and cfg.reward.get("kind") != "stress":
-        OmegaConf.set_struct(cfg, False)
-        cfg.reward = OmegaConf.load(default_conf_dir() / "reward" / "stress.yaml")
-        log("note: stress scenario: using reward=stress (eq. 3) for the returns; pass reward=... "
-            "to choose another")
-
-
 def _load_policy(cfg: DictConfig, log=print):
     try:
         from hrc_torchrl.learners.checkpoint import load_policy
     except ImportError as exc:
         raise ConfigError(f"checkpoint: cannot load policies: hrc_torchrl.learners.checkpoint is "
                           f"not available ({exc})") from None
-    policy, train_cfg = load_policy(str(cfg.checkpoint), str(cfg.get("device", "cpu")))
+    try:
+        policy, train_cfg = load_policy(str(cfg.checkpoint), str(cfg.get("device", "cpu")))
+    except ValueError as exc:  # CheckpointError: unreadable, wrong format, shape mismatch
+        raise ConfigError(f"checkpoint {cfg.checkpoint!r}: {exc}") from None
     obs_mode = OmegaConf.select(train_cfg, "env.obs_mode", default="paper")
     train_scen = OmegaConf.select(train_cfg, "scenario.name")
     if train_scen is not None and train_scen != cfg.scenario.name:
@@ -267,7 +276,11 @@ def main(cfg: DictConfig) -> None:
     hc = HydraConfig.get()
     try:
         validate(cfg)
-        _resolve_reward(cfg, list(hc.overrides.task))
+        threads = cfg.get("num_threads")
+        if threads:
+            import torch
+
+            torch.set_num_threads(int(threads))
         policy, obs_mode = (None, "paper")
         if cfg.get("checkpoint") is not None:
             policy, obs_mode = _load_policy(cfg)

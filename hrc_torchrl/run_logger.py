@@ -58,8 +58,13 @@ class RunLogger:
     def close(self) -> None:
         self._f.close()
         if self.wandb_run is not None:
+            import wandb
+
             self.wandb_run.finish()
             self.wandb_run = None
+            # finish() can return before the service process has flushed an offline run to
+            # disk; tearing the service down waits for it (each Hydra job is its own W&B run)
+            wandb.teardown()
 
     @staticmethod
     def truncate_after(csv_path: str | Path, frames: int) -> int:

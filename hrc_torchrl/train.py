@@ -2,7 +2,7 @@
 
 Leaves in the run directory: ``config.yaml`` (resolved config), ``metrics.csv`` (deterministic
 for a seed on CPU), ``timings.csv`` (steps/s, wall time), ``checkpoints/last.pt`` (every
-``checkpoint.every_frames``) and ``checkpoints/final.pt``, ``eval_summary.json`` (final greedy
+``checkpointing.every_frames``) and ``checkpoints/final.pt``, ``eval_summary.json`` (final greedy
 policy on ``train.final_eval_episodes`` evaluation folders), and ``wandb/`` (offline run).
 
 The loop (one screen, top to bottom): set ε -> collect a batch -> store -> k gradient updates
@@ -62,7 +62,7 @@ def validate_train_cfg(cfg: DictConfig) -> None:
     check_number("loss.tau", cfg.loss.tau, positive=True, unit=True)
     for key in ("buffer.batch_size", "buffer.size", "collector.frames_per_batch",
                 "env.num_envs", "train.episodes", "train.eval_episodes",
-                "train.final_eval_episodes", "checkpoint.every_frames"):
+                "train.final_eval_episodes", "checkpointing.every_frames"):
         positive_int(key)
     for key in ("train.eps_init", "train.eps_end"):
         check_number(key, OmegaConf.select(cfg, key), unit=True)
@@ -302,16 +302,16 @@ def train(cfg: DictConfig, run_dir: str | Path) -> dict[str, Any]:
                 bar.set_postfix(frames=counters["frames"], eps=f"{eps:.3f}",
                                 loss=f"{loss_val:.3g}", time=f"{_mean(recent_tt):.3f}",
                                 sps=f"{n / max(t_collect + t_update, 1e-9):.0f}")
-            if counters["frames"] - counters["last_ckpt_frames"] >= cfg.checkpoint.every_frames:
+            if counters["frames"] - counters["last_ckpt_frames"] >= cfg.checkpointing.every_frames:
                 counters["last_ckpt_frames"] = counters["frames"]
-                save("last.pt", with_buffer=bool(cfg.checkpoint.save_buffer))
+                save("last.pt", with_buffer=bool(cfg.checkpointing.save_buffer))
             if finished:
                 break
             if stop["flag"]:
                 raise _StopRequested
             t0 = time.perf_counter()
     except (_StopRequested, KeyboardInterrupt):
-        path = save("last.pt", with_buffer=bool(cfg.checkpoint.save_buffer))
+        path = save("last.pt", with_buffer=bool(cfg.checkpointing.save_buffer))
         print(f"[hrc_torchrl] stopped at frame {counters['frames']}; resume with resume={path}")
         raise SystemExit(130) from None
     finally:
@@ -321,7 +321,7 @@ def train(cfg: DictConfig, run_dir: str | Path) -> dict[str, Any]:
             bar.close()
         timings_f.close()
 
-    save("last.pt", with_buffer=bool(cfg.checkpoint.save_buffer))
+    save("last.pt", with_buffer=bool(cfg.checkpointing.save_buffer))
     final_path = save("final.pt", with_buffer=False)
     summary = final_summary(actor, cfg, counters, final_path)
     _atomic_json(run_dir / "eval_summary.json", summary)

@@ -329,3 +329,40 @@ def test_env_constructor_validation(folder_assembly: Assembly, kw: dict, key: st
 
     with pytest.raises(ConfigError, match=key):
         HRCSchedulingEnv(folder_assembly, GaussianTimeModel(folder_assembly, 0.0), **kw)
+
+
+# ---- the shipped configs are the SPEC's defaults ---------------------------------------------------
+def test_scenario_configs_match_spec() -> None:
+    from hrc_torchrl.factory import SCENARIOS
+
+    assert set(SCENARIOS) == {"low_variance", "high_variance", "bimodal", "stress", "measured"}
+    envs = {s: make_env(s, num_envs=1) for s in SCENARIOS}
+    for name, sigma in (("low_variance", 0.05), ("high_variance", 0.2), ("stress", 0.05)):
+        m = envs[name].operator_model
+        assert type(m) is GaussianTimeModel
+        assert (m.sigma, m.sigma_mode, m.truncate_frac) == (sigma, "absolute", 0.1)
+    b = envs["bimodal"].operator_model
+    assert isinstance(b, BimodalTimeModel)
+    assert (b.sigma, b.mixture_prob, b.mixture_shift, b.mixture_sigma) == (0.05, 0.1, 1.0, 0.05)
+    assert b.assembly.tasks[b.op_idx[b.mixture_pos]].id == 14
+    assert isinstance(envs["measured"].operator_model, LognormalTimeModel)
+    for name, env in envs.items():
+        assert env.iterations == (15 if name == "stress" else 1)
+        assert env.stress_cfg.enabled == (name == "stress")
+        assert env.reward_cfg.kind == ("stress" if name == "stress" else "elapsed")
+        assert env.assembly.num_tasks == 20
+    assert envs["stress"].stress_cfg == StressConfig(
+        enabled=True, rate=0.02, source="operator", rest_mode="scale", eta=0.1,
+        rest_minutes=1.0, threshold=0.6, max_consecutive_rests=10, allow_rest=True)
+    assert envs["stress"].reward_cfg == RewardConfig(kind="stress", base="elapsed", beta=100.0,
+                                                     threshold=0.6)
+
+
+def test_reward_threshold_follows_the_stress_threshold() -> None:
+    env = make_env("stress", overrides=["scenario.stress.threshold=0.3"])
+    assert env.stress_cfg.threshold == 0.3 and env.reward_cfg.threshold == 0.3
+    env = make_env("stress", reward="task_duration",
+                   overrides=["scenario.stress.rest_mode=subtract", "scenario.stress.source=both"])
+    assert env.reward_cfg.kind == "task_duration"
+    assert (env.stress_cfg.rest_mode, env.stress_cfg.source) == ("subtract", "both")
+    assert make_env("low_variance", reward="stress").reward_cfg.threshold == 0.6

@@ -259,3 +259,18 @@ def test_time_bank_rejects_wrong_shape(folder: Assembly) -> None:
         OperatorTimeBank(folder, torch.zeros(4, folder.num_tasks))
     with pytest.raises(ValueError, match="shape"):
         OperatorTimeBank(folder, torch.zeros(4, 1, folder.num_tasks + 1))
+
+
+@pytest.mark.xfail(strict=True, reason="BUG: OperatorTimeBank accepts NaN/negative times for "
+                   "operator-feasible tasks; the env then loops forever in _advance (a NaN end "
+                   "time never equals the batch min) or runs a task that ends before it starts "
+                   "(negative time: the event clock steps back)")
+@pytest.mark.parametrize("bad", [math.nan, -0.5])
+def test_time_bank_rejects_invalid_times(folder: Assembly, bad: float) -> None:
+    from hrc_torchrl.env import HRCSchedulingEnv
+
+    times = GaussianTimeModel(folder, 0.05).sample((2, 1), _gen(8))
+    times[1, 0, folder.index_of(4)] = bad  # task 4: operator only
+    with pytest.raises(ValueError, match="4|time"):
+        env = HRCSchedulingEnv(folder, OperatorTimeBank(folder, times), num_envs=2, seed=0)
+        env.reset()  # never stepped: stepping would hang on NaN

@@ -20,7 +20,7 @@ TINY = [
     "train.episodes=64", "env.num_envs=8", "collector.frames_per_batch=64",
     "collector.init_random_frames=128", "buffer.batch_size=32", "optim.updates_per_frame=0.25",
     "train.eval_every_frames=256", "train.eval_episodes=16", "train.final_eval_episodes=32",
-    "train.progress_bar=false", "checkpoint.every_frames=256", "logger=none",
+    "train.progress_bar=false", "checkpointing.every_frames=256", "logger=none",
     "train.num_threads=1",
 ]
 

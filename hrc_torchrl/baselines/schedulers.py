@@ -140,10 +140,11 @@ class ListScheduler(Scheduler):
             # At a boundary the env offers rest, not idle: a list whose first task waits for the
             # other agent cannot be executed open-loop there.
             e = int(blocked.nonzero()[0, 0])
+            who = ("cobot", "operator")[int(agent[e])]
             raise RuntimeError(
-                f"{self.name}: at an iteration boundary (env {e}) the {('cobot', 'operator')[int(agent[e])]}"
-                f"'s next listed task is not available and the env does not allow idling at a "
-                "boundary (only rest); reorder the lists so that both agents can start at once")
+                f"{self.name}: at an iteration boundary (env {e}) the {who}'s next listed task "
+                "is not available and the env does not allow idling at a boundary (only rest); "
+                "reorder the lists so that the first decided agent can start at once")
         self._ptr[ar[take], agent[take]] += 1
         return torch.where(take, action, torch.zeros_like(action))
 
@@ -284,6 +285,16 @@ def static_saa_scheduler(assembly: Assembly, operator_model: OperatorTimeModel, 
 
 
 # ---- online dispatching -----------------------------------------------------------------------
+def expected_operator_times(operator_model: OperatorTimeModel, *, samples: int = 20_000,
+                            seed: int = 25_000) -> list[float]:
+    """Monte Carlo mean ``[T]`` (minutes, NaN where the operator cannot work) of the operator's
+    durations under ``operator_model``: the true expectation, which differs from the nominal
+    means for a skewed model (``bimodal``: task 14 is 0.1 min longer on average) and slightly for
+    the truncated normals."""
+    gen = torch.Generator(device=operator_model.device).manual_seed(int(seed))
+    return operator_model.sample((samples,), gen).double().mean(0).cpu().tolist()
+
+
 class DispatchScheduler(Scheduler):
     """Online, non-learning rule: re-plan on expected times at every decision (``rule="replan"``).
 
@@ -296,8 +307,10 @@ class DispatchScheduler(Scheduler):
 
     where ``F`` is each agent's expected free time (the cobot's exactly, from its fixed times;
     the operator's as max(start + mean, now) for its task in progress), ``L`` its remaining
-    exclusive work (cobot times / operator nominal means ``mu``) and the prime marks the effect of
-    assigning ``j``. It takes the task of least ``est``; ties go to exclusive tasks first (they
+    exclusive work (cobot times / operator expected times ``mu``) and the prime marks the effect
+    of assigning ``j``. ``mu`` is ``operator_means`` if given (the evaluation passes the
+    scenario model's true expectation, :func:`expected_operator_times`: a scheduler may know the
+    distribution, not the draws), else the assembly's nominal means. It takes the task of least ``est``; ties go to exclusive tasks first (they
     must be done by this agent anyway, so committing a common task is *deferred* until more of
     the operator's actual pace is known), then to the longest task. Every split is enumerated
     vectorised (``2^k`` for ``k`` common tasks), so the rule is the certainty-equivalent optimum
@@ -316,11 +329,12 @@ class DispatchScheduler(Scheduler):
     RULES = ("replan", "greedy")
 
     def __init__(self, rule: str = "replan", *, rest_at_threshold: bool = True,
-                 max_enum_common: int = 12):
+                 max_enum_common: int = 12, operator_means: Sequence[float] | None = None):
         if rule not in self.RULES:
             raise ValueError(f"dispatch rule: expected one of {list(self.RULES)}, got {rule!r}")
         self.name = "dispatch"
         self.rule = rule
+        self.operator_means = None if operator_means is None else list(operator_means)
         self.rest_at_threshold = rest_at_threshold
         self.max_enum_common = max_enum_common
 
@@ -328,7 +342,11 @@ class DispatchScheduler(Scheduler):
         super().reset(env)
         asm, dev = env.assembly, env.device
         self.cob = env.cobot_time.double()  # [T], 0 where the cobot cannot work
-        mu = torch.tensor(asm.operator_means(), dtype=torch.float64, device=dev)
+        means = self.operator_means if self.operator_means is not None else asm.operator_means()
+        if len(means) != asm.num_tasks:
+            raise ValueError(f"dispatch: operator_means has {len(means)} entries, the assembly "
+                             f"{asm.num_tasks} tasks")
+        mu = torch.tensor(means, dtype=torch.float64, device=dev)
         self.mu = torch.nan_to_num(mu, nan=0.0)  # [T]
         feas = env.feasible  # [2, T]
         self.common = feas[COBOT] & feas[OPERATOR]

@@ -455,7 +455,7 @@ class HRCSchedulingEnv(EnvBase):
                 "episode_return": self.episode_return.clone(),
             }, batch_size=[N], device=self.device),
             "done": term.clone(),
-            "terminated": term,
+            "terminated": term.clone(),
             "truncated": torch.zeros_like(term),
         }
         if reward is not None:

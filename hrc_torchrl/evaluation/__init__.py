@@ -13,7 +13,6 @@ from hrc_torchrl.evaluation.metrics import (
 )
 from hrc_torchrl.evaluation.runner import (
     EpisodeResults,
-    ReplayBank,
     run_clairvoyant,
     run_gantt,
     run_scheduler,
@@ -21,7 +20,7 @@ from hrc_torchrl.evaluation.runner import (
 )
 
 __all__ = [
-    "EpisodeResults", "ReplayBank", "atomic_write", "boxplot_outliers", "clairvoyant_gap", "cvar",
+    "EpisodeResults", "atomic_write", "boxplot_outliers", "clairvoyant_gap", "cvar",
     "iteration_profile", "paired_difference", "run_clairvoyant", "run_gantt", "run_scheduler",
     "sample_folders", "summary", "write_csv", "write_json", "write_text",
 ]

@@ -40,7 +40,7 @@ def boxplot_total_time(values: Mapping[str, np.ndarray], path: str | os.PathLike
                whis=1.5, showmeans=True, flierprops={"markersize": 3, "alpha": 0.5})
     if reference is not None:
         ax.axhline(reference, ls="--", lw=0.8, color="grey", label=f"nominal optimum {reference:.3f}")
-        ax.legend(loc="upper right", fontsize=8)
+        ax.legend(loc="best", fontsize=8)
     ax.set_ylabel(ylabel)
     ax.set_title(title)
     ax.grid(axis="y", alpha=0.3)

@@ -114,3 +114,18 @@ def markdown_table(stats: Mapping[str, Mapping], iterations: int) -> str:
                 row += ["—"] * 4
         lines.append("| " + " | ".join(row) + " |")
     return "\n".join(lines)
+
+
+def iteration_table(stats: Mapping[str, Mapping], key: str = "iteration_time", nd: int = 2
+                    ) -> str:
+    """Setup 2: per-iteration median (IQR) of ``iteration_time`` or ``iteration_stress``."""
+    rows = {n: s[key] for n, s in stats.items() if key in s}
+    if not rows:
+        return ""
+    iters = len(next(iter(rows.values()))["median"])
+    cols = ["scheduler"] + [str(i + 1) for i in range(iters)]
+    lines = ["| " + " | ".join(cols) + " |", "|" + "|".join("---" for _ in cols) + "|"]
+    for name, p in rows.items():
+        cells = [f"{m:.{nd}f} ({q:.{nd}f})" for m, q in zip(p["median"], p["iqr"], strict=True)]
+        lines.append("| " + " | ".join([name, *cells]) + " |")
+    return "\n".join(lines)

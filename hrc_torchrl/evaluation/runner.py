@@ -4,12 +4,12 @@ The evaluation folders are sampled once (:func:`sample_folders`: ``[E, I, T]`` o
 from the scenario's model with a ``torch.Generator`` seeded by the evaluation seed). Every
 scheduler then gets its own env (``allow_idle`` for open-loop lists, the ``obs_mode`` a learned
 policy was trained on) with ``num_envs = E`` whose operator model replays those times
-(:class:`ReplayBank`), is reset once and runs every episode to termination
+(:class:`~hrc_torchrl.operator_models.OperatorTimeBank`), is reset once and runs every episode to termination
 (:func:`run_scheduler`), so all schedulers see identical folders and every comparison is paired.
 
-Episodes end at different steps while the env refuses to step a terminated sub-env; the runner
-therefore steps with ``step_and_maybe_reset``: a finished env records its first episode and then
-runs throw-away episodes on nominal times (never recorded) until the last env finishes.
+Episodes end at different steps; a terminated env takes the placeholder action 0 as a no-op
+(reward 0, state frozen), so the batch is stepped until every episode has terminated and the
+final ``td["episode"]`` holds every episode's statistics.
 """
 
 from __future__ import annotations
@@ -25,23 +25,6 @@ from hrc_torchrl.assembly import Assembly
 from hrc_torchrl.baselines.schedulers import Clairvoyant, Scheduler
 from hrc_torchrl.factory import assembly_from_cfg, make_env_from_cfg
 from hrc_torchrl.operator_models import OperatorTimeBank, OperatorTimeModel, make_operator_model
-
-
-class ReplayBank(OperatorTimeBank):
-    """:class:`OperatorTimeBank` that, once its ``E`` episodes are handed out, returns nominal
-    times (the means) for the throw-away episodes of envs that finished early."""
-
-    def sample(self, shape, generator):
-        n, iters = shape
-        left = max(0, self.times.shape[0] - self.cursor)
-        take = min(n, left)
-        parts = []
-        if take:
-            parts.append(super().sample((take, iters), generator))
-        if n > take:
-            nominal = self.expected_times().to(self.device)
-            parts.append(nominal.expand(n - take, iters, -1).clone())
-        return torch.cat(parts, dim=0)
 
 
 @dataclass
@@ -94,7 +77,7 @@ def make_eval_env(cfg: DictConfig, scheduler, times: torch.Tensor, *, log_schedu
                   device: str = "cpu"):
     """The env for ``scheduler`` replaying ``times [E, I, T]`` (num_envs = E)."""
     assembly = assembly_from_cfg(cfg)
-    bank = ReplayBank(assembly, times, device=device)
+    bank = OperatorTimeBank(assembly, times, device=device)
     return make_env_from_cfg(_env_cfg(cfg, scheduler.obs_mode), num_envs=int(times.shape[0]),
                              seed=0, device=device, operator_model=bank,
                              allow_idle=scheduler.needs_idle, log_schedule=log_schedule)
@@ -117,46 +100,35 @@ def run_scheduler(cfg: DictConfig, scheduler: Scheduler, times: torch.Tensor, *,
 
 def _run_chunk(cfg, scheduler, times, device, check_actions) -> dict:
     env = make_eval_env(cfg, scheduler, times, device=device)
-    N = env.num_envs
     td = env.reset()
     op_times = env.op_times.clone().cpu()
     scheduler.reset(env)
-    finished = torch.zeros(N, dtype=torch.bool)
-    returns = torch.zeros(N, dtype=torch.float64)
-    keys = ("total_time", "iteration_times", "iteration_stress", "num_rests", "num_steps",
-            "steps_above_threshold")
-    stats = {k: torch.zeros_like(td["episode", k]).cpu() for k in keys}
     # Each iteration needs at most T assignments, T idles and the rests at its boundary.
     max_rests = env.stress_cfg.max_consecutive_rests if env.stress_cfg.rest_enabled else 0
     budget = env.iterations * (2 * env.T + max_rests + 2) + 10
     steps = 0
-    while not bool(finished.all()):
+    while True:
+        done = td["done"].squeeze(-1)
+        if bool(done.all()):
+            break
         if steps > budget:
-            raise RuntimeError(f"{scheduler.name}: {int((~finished).sum())} episodes did not "
+            raise RuntimeError(f"{scheduler.name}: {int((~done).sum())} episodes did not "
                                f"terminate within {budget} steps")
         action = scheduler.act(td)
         if check_actions:
             ok = td["action_mask"].gather(1, action.unsqueeze(-1)).squeeze(-1)
             if not bool(ok.all()):
-                raise AssertionError(f"{scheduler.name}: invalid action chosen")
-        td.set("action", action)
-        td, td_root = env.step_and_maybe_reset(td)
-        nxt = td["next"]
-        live = ~finished
-        returns += torch.where(live, nxt["reward"].squeeze(-1).cpu().double(), 0.0)
-        # "done" (== terminated, truncation never happens): the env's "terminated" entry is a
-        # view of its state, which the partial reset inside step_and_maybe_reset clears.
-        newly = nxt["done"].squeeze(-1).cpu().clone() & live
-        if bool(newly.any()):
-            ep = nxt["episode"]
-            for k in keys:
-                stats[k][newly] = ep[k].cpu()[newly]
-            finished |= newly
-        td = td_root
+                bad = (~ok).nonzero().squeeze(-1)[:5].tolist()
+                raise AssertionError(f"{scheduler.name}: invalid action at env indices {bad}")
+        # terminated episodes take the placeholder action 0 (a no-op) until the batch ends
+        td.set("action", torch.where(done, torch.zeros_like(action), action))
+        td = env.step(td)["next"]
         steps += 1
-    out = {k: v.numpy().astype(np.float64 if v.dtype.is_floating_point else np.int64)
-           for k, v in stats.items()}
-    out["returns"] = returns.numpy()
+    ep = td["episode"]
+    out = {k: ep[k].cpu().numpy().astype(np.float64 if ep[k].dtype.is_floating_point else np.int64)
+           for k in ("total_time", "iteration_times", "iteration_stress", "num_rests",
+                     "num_steps", "steps_above_threshold")}
+    out["returns"] = ep["episode_return"].cpu().double().numpy()
     out["op_times"] = op_times
     return out
 

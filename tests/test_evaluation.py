@@ -1,0 +1,255 @@
+"""Evaluation statistics (SPEC §6), atomic result files and the evaluate entry point."""
+
+from __future__ import annotations
+
+import csv
+import importlib.util
+import json
+import os
+import subprocess
+import sys
+import textwrap
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+from matplotlib import cbook
+from omegaconf import OmegaConf
+
+from hrc_torchrl.assembly import ConfigError
+from hrc_torchrl.evaluation import io as eio
+from hrc_torchrl.evaluation import metrics
+from hrc_torchrl.factory import compose_config
+
+REPO = Path(__file__).resolve().parents[1]
+
+
+@pytest.fixture(autouse=True)
+def _one_thread():
+    before = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(before)
+
+
+# ---- statistics -------------------------------------------------------------------------------
+def test_cvar_hand_computed() -> None:
+    assert metrics.cvar(np.arange(1, 11), 0.9) == pytest.approx(10.0)
+    assert metrics.cvar(np.arange(1, 21), 0.9) == pytest.approx(19.5)
+    # 15 values: the worst 1.5 observations = 15 and half of 14
+    assert metrics.cvar(np.arange(1, 16), 0.9) == pytest.approx((15 + 0.5 * 14) / 1.5)
+    assert metrics.cvar([4, 1, 3, 2], 0.5) == pytest.approx(3.5)
+    assert metrics.cvar([1, 2, 3], 0.0) == pytest.approx(2.0)  # alpha 0: the mean
+    x = np.random.default_rng(0).normal(size=1000)  # 1000 * 0.1 = 100 worst exactly
+    assert metrics.cvar(x, 0.9) == pytest.approx(np.sort(x)[-100:].mean())
+    with pytest.raises(ValueError):
+        metrics.cvar([1.0, 2.0], 1.0)
+
+
+def test_outliers_hand_computed_and_match_matplotlib() -> None:
+    x = [1, 2, 3, 4, 5, 100]  # Q1 2.25, Q3 4.75, IQR 2.5: fences -1.5 and 8.5
+    assert metrics.boxplot_outliers(x) == 1
+    assert metrics.boxplot_outliers([1, 2, 3, 4, 5]) == 0
+    y = np.random.default_rng(1).standard_t(3, size=500)
+    fliers = cbook.boxplot_stats(y, whis=1.5)[0]["fliers"]
+    assert metrics.boxplot_outliers(y) == len(fliers) > 0
+
+
+def test_summary_fields() -> None:
+    x = np.arange(1, 101, dtype=float)
+    s = metrics.summary(x)
+    assert s["n"] == 100 and s["mean"] == pytest.approx(50.5)
+    assert s["median"] == pytest.approx(50.5)
+    assert s["p90"] == pytest.approx(np.percentile(x, 90)) == pytest.approx(90.1)
+    assert s["p95"] == pytest.approx(95.05) and s["p99"] == pytest.approx(99.01)
+    assert s["max"] == 100 and s["cvar90"] == pytest.approx(95.5) and s["outliers"] == 0
+    with pytest.raises(ValueError, match="finite"):
+        metrics.summary([1.0, float("nan")])
+
+
+def test_paired_difference_and_bootstrap() -> None:
+    rng = np.random.default_rng(2)
+    base = rng.normal(6.0, 0.5, size=400)
+    x = base - 0.3 + rng.normal(0, 0.1, size=400)  # the folder effect cancels in the pairs
+    d = metrics.paired_difference(x, base, resamples=4000, seed=7)
+    assert d["ci_low"] < -0.3 < d["ci_high"]
+    assert d["ci_high"] - d["ci_low"] < 0.05  # paired: the CI reflects the 0.1 noise only
+    assert d["better_share"] > 0.99
+    assert d == metrics.paired_difference(x, base, resamples=4000, seed=7)  # seeded
+    # frequentist coverage on a synthetic case with a known mean difference
+    covered = 0
+    for r in range(100):
+        g = np.random.default_rng(100 + r)
+        diff = g.exponential(1.0, size=200) - 1.0 + 0.25  # skewed, true mean 0.25
+        lo, hi = metrics.bootstrap_mean_ci(diff, resamples=1000, seed=r)
+        covered += lo <= 0.25 <= hi
+    assert covered >= 88
+    with pytest.raises(ValueError, match="same folders"):
+        metrics.paired_difference([1.0, 2.0], [1.0])
+
+
+def test_clairvoyant_gap_and_profile() -> None:
+    g = metrics.clairvoyant_gap([6.0, 7.0], [5.0, 7.0])
+    assert g["mean"] == pytest.approx(0.5) and g["pct"] == pytest.approx(10.0)
+    assert g["pct_of_means"] == pytest.approx(100 * (6.5 / 6.0 - 1))
+    v = np.array([[1.0, 10.0], [2.0, 20.0], [3.0, 30.0], [4.0, 40.0], [5.0, 50.0]])
+    p = metrics.iteration_profile(v)
+    assert p["median"] == [3.0, 30.0] and p["q1"] == [2.0, 20.0] and p["iqr"] == [2.0, 20.0]
+
+
+# ---- atomic writes ----------------------------------------------------------------------------
+def test_failed_write_leaves_previous_file(tmp_path: Path) -> None:
+    target = tmp_path / "results.json"
+    eio.write_json(target, {"a": 1, "nan": float("nan")})
+    assert json.loads(target.read_text()) == {"a": 1, "nan": None}
+
+    def half_then_fail(f):
+        f.write('{"a": 2, "partial": ')
+        raise RuntimeError("disk full")
+
+    with pytest.raises(RuntimeError, match="disk full"):
+        eio.atomic_write(target, half_then_fail)
+    assert json.loads(target.read_text()) == {"a": 1, "nan": None}
+    assert [p.name for p in tmp_path.iterdir()] == ["results.json"]  # temp file removed
+    with pytest.raises(TypeError):  # an unserialisable object fails before touching the file
+        eio.write_json(target, {"a": object()})
+    assert json.loads(target.read_text())["a"] == 1
+
+
+def test_killed_write_never_leaves_half_file(tmp_path: Path) -> None:
+    """SIGKILL in the middle of a write: the target keeps its old, complete content."""
+    target = tmp_path / "results.json"
+    target.write_text('{"complete": true}\n')
+    script = textwrap.dedent(f"""
+        import importlib.util, os, signal
+        spec = importlib.util.spec_from_file_location("eio", {str(REPO / 'hrc_torchrl/evaluation/io.py')!r})
+        eio = importlib.util.module_from_spec(spec); spec.loader.exec_module(eio)
+        def writer(f):
+            f.write('{{"complete": fal')
+            f.flush()
+            os.kill(os.getpid(), signal.SIGKILL)
+        eio.atomic_write({str(target)!r}, writer)
+    """)
+    proc = subprocess.run([sys.executable, "-c", script], capture_output=True, timeout=60)
+    assert proc.returncode == -9
+    assert json.loads(target.read_text()) == {"complete": True}
+    assert importlib.util.find_spec("hrc_torchrl.evaluation.io") is not None
+
+
+# ---- evaluate entry point ---------------------------------------------------------------------
+def _eval_cfg(*overrides: str):
+    return compose_config(["episodes=40", *overrides], config_name="evaluate")
+
+
+def test_validate_errors() -> None:
+    from hrc_torchrl.evaluate import validate
+
+    with pytest.raises(ConfigError, match="episodes"):
+        validate(_eval_cfg("episodes=0"))
+    with pytest.raises(ConfigError, match=r"unknown scheduler\(s\) \['fifo'\]"):
+        validate(_eval_cfg("schedulers=[static,fifo]"))
+    with pytest.raises(ConfigError, match=r"checkpoint: file or run directory not found"):
+        validate(_eval_cfg("checkpoint=/nonexistent/policy.pt"))
+    assert validate(_eval_cfg("schedulers=[static,static,random]")) == ["static", "random"]
+
+
+def test_evaluate_cli_end_to_end(tmp_path: Path) -> None:
+    env = {**os.environ, "OMP_NUM_THREADS": "1"}
+    proc = subprocess.run(
+        [sys.executable, "-m", "hrc_torchrl.evaluate", "scenario=high_variance", "episodes=60",
+         "static_saa.samples=300", "bootstrap.resamples=500", f"hydra.run.dir={tmp_path}"],
+        capture_output=True, text=True, cwd=REPO, timeout=300, env=env)
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    assert "| scheduler | mean |" in proc.stdout and "| static |" in proc.stdout
+    for name in ("results.json", "episodes.csv", "config.yaml", "boxplot_total_time.png",
+                 "gantt_static.png", "gantt_dispatch.png", ".hydra/config.yaml"):
+        assert (tmp_path / name).is_file(), name
+    res = json.loads((tmp_path / "results.json").read_text())
+    assert res["meta"]["episodes"] == 60 and res["meta"]["eval_seed"] == 10000
+    assert set(res["stats"]) == {"static", "static_saa", "dispatch", "random", "clairvoyant"}
+    assert res["meta"]["skipped"].keys() == {"static_rest", "rl"}
+    st = res["stats"]
+    assert st["static"]["total_time"]["n"] == 60
+    assert "vs_static" in st["dispatch"] and "vs_static" not in st["static"]
+    assert st["dispatch"]["vs_clairvoyant"]["below_bound"] == 0
+    assert st["clairvoyant"]["not_optimal"] == 0
+    with open(tmp_path / "episodes.csv") as f:
+        rows = list(csv.DictReader(f))
+    assert len(rows) == 5 * 60
+    static_rows = [float(r["total_time"]) for r in rows if r["scheduler"] == "static"]
+    assert np.mean(static_rows) == pytest.approx(st["static"]["total_time"]["mean"], abs=1e-5)
+    assert OmegaConf.load(tmp_path / "config.yaml").episodes == 60
+    with open(tmp_path / "boxplot_total_time.png", "rb") as f:
+        assert f.read(8) == b"\x89PNG\r\n\x1a\n"
+
+
+def test_evaluate_stress_with_policy(tmp_path: Path) -> None:
+    from torchrl.data import Categorical
+    from torchrl.modules import MLP, QValueActor
+
+    from hrc_torchrl.evaluate import evaluate
+
+    torch.manual_seed(0)
+    policy = QValueActor(MLP(in_features=75, out_features=21, num_cells=[16]),
+                         in_keys=["observation"], spec=Categorical(21),
+                         action_mask_key="action_mask")
+    cfg = _eval_cfg("scenario=stress", "episodes=24", "static_saa.samples=200",
+                    "bootstrap.resamples=300", "output.gantt=[static_rest,rl]")
+    lines: list[str] = []
+    out = evaluate(cfg, tmp_path, policy=policy, policy_obs_mode="extended", log=lines.append)
+    st = out["stats"]
+    assert list(st) == ["static", "static_rest", "static_saa", "dispatch", "random", "rl"]
+    assert out["meta"]["skipped"] == {"clairvoyant": "clairvoyant is defined for setup 1 (one "
+                                                     "folder per episode) only"}
+    for name in ("iteration_time.png", "iteration_stress.png", "gantt_rl.png",
+                 "gantt_static_rest.png", "results.json", "episodes.csv"):
+        assert (tmp_path / name).is_file(), name
+    rest = st["static_rest"]
+    assert rest["num_rests"]["mean"] > 0 and st["static"]["num_rests"]["max"] == 0
+    assert len(rest["iteration_stress"]["median"]) == 15
+    assert rest["steps_above_threshold"]["share"] < st["static"]["steps_above_threshold"]["share"]
+    # eq. 3 penalises time above the threshold: resting pays off in return
+    assert rest["return"]["mean"] > st["static"]["return"]["mean"]
+    assert "rests" in out["table"] and "| rl |" in out["table"]
+    with open(tmp_path / "episodes.csv") as f:
+        header = next(csv.reader(f))
+    assert "iter_time_15" in header and "iter_stress_15" in header
+
+
+def test_checkpoint_loader_is_used_lazily(monkeypatch, tmp_path: Path) -> None:
+    import types
+
+    from hrc_torchrl.evaluate import _load_policy
+
+    ckpt = tmp_path / "policy.pt"
+    ckpt.write_bytes(b"")
+    fake = types.ModuleType("hrc_torchrl.learners.checkpoint")
+    calls = []
+
+    def load_policy(path, device):
+        calls.append((path, device))
+        return "module", OmegaConf.create({"env": {"obs_mode": "extended"},
+                                           "scenario": {"name": "high_variance"}})
+
+    fake.load_policy = load_policy
+    monkeypatch.setitem(sys.modules, "hrc_torchrl.learners.checkpoint", fake)
+    monkeypatch.setitem(sys.modules, "hrc_torchrl.learners", types.ModuleType("learners"))
+    policy, obs_mode = _load_policy(_eval_cfg(f"checkpoint={ckpt}"), log=lambda s: None)
+    assert (policy, obs_mode) == ("module", "extended")
+    assert calls == [(str(ckpt), "cpu")]
+
+    def broken(path, device):
+        raise ValueError("checkpoint is truncated")
+
+    fake.load_policy = broken
+    with pytest.raises(ConfigError, match="truncated"):
+        _load_policy(_eval_cfg(f"checkpoint={ckpt}"), log=lambda s: None)
+
+
+def test_checkpoint_cli_missing_file(tmp_path: Path) -> None:
+    proc = subprocess.run(
+        [sys.executable, "-m", "hrc_torchrl.evaluate", f"checkpoint={tmp_path}/missing.pt",
+         f"hydra.run.dir={tmp_path}/run"], capture_output=True, text=True, cwd=REPO, timeout=120)
+    assert proc.returncode == 2
+    assert "error: checkpoint: file or run directory not found" in proc.stderr
