@@ -60,8 +60,9 @@ class Budget:
 
 
 def masked_uniform(mask: torch.Tensor, gen: torch.Generator) -> torch.Tensor:
-    """One uniform valid action per row of a bool mask ``[N, A]``."""
-    return (torch.rand(mask.shape, generator=gen) * mask).argmax(-1)
+    """One uniform valid action per row of a bool mask ``[N, A]``. The noise lies in (0, 1]: a
+    draw of exactly 0 on a row's only valid entry would tie with the masked zeros."""
+    return ((1.0 - torch.rand(mask.shape, generator=gen)) * mask).argmax(-1)
 
 
 # ---------------------------------------------------------------------------------------- TorchRL

@@ -215,8 +215,12 @@ class Assembly:
                 om = check_number(f"{where}.operator_mean", om, positive=True, error=err)
                 if osd is not None:
                     osd = check_number(f"{where}.operator_sd", osd, nonneg=True, error=err)
-            elif om is not None or osd is not None:
-                raise err(f"{where}.operator_mean: given but the operator may not do task {tid}")
+            elif om is not None:
+                raise err(f"{where}.operator_mean: given ({om!r}) but the operator may not do "
+                          f"task {tid}")
+            elif osd is not None:
+                raise err(f"{where}.operator_sd: given ({osd!r}) but the operator may not do "
+                          f"task {tid}")
             n = rt.get("operator_n")
             if n is not None and (not isinstance(n, int) or isinstance(n, bool) or n < 0):
                 raise err(f"{where}.operator_n: expected a non-negative integer, got {n!r}")

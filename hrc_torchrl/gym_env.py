@@ -103,21 +103,24 @@ class FolderAssemblyEnv(gym.Env):
     cobot_times      (Tc,)    [0, ∞)  the cobot's fixed task times, minutes
     stress           (1,)     [0, 1]  the operator's stress Λ (0 without the stress model)
     agent            (2,)     {0, 1}  one-hot of the agent decided for: (cobot, operator)
-    ---------------- -------- ------- -------------------------------------------------------
-    *extended only*
+    *extended only:*
     busy_elapsed     (2,)     [0, ∞)  minutes each agent has spent on its task in progress
                                       (0 when idle): (cobot, operator)
     iteration_clock  (1,)     [0, ∞)  minutes since the current folder's first assignment
-    iteration_index  (1,)     [0, 1)  index of the current folder / I
+                                      (at a boundary: since the previous folder ended, i.e.
+                                      the minutes rested so far)
+    iteration_index  (1,)     [0, 1)  index of the current folder / I (at a boundary: of the
+                                      next folder)
     at_boundary      (1,)     {0, 1}  1 between two folders (stress setup: rest allowed)
     ================ ======== ======= =======================================================
 
-    The operator's sampled durations are never observed. Task order within a field is increasing
+    The operator's sampled durations are not observed (but in the stress setup Λ jumps by λ·Δ
+    when an operator task of duration Δ is assigned, so Δ can be read off ``stress``). Task order within a field is increasing
     task id (``assembly.cobot_tasks`` / ``assembly.operator_tasks``).
 
     Action: ``Discrete(T+1)``; ``k >= 1`` assigns task index ``k-1`` (for the folder: task id
-    ``k``) to the agent being decided for; ``0`` = rest for ``rest_minutes`` (1 min; Λ ← (1-η)Λ),
-    valid only with the stress model, at a folder boundary, at most ``max_consecutive_rests`` (10)
+    ``k``) to the agent being decided for; ``0`` = rest for ``rest_minutes`` (1 min; Λ ← (1-η)Λ,
+    or max(0, Λ-η) with ``rest_mode=subtract``), valid only with the stress model, at a folder boundary, at most ``max_consecutive_rests`` (10)
     in a row. Valid actions: :meth:`action_masks` (bool ``(T+1,)``, the sb3-contrib
     ``MaskablePPO`` convention) and ``info["action_mask"]`` (the same). A non-terminal state always
     has a valid action. An action the mask forbids raises ``ValueError`` and leaves the state
@@ -471,10 +474,9 @@ class FolderAssemblyEnv(gym.Env):
         self._op_row = self._op_times[it + 1]
         self._new_folder()
         self._consecutive_rests = 0
+        self._iter_start = self._clock  # set again at the first assignment after rests
         if self._rest_on:
             self._at_boundary = True
-        else:
-            self._iter_start = self._clock
 
     def _check_action(self, action: Any) -> int:
         if self._op_times is None:

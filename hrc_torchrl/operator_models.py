@@ -142,6 +142,14 @@ class OperatorTimeBank(OperatorTimeModel):
         if times.dim() != 3 or times.shape[-1] != assembly.num_tasks:
             raise ValueError(f"OperatorTimeBank: expected times of shape [E, I, {assembly.num_tasks}]"
                              f", got {tuple(times.shape)}")
+        op = times[..., self.op_idx]
+        bad = ~torch.isfinite(op) | (op < 0)
+        if bool(bad.any()):
+            e, i, k = (int(x) for x in bad.nonzero()[0])
+            task = assembly.tasks[int(self.op_idx[k])].id
+            raise ValueError(f"OperatorTimeBank: operator time of task {task} (episode {e}, "
+                             f"iteration {i}) is {float(op[e, i, k])!r}; expected a finite "
+                             "non-negative number of minutes")
         self.times = times.to(torch.float32)
         self.cursor = 0
 

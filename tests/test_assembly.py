@@ -180,9 +180,6 @@ def test_assembly_error_is_a_value_error() -> None:
     assert issubclass(AssemblyError, ValueError) and issubclass(ConfigError, ValueError)
 
 
-@pytest.mark.xfail(strict=True, reason="BUG: an operator_sd given for a task the operator may not "
-                   "do is reported as 'operator_mean: given ...', naming the wrong field and no "
-                   "value")
 def test_operator_sd_on_cobot_only_task_names_operator_sd() -> None:
     with pytest.raises(AssemblyError) as info:
         Assembly.from_dict(_with_task(1, operator_sd=0.07))

@@ -905,9 +905,6 @@ def test_rand_action_only_valid_and_roughly_uniform() -> None:
     assert freq.tolist() == pytest.approx([1 / int(valid.sum())] * int(valid.sum()), abs=0.01)
 
 
-@pytest.mark.xfail(strict=True, reason="BUG: rand_action takes argmax(noise * mask); a U[0,1) draw "
-                   "of exactly 0.0 on the only valid entry ties with the masked zeros, so argmax "
-                   "returns action 0 (invalid)")
 def test_rand_action_valid_even_when_noise_is_zero() -> None:
     env = tiny_env()
     td = env.reset()

@@ -270,6 +270,8 @@ def test_bad_constructor_arguments() -> None:
         FolderAssemblyEnv("nope")
     with pytest.raises(ConfigError, match="allow_idle"):
         FolderAssemblyEnv.from_env(make_env("low_variance", allow_idle=True))
+    with pytest.raises(gym.error.ResetNeeded):
+        FolderAssemblyEnv("low_variance").step(7)
 
 
 def test_sync_vector_env_autoreset() -> None:

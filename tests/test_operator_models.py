@@ -261,10 +261,6 @@ def test_time_bank_rejects_wrong_shape(folder: Assembly) -> None:
         OperatorTimeBank(folder, torch.zeros(4, 1, folder.num_tasks + 1))
 
 
-@pytest.mark.xfail(strict=True, reason="BUG: OperatorTimeBank accepts NaN/negative times for "
-                   "operator-feasible tasks; the env then loops forever in _advance (a NaN end "
-                   "time never equals the batch min) or runs a task that ends before it starts "
-                   "(negative time: the event clock steps back)")
 @pytest.mark.parametrize("bad", [math.nan, -0.5])
 def test_time_bank_rejects_invalid_times(folder: Assembly, bad: float) -> None:
     from hrc_torchrl.env import HRCSchedulingEnv

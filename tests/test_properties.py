@@ -94,7 +94,7 @@ def check_schedule(asm: Assembly, rows: list[dict], iterations: int) -> None:
             assert start_of[ib] >= end_of[ia] - 1e-5, f"task {ib} started before {ia} ended"
         for agent in ("cobot", "operator"):
             spans = sorted((r["start"], r["end"]) for r in tasks if r["agent"] == agent)
-            for (s0, e0), (s1, _) in zip(spans, spans[1:]):
+            for (_, e0), (s1, _) in zip(spans, spans[1:], strict=False):
                 assert s1 >= e0 - 1e-5, f"{agent} runs two tasks at once"
 
 

@@ -8,4 +8,4 @@ eval_episodes: 200
 eval_seed: 1000003          # evaluation folders: disjoint from the training seed
 final_eval_episodes: 1000   # evaluation of the final greedy policy (written to eval_summary.json)
 progress_bar: true
-num_threads: null           # torch intra-op threads (null = torch default)
+num_threads: 1              # torch intra-op threads; 1 is fastest for these small batched ops on CPU (null = torch default)

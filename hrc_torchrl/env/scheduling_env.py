@@ -152,15 +152,15 @@ class HRCSchedulingEnv(EnvBase):
         self.obs_dim = start
 
     def _make_specs(self) -> None:
-        N, I, dev = self.num_envs, self.iterations, self.device
+        N, n_iter, dev = self.num_envs, self.iterations, self.device
         self.observation_spec = Composite(
             observation=Unbounded(shape=(N, self.obs_dim), dtype=torch.float32, device=dev),
             action_mask=Binary(n=self.A, shape=(N, self.A), dtype=torch.bool, device=dev),
             agent=Categorical(2, shape=(N,), dtype=torch.int64, device=dev),
             episode=Composite(
                 total_time=Unbounded(shape=(N,), dtype=torch.float32, device=dev),
-                iteration_times=Unbounded(shape=(N, I), dtype=torch.float32, device=dev),
-                iteration_stress=Unbounded(shape=(N, I), dtype=torch.float32, device=dev),
+                iteration_times=Unbounded(shape=(N, n_iter), dtype=torch.float32, device=dev),
+                iteration_stress=Unbounded(shape=(N, n_iter), dtype=torch.float32, device=dev),
                 num_rests=Unbounded(shape=(N,), dtype=torch.int64, device=dev),
                 num_steps=Unbounded(shape=(N,), dtype=torch.int64, device=dev),
                 steps_above_threshold=Unbounded(shape=(N,), dtype=torch.int64, device=dev),
@@ -178,7 +178,7 @@ class HRCSchedulingEnv(EnvBase):
         )
 
     def _alloc_state(self) -> None:
-        N, T, I, dev = self.num_envs, self.T, self.iterations, self.device
+        N, T, n_iter, dev = self.num_envs, self.T, self.iterations, self.device
         f32, i64 = torch.float32, torch.int64
         self.clock = torch.zeros(N, dtype=f32, device=dev)
         self.iter_index = torch.zeros(N, dtype=i64, device=dev)
@@ -199,13 +199,13 @@ class HRCSchedulingEnv(EnvBase):
         self.num_steps = torch.zeros(N, dtype=i64, device=dev)
         self.steps_above = torch.zeros(N, dtype=i64, device=dev)
         self.episode_return = torch.zeros(N, dtype=f32, device=dev)
-        self.iteration_times = torch.zeros(N, I, dtype=f32, device=dev)
-        self.iteration_stress = torch.zeros(N, I, dtype=f32, device=dev)
-        self.op_times = torch.zeros(N, I, T, dtype=f32, device=dev)
+        self.iteration_times = torch.zeros(N, n_iter, dtype=f32, device=dev)
+        self.iteration_stress = torch.zeros(N, n_iter, dtype=f32, device=dev)
+        self.op_times = torch.zeros(N, n_iter, T, dtype=f32, device=dev)
         self._arange = torch.arange(N, device=dev)
         self.mask = torch.zeros(N, self.A, dtype=torch.bool, device=dev)
         if self.log_schedule:
-            cap = I * (T + max(self.stress_cfg.max_consecutive_rests, 0)) + 1
+            cap = n_iter * (T + max(self.stress_cfg.max_consecutive_rests, 0)) + 1
             # columns: action (task index + 1, 0 = rest), agent, start, end, iteration
             self._log = torch.full((N, cap, 5), math.nan, dtype=f32, device=dev)
             self._log_len = torch.zeros(N, dtype=i64, device=dev)
@@ -244,7 +244,7 @@ class HRCSchedulingEnv(EnvBase):
 
     def _step(self, tensordict: TensorDictBase) -> TensorDictBase:
         action = self._check_action(tensordict.get("action"))
-        N, ar = self.num_envs, self._arange
+        ar = self._arange
         agent = self.agent
         clock_before = self.clock.clone()
         is_task = action > 0
@@ -323,7 +323,8 @@ class HRCSchedulingEnv(EnvBase):
             advancing = live & ~decide
             if not bool(advancing.any()):
                 break
-            t_next = self.busy_end.min(-1).values
+            # two agents: an elementwise minimum is much cheaper than a reduction kernel
+            t_next = torch.minimum(self.busy_end[:, 0], self.busy_end[:, 1])
             finishing = advancing.unsqueeze(1) & (self.busy >= 0) & (
                 self.busy_end == t_next.unsqueeze(1))
             self.clock = torch.where(advancing, t_next, self.clock)
@@ -367,10 +368,11 @@ class HRCSchedulingEnv(EnvBase):
             self.done_by[ni] = False
             self.done[ni] = False
             self.consecutive_rests[ni] = 0
+            # the next iteration's clock starts now (reset again at its first assignment when
+            # the policy may rest in between)
+            self.iter_start = torch.where(nxt, self.clock, self.iter_start)
             if self.stress_cfg.rest_enabled:
                 self.at_boundary |= nxt
-            else:
-                self.iter_start = torch.where(nxt, self.clock, self.iter_start)
 
     def _reward(self, elapsed, dur, is_rest, stress_after) -> torch.Tensor:
         cfg = self.reward_cfg
@@ -467,7 +469,7 @@ class HRCSchedulingEnv(EnvBase):
         mask = self.mask if tensordict is None else tensordict.get("action_mask", self.mask)
         # argmax of U(0,1) noise over the valid entries = a uniform draw among them
         noise = torch.rand(mask.shape, generator=self.rng, device=self.device)
-        action = (noise * mask).argmax(-1)
+        action = noise.masked_fill(~mask, -1.0).argmax(-1)
         if tensordict is None:
             return TensorDict({"action": action}, batch_size=self.batch_size, device=self.device)
         tensordict.set("action", action)
