@@ -7,6 +7,7 @@ defaults:
   - scenario: high_variance
   - reward: auto
   - env: default
+  - logger: wandb         # wandb (offline) | none | csv (= none here: the results files are always written)
   - _self_
 
 seed: 0                 # env seed (unused by the replayed folders; kept for the factory)
@@ -17,6 +18,14 @@ device: cpu             # device of the eval envs and of the loaded policy
 max_envs: 1000          # folders simulated at once per scheduler (memory bound)
 num_threads: 1          # torch intra-op threads: the batched ops are small, extra threads only
                         # contend (10x slower on a busy 2-core machine); null = torch's default
+run_name: ${scenario.name}-eval-e${eval_seed}-${now:%Y%m%d-%H%M%S}
+
+# W&B (the `logger` group, as in training; offline: `wandb sync <run dir>/wandb/offline-run-*`):
+# one run per evaluation holding the summary table (wandb.Table) and the figures (wandb.Image).
+logger:
+  job_type: eval
+  group: ${scenario.name}
+  tags: [eval, "${scenario.name}", "${reward.kind}"]
 
 # Which to run, in table order; inapplicable ones are skipped with a note (clairvoyant: setup 1
 # only; static_rest: stress setup only; rl: needs a checkpoint).

@@ -13,6 +13,7 @@ Internally tasks are indexed ``0..T-1`` in increasing id order; the environment'
 from __future__ import annotations
 
 import math
+import reprlib
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
 from pathlib import Path
@@ -22,6 +23,13 @@ import yaml
 
 COBOT, OPERATOR = 0, 1
 AGENT_NAMES = ("cobot", "operator")
+
+# Bounds on times (minutes). Below MIN_MINUTES a duration vanishes next to a float32 clock of
+# minutes; above MAX_MINUTES (about a week per task) sums of durations lose all precision in
+# float32 and derived quantities (lognormal parameters, rewards) overflow to inf/NaN.
+MIN_MINUTES = 1e-6
+MAX_MINUTES = 1e4
+MAX_TASK_ID = 10**9
 
 
 class AssemblyError(ValueError):
@@ -36,6 +44,22 @@ def _is_number(x: Any) -> bool:
     return isinstance(x, (int, float)) and not isinstance(x, bool)
 
 
+_REPR = reprlib.Repr()
+_REPR.maxlevel, _REPR.maxlist, _REPR.maxtuple, _REPR.maxdict = 3, 8, 8, 8
+_REPR.maxset, _REPR.maxstring, _REPR.maxother, _REPR.maxlong = 8, 80, 80, 40
+
+
+def short_repr(value: Any) -> str:
+    """``repr`` bounded in length and depth, for error messages about arbitrary (hostile) input:
+    huge, deeply nested or self-referencing values never make the message itself fail or hang."""
+    try:
+        return _REPR.repr(value)
+    except Exception:  # e.g. an int beyond the int->str conversion limit
+        if isinstance(value, int):
+            return f"<int of {value.bit_length()} bits>"
+        return f"<{type(value).__name__}>"
+
+
 def check_number(
     where: str,
     value: Any,
@@ -43,23 +67,43 @@ def check_number(
     positive: bool = False,
     nonneg: bool = False,
     unit: bool = False,
+    maximum: float | None = None,
     error: type[ValueError] = ConfigError,
 ) -> float:
     """Return ``value`` as float, or raise ``error`` naming ``where``, the value and the expectation.
 
-    ``positive``: > 0; ``nonneg``: >= 0; ``unit``: in [0, 1]. NaN and inf are always rejected.
+    ``positive``: > 0; ``nonneg``: >= 0; ``unit``: in [0, 1]; ``maximum``: <= maximum. NaN and inf
+    (and ints too large for a float) are always rejected.
     """
     if not _is_number(value):
-        raise error(f"{where}: expected a number, got {value!r} ({type(value).__name__})")
-    v = float(value)
+        raise error(f"{where}: expected a number, got {short_repr(value)} "
+                    f"({type(value).__name__})")
+    try:
+        v = float(value)
+    except OverflowError:
+        v = math.inf
     if not math.isfinite(v):
-        raise error(f"{where}: expected a finite number, got {value!r}")
+        raise error(f"{where}: expected a finite number, got {short_repr(value)}")
     if positive and v <= 0:
         raise error(f"{where}: expected a positive number, got {value!r}")
     if nonneg and v < 0:
         raise error(f"{where}: expected a non-negative number, got {value!r}")
     if unit and not 0.0 <= v <= 1.0:
         raise error(f"{where}: expected a probability in [0, 1], got {value!r}")
+    if maximum is not None and v > maximum:
+        raise error(f"{where}: expected a number <= {maximum:g}, got {value!r}")
+    return v
+
+
+def check_minutes(where: str, value: Any, *, allow_zero: bool = False,
+                  error: type[ValueError] = ConfigError) -> float:
+    """A duration in minutes: finite, in ``[MIN_MINUTES, MAX_MINUTES]`` (or exactly 0 if
+    ``allow_zero``, for standard deviations)."""
+    v = check_number(where, value, positive=not allow_zero, nonneg=allow_zero,
+                     maximum=MAX_MINUTES, error=error)
+    if v < MIN_MINUTES and not (allow_zero and v == 0.0):
+        raise error(f"{where}: expected {'0 or ' if allow_zero else ''}at least {MIN_MINUTES:g} "
+                    f"minutes, got {value!r}")
     return v
 
 
@@ -148,9 +192,15 @@ class Assembly:
         if not path.is_file():
             raise AssemblyError(f"assembly file not found: {str(path)!r}")
         try:
-            data = yaml.safe_load(path.read_text())
-        except yaml.YAMLError as exc:
-            raise AssemblyError(f"assembly file {str(path)!r} is not valid YAML: {exc}") from None
+            text = path.read_text(encoding="utf-8")
+        except (OSError, UnicodeDecodeError) as exc:
+            raise AssemblyError(f"assembly file {str(path)!r} is unreadable: {exc}") from None
+        try:
+            data = yaml.safe_load(text)
+        except Exception as exc:  # YAMLError, and what PyYAML's constructors let through:
+            # ValueError (month 13, 5000-digit ints), RecursionError (deep nesting), ...
+            raise AssemblyError(f"assembly file {str(path)!r} is not valid YAML "
+                                f"({type(exc).__name__}): {str(exc)[:500]}") from None
         return cls.from_dict(data, source=str(path))
 
     @classmethod
@@ -161,16 +211,17 @@ class Assembly:
             raise err(f"{source}: expected a mapping with a 'tasks' list, got {type(data).__name__}")
         unknown = set(data) - {"name", "tasks", "precedence", "measured_sd_default"}
         if unknown:
-            raise err(f"{source}: unknown top-level key(s) {sorted(unknown)}; expected name, tasks, "
+            raise err(f"{source}: unknown top-level key(s) {_keys(unknown)}; expected name, tasks, "
                       "precedence, measured_sd_default")
         name = data.get("name", "assembly")
         if not isinstance(name, str):
-            raise err(f"{source}.name: expected a string, got {name!r}")
-        sd_default = check_number(f"{source}.measured_sd_default",
-                                  data.get("measured_sd_default", 0.1), nonneg=True, error=err)
+            raise err(f"{source}.name: expected a string, got {short_repr(name)}")
+        sd_default = check_minutes(f"{source}.measured_sd_default",
+                                   data.get("measured_sd_default", 0.1), allow_zero=True, error=err)
         raw_tasks = data.get("tasks")
         if not isinstance(raw_tasks, Sequence) or isinstance(raw_tasks, (str, bytes)):
-            raise err(f"{source}.tasks: expected a non-empty list of tasks, got {raw_tasks!r}")
+            raise err(f"{source}.tasks: expected a non-empty list of tasks, got "
+                      f"{short_repr(raw_tasks)}")
         if len(raw_tasks) == 0:
             raise err(f"{source}.tasks: expected a non-empty list of tasks, got an empty list")
 
@@ -180,13 +231,14 @@ class Assembly:
         for k, rt in enumerate(raw_tasks):
             where = f"{source}.tasks[{k}]"
             if not isinstance(rt, Mapping):
-                raise err(f"{where}: expected a mapping, got {rt!r}")
+                raise err(f"{where}: expected a mapping, got {short_repr(rt)}")
             extra = set(rt) - allowed_keys
             if extra:
-                raise err(f"{where}: unknown key(s) {sorted(extra)}; expected {sorted(allowed_keys)}")
+                raise err(f"{where}: unknown key(s) {_keys(extra)}; expected {sorted(allowed_keys)}")
             tid = rt.get("id")
-            if not isinstance(tid, int) or isinstance(tid, bool) or tid < 1:
-                raise err(f"{where}.id: expected a positive integer, got {tid!r}")
+            if not isinstance(tid, int) or isinstance(tid, bool) or not 1 <= tid <= MAX_TASK_ID:
+                raise err(f"{where}.id: expected a positive integer <= {MAX_TASK_ID}, got "
+                          f"{short_repr(tid)}")
             if tid in seen:
                 raise err(f"{where}.id: duplicate task id {tid}")
             seen.add(tid)
@@ -195,7 +247,7 @@ class Assembly:
             if (not isinstance(agents, Sequence) or isinstance(agents, (str, bytes))
                     or any(a not in AGENT_NAMES for a in agents)):
                 raise err(f"{where}.agents: expected a list drawn from {list(AGENT_NAMES)}, "
-                          f"got {agents!r}")
+                          f"got {short_repr(agents)}")
             if len(agents) == 0:
                 raise err(f"{where}.agents: task {tid} can be done by no agent (empty list)")
             cobot_ok, op_ok = "cobot" in agents, "operator" in agents
@@ -204,26 +256,28 @@ class Assembly:
                 if ct is None:
                     raise err(f"{where}.cobot_time: the cobot may do task {tid} but it has no "
                               "cobot_time")
-                ct = check_number(f"{where}.cobot_time", ct, positive=True, error=err)
+                ct = check_minutes(f"{where}.cobot_time", ct, error=err)
             elif ct is not None:
-                raise err(f"{where}.cobot_time: given ({ct!r}) but the cobot may not do task {tid}")
+                raise err(f"{where}.cobot_time: given ({short_repr(ct)}) but the cobot may not do "
+                          f"task {tid}")
             om, osd = rt.get("operator_mean"), rt.get("operator_sd")
             if op_ok:
                 if om is None:
                     raise err(f"{where}.operator_mean: the operator may do task {tid} but it has "
                               "no operator_mean")
-                om = check_number(f"{where}.operator_mean", om, positive=True, error=err)
+                om = check_minutes(f"{where}.operator_mean", om, error=err)
                 if osd is not None:
-                    osd = check_number(f"{where}.operator_sd", osd, nonneg=True, error=err)
+                    osd = check_minutes(f"{where}.operator_sd", osd, allow_zero=True, error=err)
             elif om is not None:
-                raise err(f"{where}.operator_mean: given ({om!r}) but the operator may not do "
-                          f"task {tid}")
+                raise err(f"{where}.operator_mean: given ({short_repr(om)}) but the operator may "
+                          f"not do task {tid}")
             elif osd is not None:
-                raise err(f"{where}.operator_sd: given ({osd!r}) but the operator may not do "
-                          f"task {tid}")
+                raise err(f"{where}.operator_sd: given ({short_repr(osd)}) but the operator may "
+                          f"not do task {tid}")
             n = rt.get("operator_n")
             if n is not None and (not isinstance(n, int) or isinstance(n, bool) or n < 0):
-                raise err(f"{where}.operator_n: expected a non-negative integer, got {n!r}")
+                raise err(f"{where}.operator_n: expected a non-negative integer, got "
+                          f"{short_repr(n)}")
             tasks.append(Task(tid, ct if cobot_ok else None, om if op_ok else None,
                               osd if op_ok else None))
         tasks.sort(key=lambda t: t.id)
@@ -232,16 +286,18 @@ class Assembly:
         raw_prec = data.get("precedence") or []
         if not isinstance(raw_prec, Sequence) or isinstance(raw_prec, (str, bytes)):
             raise err(f"{source}.precedence: expected a list of [before, after] pairs, "
-                      f"got {raw_prec!r}")
+                      f"got {short_repr(raw_prec)}")
         prec: list[tuple[int, int]] = []
         for k, pair in enumerate(raw_prec):
             where = f"{source}.precedence[{k}]"
             if (not isinstance(pair, Sequence) or isinstance(pair, (str, bytes)) or len(pair) != 2):
-                raise err(f"{where}: expected a [before, after] pair, got {pair!r}")
+                raise err(f"{where}: expected a [before, after] pair, got {short_repr(pair)}")
             a, b = pair
             for v in (a, b):
-                if v not in index or isinstance(v, bool):
-                    raise err(f"{where}: unknown task id {v!r}; known ids: {sorted(index)}")
+                # ints only: a list is unhashable, 1.0 == 1 would pass for a task id
+                if not isinstance(v, int) or isinstance(v, bool) or v not in index:
+                    raise err(f"{where}: unknown task id {short_repr(v)}; known ids: "
+                              f"{short_repr(sorted(index))}")
             if a == b:
                 raise err(f"{where}: a task cannot precede itself ({a!r})")
             prec.append((index[a], index[b]))
@@ -251,6 +307,11 @@ class Assembly:
             raise err(f"{source}.precedence: precedence cycle {ids}")
         return cls(name=name, tasks=tuple(tasks), precedence=tuple(sorted(set(prec))),
                    measured_sd_default=sd_default)
+
+
+def _keys(keys: set) -> str:
+    """Unknown keys for a message, sorted whatever their types (YAML keys need not be strings)."""
+    return short_repr(sorted(keys, key=lambda k: (type(k).__name__, short_repr(k))))
 
 
 def _find_cycle(n: int, edges: Sequence[tuple[int, int]]) -> list[int] | None:

@@ -8,7 +8,10 @@ vs ``static`` with bootstrap CIs, gaps to ``clairvoyant``), ``episodes.csv`` (on
 and scheduler), the figures (``boxplot_total_time.png``; setup 2: ``iteration_time.png``,
 ``iteration_stress.png``; ``gantt_<scheduler>.png``) and ``config.yaml`` (the resolved config
 actually used), all atomically; prints a markdown summary table. Without a checkpoint only the
-non-learning schedulers run. :func:`evaluate` is the same pipeline callable without Hydra.
+non-learning schedulers run. With ``logger=wandb`` (the default, offline) the summary table
+(``wandb.Table``) and the figures (``wandb.Image``) also go to one W&B run (group = scenario,
+job_type = eval) under ``<run dir>/wandb``; ``logger=none`` turns that off. :func:`evaluate` is
+the same pipeline callable without Hydra.
 """
 
 from __future__ import annotations
@@ -38,6 +41,8 @@ from hrc_torchrl.evaluation.runner import (
 )
 from hrc_torchrl.factory import assembly_from_cfg
 
+LOGGER_BACKENDS = ("wandb", "csv", "none")  # csv = none here: the result files are always written
+
 
 def _int(cfg: DictConfig, key: str, minimum: int | None = None) -> int:
     v = OmegaConf.select(cfg, key)
@@ -64,6 +69,13 @@ def validate(cfg: DictConfig) -> list[str]:
                           f"{list(sch.SCHEDULER_NAMES)}")
     if len(names) == 0:
         raise ConfigError("schedulers: expected at least one scheduler")
+    backend = OmegaConf.select(cfg, "logger.backend", default="none")
+    if backend not in LOGGER_BACKENDS:
+        raise ConfigError(f"logger.backend: expected one of {list(LOGGER_BACKENDS)}, got "
+                          f"{backend!r}")
+    mode = OmegaConf.select(cfg, "logger.mode", default="offline")
+    if backend == "wandb" and mode not in ("offline", "online", "disabled"):
+        raise ConfigError(f"logger.mode: expected offline, online or disabled, got {mode!r}")
     ckpt = cfg.get("checkpoint")
     if ckpt is not None:
         if not isinstance(ckpt, str) or not Path(ckpt).exists():
@@ -189,6 +201,9 @@ def evaluate(cfg: DictConfig, out_dir: str | Path, *, policy: Callable | None = 
     io.write_json(out / "results.json", payload)
     table = report.markdown_table(stats, iterations)
     payload["table"] = table
+    wandb_dir = log_to_wandb(cfg, out, payload)
+    if wandb_dir is not None:
+        payload["wandb_dir"] = str(wandb_dir)
     if cfg.output.get("print_table", True):
         log(f"\n{cfg.scenario.name}: {episodes} folders, eval_seed {seed}, total time [min]\n")
         log(table)
@@ -198,7 +213,76 @@ def evaluate(cfg: DictConfig, out_dir: str | Path, *, policy: Callable | None = 
             log("\nper-iteration median (IQR) of the stress Λ at iteration end\n")
             log(report.iteration_table(stats, "iteration_stress"))
         log(f"\nresults in {out}")
+        if wandb_dir is not None:
+            log(f"W&B run in {wandb_dir}")
     return payload
+
+
+def summary_columns(iterations: int) -> list[str]:
+    cols = ["scheduler", "n", "mean", "std", "median", "p90", "p95", "p99", "max", "cvar90",
+            "outliers", "vs_static_mean", "vs_static_ci_low", "vs_static_ci_high",
+            "gap_clairvoyant_mean", "gap_clairvoyant_pct"]
+    if iterations > 1:
+        cols += ["rests_mean", "steps_above_share", "final_stress_median", "return_mean"]
+    return cols
+
+
+def summary_rows(stats: dict, iterations: int) -> list[list]:
+    """The summary table as rows of numbers (None where a value does not apply), in the order
+    of :func:`summary_columns`."""
+    rows = []
+    for name, s in stats.items():
+        t, d, g = s["total_time"], s.get("vs_static") or {}, s.get("vs_clairvoyant") or {}
+        row = [name, t["n"], t["mean"], t["std"], t["median"], t["p90"], t["p95"], t["p99"],
+               t["max"], t["cvar90"], t["outliers"], d.get("mean"), d.get("ci_low"),
+               d.get("ci_high"), g.get("mean"), g.get("pct")]
+        if iterations > 1:
+            pol = "return" in s
+            row += [s["num_rests"]["mean"] if pol else None,
+                    s["steps_above_threshold"]["share"] if pol else None,
+                    s["final_stress"]["median"] if pol and "final_stress" in s else None,
+                    s["return"]["mean"] if pol else None]
+        rows.append(row)
+    return rows
+
+
+def log_to_wandb(cfg: DictConfig, out: Path, payload: dict) -> Path | None:
+    """One W&B run (``logger`` block, offline by default) holding the summary table, the
+    per-iteration profiles (setup 2) and the figures; returns its directory, or None when
+    ``logger.backend`` is not ``wandb`` or ``logger.mode`` is ``disabled``."""
+    lcfg = cfg.get("logger")
+    if lcfg is None or lcfg.get("backend", "none") != "wandb" or \
+            lcfg.get("mode", "offline") == "disabled":
+        return None
+    import wandb
+
+    from hrc_torchrl.run_logger import _init_wandb
+
+    stats, iterations = payload["stats"], int(payload["meta"]["iterations"])
+    name = cfg.get("run_name") or f"{cfg.scenario.name}-eval-e{cfg.eval_seed}"
+    run = _init_wandb(out, lcfg, OmegaConf.to_container(cfg, resolve=True), str(name))
+    try:
+        data = {"summary_table": wandb.Table(columns=summary_columns(iterations),
+                                             data=summary_rows(stats, iterations))}
+        if iterations > 1:
+            for key in ("iteration_time", "iteration_stress"):
+                rows = [[n, i + 1, p["median"][i], p["q1"][i], p["q3"][i]]
+                        for n, s in stats.items() if key in s
+                        for p in [s[key]] for i in range(len(p["median"]))]
+                data[key] = wandb.Table(columns=["scheduler", "iteration", "median", "q1", "q3"],
+                                        data=rows)
+        for fig in payload.get("figures", []):
+            data[f"figures/{Path(fig).stem}"] = wandb.Image(str(out / fig))
+        run.log(data)
+        for n, s in stats.items():
+            run.summary[f"{n}/total_time_mean"] = s["total_time"]["mean"]
+            run.summary[f"{n}/total_time_p95"] = s["total_time"]["p95"]
+        run_dir = Path(run.dir).parent  # <out>/wandb/offline-run-* (run.dir is its files/)
+    finally:
+        run.finish()
+        # finish() can return before the service has flushed an offline run (as in RunLogger)
+        wandb.teardown()
+    return run_dir
 
 
 def _figures(cfg, out, results, objects, times, nominal, assembly, iterations, threshold,

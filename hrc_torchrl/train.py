@@ -2,7 +2,8 @@
 
 Leaves in the run directory: ``config.yaml`` (resolved config), ``metrics.csv`` (deterministic
 for a seed on CPU), ``timings.csv`` (steps/s, wall time), ``checkpoints/last.pt`` (every
-``checkpointing.every_frames``) and ``checkpoints/final.pt``, ``eval_summary.json`` (final greedy
+``checkpointing.every_frames``), ``checkpoints/final.pt`` (the last policy) and
+``checkpoints/best.pt`` (highest greedy validation return), ``eval_summary.json`` (final greedy
 policy on ``train.final_eval_episodes`` evaluation folders), and ``wandb/`` (offline run).
 
 The loop (one screen, top to bottom): set ε -> collect a batch -> store -> k gradient updates
@@ -157,7 +158,7 @@ def train(cfg: DictConfig, run_dir: str | Path) -> dict[str, Any]:
 
     counters = {"frames": 0, "episodes": 0, "updates": 0, "batches": 0, "wall_s": 0.0,
                 "update_credit": 0.0, "last_eval_frames": 0, "last_ckpt_frames": 0,
-                "last_log_frames": 0}
+                "last_log_frames": 0, "best_return": -math.inf, "best_frames": None}
     if ckpt is not None:
         actor.load_state_dict(ckpt["actor"])
         loss_module.load_state_dict(ckpt["loss"])
@@ -277,6 +278,13 @@ def train(cfg: DictConfig, run_dir: str | Path) -> dict[str, Any]:
                 last_eval: dict[str, float] = greedy_eval(actor, eval_env, eval_times, threshold)
                 counters["last_eval_frames"] = counters["frames"]
                 evaluated = True
+                # model selection on the validation folders (train.eval_seed), never on the
+                # test folders of hrc_torchrl.evaluate
+                if cfg.checkpointing.keep_best and \
+                        last_eval["eval_return_mean"] > counters["best_return"]:
+                    counters["best_return"] = last_eval["eval_return_mean"]
+                    counters["best_frames"] = counters["frames"]
+                    save("best.pt", with_buffer=False)
             log_due = counters["frames"] - counters["last_log_frames"] >= \
                 cfg.logger.log_every_frames
             if log_due or finished or evaluated:
@@ -339,7 +347,10 @@ def final_summary(actor, cfg: DictConfig, counters: dict, final_path: Path) -> d
     return {"scenario": cfg.scenario.name, "seed": int(cfg.seed), "episodes_evaluated": n,
             "eval_seed": int(cfg.train.eval_seed), "checkpoint": str(final_path),
             "frames": counters["frames"], "train_episodes": counters["episodes"],
-            "updates": counters["updates"], "wall_s": round(counters["wall_s"], 2), **stats}
+            "updates": counters["updates"], "wall_s": round(counters["wall_s"], 2),
+            "best_checkpoint_frames": counters["best_frames"],
+            "best_validation_return": counters["best_return"]
+            if math.isfinite(counters["best_return"]) else None, **stats}
 
 
 def _mean(xs: list[float]) -> float:

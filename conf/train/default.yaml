@@ -3,7 +3,7 @@ episodes: ${scenario.train.episodes}
 eps_init: 1.0
 eps_end: 0.05
 eps_anneal_iterations: ${scenario.train.eps_anneal_iterations}   # folders; converted to frames
-eval_every_frames: 20000    # greedy evaluation during training (0 disables)
+eval_every_frames: 5000     # greedy evaluation on the validation folders during training (0 disables)
 eval_episodes: 200
 eval_seed: 1000003          # evaluation folders: disjoint from the training seed
 final_eval_episodes: 1000   # evaluation of the final greedy policy (written to eval_summary.json)

@@ -1,0 +1,269 @@
+"""Paper reproduction: train + evaluate the four paper scenarios and write ``docs/results.md``.
+
+    python -m hrc_torchrl.reproduce                      # seeds 0 1 2, 1000 evaluation folders
+    python -m hrc_torchrl.reproduce --seeds 0 --eval-episodes 200 --out /tmp/report   # smaller
+
+Steps (each one a command whose outputs stay under ``--work``):
+1. a Hydra multirun of ``hrc_torchrl.train`` over scenario × seed (the four paper scenarios);
+2. two ablation multiruns on ``high_variance`` and ``bimodal``: ``env.obs_mode=extended`` and
+   ``reward=task_duration`` (the paper's literal eq. 2);
+3. ``hrc_torchrl.evaluate`` of every trained policy against every applicable baseline on the
+   same evaluation folders (common random numbers, ``eval_seed`` disjoint from training seeds);
+4. the report: tables, the paper's claims answered with these numbers (the criteria are stated
+   next to each verdict), and figures copied to ``<out>/figures``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import platform
+import shutil
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+PAPER_SCENARIOS = ("low_variance", "high_variance", "bimodal", "stress")
+ABLATION_SCENARIOS = ("high_variance", "bimodal")
+ABLATIONS = {"obs_extended": ["env.obs_mode=extended"], "reward_task_duration":
+             ["reward=task_duration"]}
+SIMILAR_PCT = 1.0  # claim 1: "RL ≈ static" means |mean paired difference| < 1% of static's mean
+
+
+def _run(cmd: list[str], log) -> float:
+    log("$ " + " ".join(cmd))
+    t0 = time.perf_counter()
+    subprocess.run(cmd, check=True)
+    return time.perf_counter() - t0
+
+
+def train_multirun(work: Path, name: str, scenarios, seeds, extra: list[str], jobs: int,
+                   log) -> float:
+    cmd = [sys.executable, "-m", "hrc_torchrl.train", "-m",
+           f"scenario={','.join(scenarios)}", f"seed={','.join(map(str, seeds))}",
+           "logger=csv", "train.progress_bar=false", f"hydra.sweep.dir={work / name}",
+           "hydra.sweep.subdir=${scenario.name}-s${seed}", *extra]
+    if jobs > 1:
+        cmd += ["hydra/launcher=local_parallel", f"hydra.launcher.n_jobs={jobs}"]
+    return _run(cmd, log)
+
+
+def evaluate_run(run_dir: Path, out_dir: Path, scenario: str, episodes: int,
+                 schedulers: list[str] | None, extra: list[str]) -> dict:
+    from hrc_torchrl.evaluate import _load_policy, evaluate
+    from hrc_torchrl.factory import compose_config
+
+    ovs = [f"scenario={scenario}", f"episodes={episodes}",
+           f"checkpoint={run_dir / 'checkpoints' / 'final.pt'}", *extra]
+    if schedulers:
+        ovs.append(f"schedulers=[{','.join(schedulers)}]")
+    cfg = compose_config(ovs, config_name="evaluate")
+    policy, obs_mode = _load_policy(cfg, log=lambda s: None)
+    return evaluate(cfg, out_dir, policy=policy, policy_obs_mode=obs_mode, log=lambda s: None)
+
+
+# ----------------------------------------------------------------------------- report helpers
+def _tt(stats: dict, name: str, key: str = "mean") -> float:
+    return float(stats[name]["total_time"][key])
+
+
+def _seed_summary(per_seed: list[dict], name: str, key: str) -> str:
+    vals = np.array([_tt(r["stats"], name, key) for r in per_seed])
+    if len(vals) == 1:
+        return f"{vals[0]:.3f}"
+    return f"{vals.mean():.3f} (seeds: {', '.join(f'{v:.3f}' for v in vals)})"
+
+
+def _delta(stats: dict, name: str) -> tuple[float, float, float]:
+    d = stats[name]["vs_static"]
+    return float(d["mean"]), float(d["ci_low"]), float(d["ci_high"])
+
+
+def claims_text(evals: dict[str, list[dict]]) -> list[str]:
+    out = ["## The paper's claims, answered with these numbers", ""]
+
+    def deltas(scen):
+        return [_delta(r["stats"], "rl") for r in evals[scen]]
+
+    if "low_variance" in evals:
+        static = np.mean([_tt(r["stats"], "static") for r in evals["low_variance"]])
+        ds = deltas("low_variance")
+        pct = [100 * d[0] / static for d in ds]
+        holds = all(abs(p) < SIMILAR_PCT for p in pct)
+        out += [f"**(1) Low variance: RL ≈ static.** Criterion: the mean paired difference RL − "
+                f"static is within ±{SIMILAR_PCT:.0f}% of static's mean, for every seed. Per seed: "
+                + "; ".join(f"{d[0]:+.3f} min [{d[1]:+.3f}, {d[2]:+.3f}] ({p:+.2f}%)"
+                            for d, p in zip(ds, pct, strict=True))
+                + f". **{'Holds' if holds else 'Does not hold'}.**", ""]
+    for k, scen in ((2, "high_variance"), (3, "bimodal")):
+        if scen not in evals:
+            continue
+        ds = deltas(scen)
+        beats = all(d[2] < 0 for d in ds)
+        out_rl = [r["stats"]["rl"]["total_time"]["outliers"] for r in evals[scen]]
+        out_st = [r["stats"]["static"]["total_time"]["outliers"] for r in evals[scen]]
+        fewer = all(a < b for a, b in zip(out_rl, out_st, strict=True))
+        out += [f"**({k}) {scen}: RL beats static, with far fewer outliers.** Criterion: the 95% "
+                "bootstrap CI of the paired difference lies below 0 for every seed, and RL has "
+                "fewer box-plot outliers (1.5·IQR) than static. Per seed Δ: "
+                + "; ".join(f"{d[0]:+.3f} [{d[1]:+.3f}, {d[2]:+.3f}]" for d in ds)
+                + f"; outliers RL {out_rl} vs static {out_st}. Beats static: "
+                f"**{'yes' if beats else 'no'}**; fewer outliers: **{'yes' if fewer else 'no'}**.",
+                ""]
+    if "stress" in evals:
+        rows = evals["stress"]
+        sh_rl = [r["stats"]["rl"]["steps_above_threshold"]["share"] for r in rows]
+        sh_sr = [r["stats"]["static_rest"]["steps_above_threshold"]["share"] for r in rows]
+        it_rl = [float(np.median(r["stats"]["rl"]["iteration_time"]["median"])) for r in rows]
+        it_sr = [float(np.median(r["stats"]["static_rest"]["iteration_time"]["median"]))
+                 for r in rows]
+        ret_rl = [r["stats"]["rl"]["return"]["mean"] for r in rows]
+        ret_sr = [r["stats"]["static_rest"]["return"]["mean"] for r in rows]
+        below = all(a < b for a, b in zip(sh_rl, sh_sr, strict=True))
+        longer = all(a > b for a, b in zip(it_rl, it_sr, strict=True))
+        out += ["**(4) Stress: RL keeps stress below Λ* at the cost of a longer time per folder "
+                "than static_rest.** Criterion: RL's share of decision steps with Λ ≥ Λ* is below "
+                "static_rest's, and RL's median per-folder time is above static_rest's. Per seed: "
+                "share above Λ* RL " + ", ".join(f"{x:.1%}" for x in sh_rl) + " vs static_rest "
+                + ", ".join(f"{x:.1%}" for x in sh_sr) + "; median folder time RL "
+                + ", ".join(f"{x:.3f}" for x in it_rl) + " vs static_rest "
+                + ", ".join(f"{x:.3f}" for x in it_sr) + " min; return (eq. 3) RL "
+                + ", ".join(f"{x:.1f}" for x in ret_rl) + " vs static_rest "
+                + ", ".join(f"{x:.1f}" for x in ret_sr)
+                + f". Less stress: **{'yes' if below else 'no'}**; longer folders: "
+                f"**{'yes' if longer else 'no'}**.", ""]
+    return out
+
+
+def write_report(out: Path, work: Path, evals: dict[str, list[dict]],
+                 ablations: dict[str, dict[str, list[dict]]], seeds, command: str,
+                 wall: dict[str, float], eval_episodes: int) -> Path:
+    fig_dir = out / "figures"
+    fig_dir.mkdir(parents=True, exist_ok=True)
+    lines = ["# Reproduction report", "",
+             f"Generated by `{command}` on {platform.node() or 'this machine'} "
+             f"({platform.processor() or platform.machine()}, Python {platform.python_version()}).",
+             "", f"- training seeds: {list(seeds)}; evaluation: {eval_episodes} folders per "
+             "scheduler from the evaluation seed of `conf/evaluate.yaml` (common random numbers: "
+             "every scheduler and every seed's policy sees the same folders)",
+             "- wall time: " + ", ".join(f"{k} {v / 60:.1f} min" for k, v in wall.items()),
+             f"- raw outputs: `{work}` (training run dirs with metrics.csv / checkpoints, "
+             "evaluation dirs with results.json / episodes.csv)", "",
+             "All times in minutes. Tables show the first seed's evaluation (every scheduler); "
+             "the `rl` line across seeds is below each table.", ""]
+    lines += claims_text(evals)
+    for scen, rows in evals.items():
+        first = rows[0]
+        lines += [f"## {scen}", "", first["table"], ""]
+        lines += [f"RL across seeds — mean total time {_seed_summary(rows, 'rl', 'mean')}; "
+                  f"p95 {_seed_summary(rows, 'rl', 'p95')}.", ""]
+        if scen != "stress" and "dispatch" in first["stats"]:
+            for base in ("static_saa", "dispatch"):
+                ds = []
+                for r in rows:
+                    st = r["stats"]
+                    ds.append(_tt(st, "rl") - _tt(st, base))
+                lines.append(f"- RL − {base} (mean total time, per seed): "
+                             + ", ".join(f"{d:+.3f}" for d in ds))
+            if "clairvoyant" in first["stats"]:
+                gaps = [r["stats"]["rl"]["vs_clairvoyant"] for r in rows]
+                lines.append("- RL gap to clairvoyant (per seed): " + ", ".join(
+                    f"{g['mean']:.3f} ({g['pct']:.2f}%)" for g in gaps))
+            lines.append("")
+        src = Path(first["_dir"])
+        for fig in first.get("figures", []):
+            dst = fig_dir / f"{scen}_{fig}"
+            shutil.copyfile(src / fig, dst)
+            lines += [f"![{scen} {fig}](figures/{dst.name})", ""]
+    if ablations:
+        lines += ["## Ablations (beyond the paper)", "",
+                  "Same training budget and seeds; each variant's greedy policy evaluated on the "
+                  "same folders as the tables above. Mean (p95) total time.", "",
+                  "| scenario | static | rl (paper obs, elapsed reward) | "
+                  + " | ".join(ablations) + " |", "|---" * (3 + len(ablations)) + "|"]
+        for scen in ABLATION_SCENARIOS:
+            if scen not in evals:
+                continue
+            base = evals[scen]
+            cells = [f"{np.mean([_tt(r['stats'], 'static') for r in base]):.3f}",
+                     f"{np.mean([_tt(r['stats'], 'rl') for r in base]):.3f} "
+                     f"({np.mean([_tt(r['stats'], 'rl', 'p95') for r in base]):.3f})"]
+            for name in ablations:
+                rows = ablations[name].get(scen, [])
+                cells.append(f"{np.mean([_tt(r['stats'], 'rl') for r in rows]):.3f} "
+                             f"({np.mean([_tt(r['stats'], 'rl', 'p95') for r in rows]):.3f})"
+                             if rows else "—")
+            lines.append(f"| {scen} | " + " | ".join(cells) + " |")
+        lines.append("")
+    path = out / "results.md"
+    path.write_text("\n".join(lines))
+    return path
+
+
+def main(argv: list[str] | None = None) -> int:
+    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    p.add_argument("--seeds", type=int, nargs="+", default=[0, 1, 2])
+    p.add_argument("--scenarios", nargs="+", default=list(PAPER_SCENARIOS))
+    p.add_argument("--eval-episodes", type=int, default=1000)
+    p.add_argument("--work", type=Path, default=Path("outputs/reproduce"))
+    p.add_argument("--out", type=Path, default=Path("docs"))
+    p.add_argument("--jobs", type=int, default=1, help="parallel training jobs (joblib)")
+    p.add_argument("--no-ablations", action="store_true")
+    p.add_argument("--train-override", action="append", default=[],
+                   help="extra Hydra override for every training run (e.g. train.episodes=200)")
+    args = p.parse_args(argv)
+    unknown = [s for s in args.scenarios if s not in PAPER_SCENARIOS]
+    if unknown:
+        p.error(f"--scenarios: unknown {unknown}; expected a subset of {list(PAPER_SCENARIOS)}")
+    command = "python -m hrc_torchrl.reproduce " + " ".join(argv if argv is not None
+                                                             else sys.argv[1:])
+    work = args.work.resolve()
+    log = print
+    wall: dict[str, float] = {}
+    t0 = time.perf_counter()
+    wall["training"] = train_multirun(work, "train", args.scenarios, args.seeds,
+                                      args.train_override, args.jobs, log)
+    ablation_dirs = {}
+    if not args.no_ablations:
+        scen = [s for s in ABLATION_SCENARIOS if s in args.scenarios]
+        t1 = time.perf_counter()
+        for name, ovs in ABLATIONS.items():
+            if scen:
+                train_multirun(work, f"ablation_{name}", scen, args.seeds,
+                               ovs + args.train_override, args.jobs, log)
+                ablation_dirs[name] = scen
+        wall["ablation training"] = time.perf_counter() - t1
+    t2 = time.perf_counter()
+    evals: dict[str, list[dict]] = {}
+    for scen in args.scenarios:
+        for seed in args.seeds:
+            d = work / "eval" / f"{scen}-s{seed}"
+            res = evaluate_run(work / "train" / f"{scen}-s{seed}", d, scen, args.eval_episodes,
+                               None, [])
+            res["_dir"] = str(d)
+            evals.setdefault(scen, []).append(res)
+            log(f"evaluated {scen} seed {seed}: rl mean {_tt(res['stats'], 'rl'):.3f}")
+    ablations: dict[str, dict[str, list[dict]]] = {}
+    for name, scens in ablation_dirs.items():
+        for scen in scens:
+            for seed in args.seeds:
+                d = work / "eval" / f"{name}-{scen}-s{seed}"
+                res = evaluate_run(work / f"ablation_{name}" / f"{scen}-s{seed}", d, scen,
+                                   args.eval_episodes, ["static", "rl"],
+                                   ["output.figures=false"])
+                ablations.setdefault(name, {}).setdefault(scen, []).append(res)
+    wall["evaluation"] = time.perf_counter() - t2
+    wall["total"] = time.perf_counter() - t0
+    path = write_report(args.out, work, evals, ablations, args.seeds, command, wall,
+                        args.eval_episodes)
+    (work / "reproduce_summary.json").write_text(json.dumps(
+        {"wall_s": wall, "command": command, "report": str(path)}, indent=2))
+    log(f"report written to {path}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
