@@ -297,7 +297,7 @@ class Assembly:
                 # ints only: a list is unhashable, 1.0 == 1 would pass for a task id
                 if not isinstance(v, int) or isinstance(v, bool) or v not in index:
                     raise err(f"{where}: unknown task id {short_repr(v)}; known ids: "
-                              f"{short_repr(sorted(index))}")
+                              f"{_ids(index)}")
             if a == b:
                 raise err(f"{where}: a task cannot precede itself ({a!r})")
             prec.append((index[a], index[b]))
@@ -312,6 +312,11 @@ class Assembly:
 def _keys(keys: set) -> str:
     """Unknown keys for a message, sorted whatever their types (YAML keys need not be strings)."""
     return short_repr(sorted(keys, key=lambda k: (type(k).__name__, short_repr(k))))
+
+
+def _ids(ids) -> str:
+    ids = sorted(ids)
+    return str(ids) if len(ids) <= 64 else f"{str(ids[:64])[:-1]}, ... ({len(ids)} ids)]"
 
 
 def _find_cycle(n: int, edges: Sequence[tuple[int, int]]) -> list[int] | None:

@@ -2,16 +2,24 @@
 
 from __future__ import annotations
 
+import numbers
 from collections.abc import Mapping
 from typing import Any
 
+import torch
 from omegaconf import DictConfig, OmegaConf
+from omegaconf.errors import OmegaConfBaseException
 
-from hrc_torchrl.assembly import Assembly, ConfigError, default_conf_dir
+from hrc_torchrl.assembly import Assembly, ConfigError, default_conf_dir, short_repr
 from hrc_torchrl.env import HRCSchedulingEnv, RewardConfig, StressConfig
+from hrc_torchrl.env.config import OBS_MODES
 from hrc_torchrl.operator_models import OperatorTimeModel, make_operator_model
 
 SCENARIOS = ("low_variance", "high_variance", "bimodal", "stress", "measured")
+# num_envs * iterations * tasks: the size of the operator-time table (4 bytes per entry), the
+# largest state tensor; above this a typo (env.num_envs=10000000000) would try to allocate
+# terabytes (or get the process OOM-killed) instead of failing clearly.
+MAX_ENV_ENTRIES = 2**31
 
 
 def _group_choices(group: str) -> list[str]:
@@ -36,21 +44,65 @@ def compose_config(overrides: list[str] | None = None, config_name: str = "confi
         return compose(config_name=config_name, overrides=overrides)
 
 
-def _plain(cfg: Any) -> dict:
+def _plain(cfg: Any, where: str = "config") -> dict:
     if cfg is None:
         return {}
     if isinstance(cfg, DictConfig):
-        return OmegaConf.to_container(cfg, resolve=True)
+        try:
+            return OmegaConf.to_container(cfg, resolve=True)
+        except OmegaConfBaseException as exc:  # a bad ${...} interpolation
+            raise ConfigError(f"{where}: cannot resolve the config ({type(exc).__name__}: "
+                              f"{str(exc).splitlines()[0]})") from None
+    if not isinstance(cfg, Mapping):
+        raise ConfigError(f"{where}: expected a mapping of settings, got {short_repr(cfg)}")
     return dict(cfg)
 
 
 def assembly_from_cfg(cfg: DictConfig) -> Assembly:
     from hrc_torchrl.assembly import load_assembly
 
-    path = cfg.get("env", {}).get("assembly_file")
+    path = _plain(cfg.get("env"), "env").get("assembly_file")
+    if path is not None and (not isinstance(path, str) or not path):
+        raise ConfigError(f"env.assembly_file: expected a path to an assembly YAML or null, got "
+                          f"{short_repr(path)}")
     if path:
         return load_assembly(path)
-    return Assembly.from_dict(_plain(cfg.assembly), source="assembly")
+    return Assembly.from_dict(_plain(cfg.get("assembly"), "assembly"), source="assembly")
+
+
+def _positive_int(key: str, v: Any) -> int:
+    if not isinstance(v, numbers.Integral) or isinstance(v, bool) or v < 1:
+        raise ConfigError(f"{key}: expected a positive integer, got {short_repr(v)}")
+    return int(v)
+
+
+def _bool(key: str, v: Any) -> bool:
+    if not isinstance(v, bool):
+        raise ConfigError(f"{key}: expected true/false, got {short_repr(v)}")
+    return v
+
+
+def _device(key: str, v: Any) -> torch.device:
+    if not isinstance(v, (str, torch.device)):
+        raise ConfigError(f"{key}: expected a device name such as 'cpu' or 'cuda', got "
+                          f"{short_repr(v)}")
+    try:
+        dev = torch.device(v)
+    except (RuntimeError, ValueError, TypeError):
+        raise ConfigError(f"{key}: not a torch device: {short_repr(v)} (expected 'cpu', 'cuda' "
+                          "or 'cuda:<index>')") from None
+    if dev.type == "cuda" and not torch.cuda.is_available():
+        raise ConfigError(f"{key}: {str(dev)!r} requested but CUDA is not available")
+    return dev
+
+
+def _seed(key: str, v: Any) -> int:
+    # the range torch.Generator.manual_seed accepts
+    if (not isinstance(v, numbers.Integral) or isinstance(v, bool)
+            or not -(2**63) <= v < 2**64):
+        raise ConfigError(f"{key}: expected an integer seed in [-2**63, 2**64), got "
+                          f"{short_repr(v)}")
+    return int(v)
 
 
 def make_env_from_cfg(
@@ -63,25 +115,45 @@ def make_env_from_cfg(
     allow_idle: bool = False,
     log_schedule: bool | None = None,
 ) -> HRCSchedulingEnv:
-    """Build the env of a composed config; keyword arguments override ``cfg.env`` values."""
-    env_cfg: Mapping[str, Any] = _plain(cfg.get("env"))
-    scen = _plain(cfg.scenario)
+    """Build the env of a composed config; keyword arguments override ``cfg.env`` values.
+
+    Every value is validated before anything is allocated: a bad one raises
+    :class:`~hrc_torchrl.assembly.ConfigError` (or ``AssemblyError``) naming the key.
+    """
+    env_cfg: Mapping[str, Any] = _plain(cfg.get("env"), "env")
+    scen = _plain(cfg.get("scenario"), "scenario")
     assembly = assembly_from_cfg(cfg)
-    device = device or env_cfg.get("device", "cpu")
+    n = _positive_int("num_envs", num_envs) if num_envs is not None else \
+        _positive_int("env.num_envs", env_cfg.get("num_envs", 1))
+    iterations = _positive_int("scenario.iterations", scen.get("iterations", 1))
+    dev = _device("device", device) if device else _device("env.device",
+                                                           env_cfg.get("device", "cpu"))
+    obs_mode = env_cfg.get("obs_mode", "paper")
+    if not isinstance(obs_mode, str) or obs_mode not in OBS_MODES:
+        raise ConfigError(f"env.obs_mode: expected one of {list(OBS_MODES)}, got "
+                          f"{short_repr(obs_mode)}")
+    log = _bool("log_schedule", log_schedule) if log_schedule is not None else \
+        _bool("env.log_schedule", env_cfg.get("log_schedule", False))
+    allow_idle = _bool("allow_idle", allow_idle)
+    if seed is None:
+        seed = cfg.get("seed", 0)
+    seed = None if seed is None else _seed("seed", seed)  # None: a random seed
+    stress = StressConfig.from_cfg(scen.get("stress"))
+    reward = RewardConfig.from_cfg(_plain(cfg.get("reward"), "reward"))
+    entries = n * iterations * assembly.num_tasks
+    if log:
+        entries = max(entries, n * (iterations * (assembly.num_tasks
+                                                  + stress.max_consecutive_rests) + 1) * 5)
+    if entries > MAX_ENV_ENTRIES:
+        raise ConfigError(
+            f"num_envs={n} x scenario.iterations={iterations} x {assembly.num_tasks} tasks needs "
+            f"{entries:.3g} state entries, more than {MAX_ENV_ENTRIES} (2**31); use fewer "
+            "parallel envs (env.num_envs, train.eval_episodes, ...) or fewer iterations")
     model = operator_model or make_operator_model(assembly, scen.get("operator_model", {}),
-                                                  device=device)
+                                                  device=dev)
     return HRCSchedulingEnv(
-        assembly, model,
-        num_envs=num_envs if num_envs is not None else env_cfg.get("num_envs", 1),
-        iterations=scen.get("iterations", 1),
-        stress=StressConfig.from_cfg(scen.get("stress")),
-        reward=RewardConfig.from_cfg(_plain(cfg.get("reward"))),
-        obs_mode=env_cfg.get("obs_mode", "paper"),
-        allow_idle=allow_idle,
-        log_schedule=env_cfg.get("log_schedule", False) if log_schedule is None else log_schedule,
-        device=device,
-        seed=seed if seed is not None else cfg.get("seed", 0),
-    )
+        assembly, model, num_envs=n, iterations=iterations, stress=stress, reward=reward,
+        obs_mode=obs_mode, allow_idle=allow_idle, log_schedule=log, device=dev, seed=seed)
 
 
 def make_env(

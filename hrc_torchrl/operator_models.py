@@ -25,7 +25,7 @@ from typing import Any
 
 import torch
 
-from hrc_torchrl.assembly import Assembly, ConfigError, check_number
+from hrc_torchrl.assembly import MAX_MINUTES, Assembly, ConfigError, check_number, short_repr
 
 
 class OperatorTimeModel:
@@ -171,31 +171,41 @@ MODEL_KINDS = ("gaussian", "bimodal", "lognormal")
 
 def make_operator_model(assembly: Assembly, cfg: Mapping[str, Any],
                         device="cpu") -> OperatorTimeModel:
-    """Build and validate a model from its config block (``scenario.operator_model``)."""
+    """Build and validate a model from its config block (``scenario.operator_model``).
+
+    Spreads and shifts are bounded by ``MAX_MINUTES`` so that every sample stays finite in float32.
+    """
+    if not isinstance(cfg, Mapping):
+        raise ConfigError(f"operator_model: expected a mapping with a 'kind', got "
+                          f"{short_repr(cfg)}")
     kind = cfg.get("kind")
-    if kind not in MODEL_KINDS:
-        raise ConfigError(f"operator_model.kind: expected one of {list(MODEL_KINDS)}, got {kind!r}")
+    if not isinstance(kind, str) or kind not in MODEL_KINDS:
+        raise ConfigError(f"operator_model.kind: expected one of {list(MODEL_KINDS)}, got "
+                          f"{short_repr(kind)}")
     if kind == "lognormal":
         return LognormalTimeModel(assembly, device=device)
-    sigma = check_number("operator_model.sigma", cfg.get("sigma"), nonneg=True)
+    sigma = check_number("operator_model.sigma", cfg.get("sigma"), nonneg=True,
+                         maximum=MAX_MINUTES)
     mode = cfg.get("sigma_mode", "absolute")
-    if mode not in ("absolute", "relative"):
-        raise ConfigError(f"operator_model.sigma_mode: expected 'absolute' or 'relative', got {mode!r}")
+    if not isinstance(mode, str) or mode not in ("absolute", "relative"):
+        raise ConfigError(f"operator_model.sigma_mode: expected 'absolute' or 'relative', got "
+                          f"{short_repr(mode)}")
     trunc = check_number("operator_model.truncate_frac", cfg.get("truncate_frac", 0.1), unit=True)
     if kind == "gaussian":
         return GaussianTimeModel(assembly, sigma, mode, trunc, device=device)
     task = cfg.get("mixture_task")
     if not isinstance(task, int) or isinstance(task, bool):
-        raise ConfigError(f"operator_model.mixture_task: expected a task id, got {task!r}")
+        raise ConfigError(f"operator_model.mixture_task: expected a task id, got "
+                          f"{short_repr(task)}")
     if task not in assembly.task_ids:
-        raise ConfigError(f"operator_model.mixture_task: unknown task id {task}; known ids: "
-                          f"{list(assembly.task_ids)}")
+        raise ConfigError(f"operator_model.mixture_task: unknown task id {short_repr(task)}; "
+                          f"known ids: {list(assembly.task_ids)}")
     return BimodalTimeModel(
         assembly, sigma,
         mixture_task=task,
         mixture_prob=check_number("operator_model.mixture_prob", cfg.get("mixture_prob"), unit=True),
         mixture_shift=check_number("operator_model.mixture_shift", cfg.get("mixture_shift"),
-                                   nonneg=True),
+                                   nonneg=True, maximum=MAX_MINUTES),
         mixture_sigma=check_number("operator_model.mixture_sigma", cfg.get("mixture_sigma"),
-                                   nonneg=True),
+                                   nonneg=True, maximum=MAX_MINUTES),
         sigma_mode=mode, truncate_frac=trunc, device=device)

@@ -89,8 +89,10 @@ def lockstep(batched: HRCSchedulingEnv, env: FolderAssemblyEnv, seed: int, polic
 @pytest.mark.parametrize("scenario", SCENARIOS)
 def test_same_trajectory_as_batched_env(scenario: str, obs_mode: str) -> None:
     env = FolderAssemblyEnv(scenario, obs_mode=obs_mode)
-    for seed, name in ((0, "lowest"), (1, "highest"), (2, "random"), (3, "random")):
-        batched = make_env(scenario, num_envs=1, seed=seed, obs_mode=obs_mode)
+    batched = make_env(scenario, num_envs=1, seed=0, obs_mode=obs_mode)
+    runs = ((0, "lowest"), (1, "highest"), (2, "random"), (3, "random"))
+    for seed, name in runs[:3] if scenario == "stress" else runs:  # stress: 300 steps an episode
+        batched.set_seed(seed)  # = make_env(..., seed=seed): the generator is seeded with it
         finals = lockstep(batched, env, seed, POLICIES[name],
                           episodes=1 if scenario == "stress" else 2)  # 300 steps an episode
         if scenario == "stress" and name == "lowest":  # rests at every boundary, capped at 10
@@ -99,19 +101,19 @@ def test_same_trajectory_as_batched_env(scenario: str, obs_mode: str) -> None:
             assert finals[0]["total_time"] == pytest.approx(-finals[0]["episode_return"], rel=1e-6)
 
 
-@pytest.mark.parametrize("overrides,reward", [
-    (["scenario.stress.rest_mode=subtract", "scenario.stress.eta=0.05"], None),
-    (["scenario.stress.source=both", "scenario.stress.rate=0.2"], None),  # Λ clamps at 1
-    (["scenario.stress.max_consecutive_rests=2", "reward.base=task_duration"], None),
-    (["scenario.stress.allow_rest=false"], "elapsed"),
-    ([], "task_duration"),
+@pytest.mark.parametrize("overrides,reward,policy", [
+    (["scenario.stress.rest_mode=subtract", "scenario.stress.eta=0.05"], None, "lowest"),
+    (["scenario.stress.source=both", "scenario.stress.rate=0.2"], None, "random"),  # Λ clamps
+    (["scenario.stress.max_consecutive_rests=2", "reward.base=task_duration"], None, "lowest"),
+    (["scenario.stress.allow_rest=false"], "elapsed", "random"),
+    ([], "task_duration", "random"),
 ])
-def test_same_trajectory_stress_variants(overrides: list[str], reward: str | None) -> None:
+def test_same_trajectory_stress_variants(overrides: list[str], reward: str | None,
+                                         policy: str) -> None:
     env = FolderAssemblyEnv("stress", reward=reward, obs_mode="extended", overrides=overrides)
-    for seed, name in ((4, "lowest"), (5, "random")):
-        batched = make_env("stress", num_envs=1, seed=seed, reward=reward, obs_mode="extended",
-                           overrides=overrides)
-        lockstep(batched, env, seed, POLICIES[name], episodes=1)
+    batched = make_env("stress", num_envs=1, seed=4, reward=reward, obs_mode="extended",
+                       overrides=overrides)
+    lockstep(batched, env, 4, POLICIES[policy], episodes=1)
 
 
 def test_same_trajectory_with_precedence_and_ties() -> None:

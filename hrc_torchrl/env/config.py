@@ -10,16 +10,32 @@ from collections.abc import Mapping
 from dataclasses import dataclass
 from typing import Any
 
-from hrc_torchrl.assembly import ConfigError, check_number
+from hrc_torchrl.assembly import ConfigError, check_minutes, check_number, short_repr
 
 REWARD_KINDS = ("elapsed", "task_duration", "stress")
 OBS_MODES = ("paper", "extended")
+# Upper bounds that keep every float32 quantity of the simulator finite (see assembly.MAX_MINUTES).
+MAX_STRESS_RATE = 1e3  # per minute; Λ saturates at 1 within a millisecond of work at this rate
+MAX_CONSECUTIVE_RESTS = 10_000
+MAX_BETA = 1e6
 
 
 def _choice(where: str, value: Any, options: tuple[str, ...]) -> str:
-    if value not in options:
-        raise ConfigError(f"{where}: expected one of {list(options)}, got {value!r}")
+    if not isinstance(value, str) or value not in options:
+        raise ConfigError(f"{where}: expected one of {list(options)}, got {short_repr(value)}")
     return value
+
+
+def _mapping(where: str, cfg: Any) -> dict:
+    if cfg is None:
+        return {}
+    if not isinstance(cfg, Mapping):
+        raise ConfigError(f"{where}: expected a mapping of settings, got {short_repr(cfg)}")
+    cfg = dict(cfg)
+    bad = [k for k in cfg if not isinstance(k, str)]
+    if bad:
+        raise ConfigError(f"{where}: expected string keys, got {short_repr(bad)}")
+    return cfg
 
 
 @dataclass(frozen=True)
@@ -39,31 +55,35 @@ class StressConfig:
 
     @classmethod
     def from_cfg(cls, cfg: Mapping[str, Any] | None) -> StressConfig:
-        cfg = dict(cfg or {})
+        cfg = _mapping("scenario.stress", cfg)
         unknown = set(cfg) - set(cls.__dataclass_fields__)
         if unknown:
             raise ConfigError(f"scenario.stress: unknown key(s) {sorted(unknown)}; expected "
                               f"{sorted(cls.__dataclass_fields__)}")
         enabled = cfg.get("enabled", False)
         if not isinstance(enabled, bool):
-            raise ConfigError(f"scenario.stress.enabled: expected true/false, got {enabled!r}")
+            raise ConfigError(f"scenario.stress.enabled: expected true/false, got "
+                              f"{short_repr(enabled)}")
         allow_rest = cfg.get("allow_rest", True)
         if not isinstance(allow_rest, bool):
-            raise ConfigError(f"scenario.stress.allow_rest: expected true/false, got {allow_rest!r}")
+            raise ConfigError(f"scenario.stress.allow_rest: expected true/false, got "
+                              f"{short_repr(allow_rest)}")
         mcr = cfg.get("max_consecutive_rests", 10)
-        if not isinstance(mcr, int) or isinstance(mcr, bool) or mcr < 0:
-            raise ConfigError("scenario.stress.max_consecutive_rests: expected a non-negative "
-                              f"integer, got {mcr!r}")
+        if (not isinstance(mcr, int) or isinstance(mcr, bool)
+                or not 0 <= mcr <= MAX_CONSECUTIVE_RESTS):
+            raise ConfigError("scenario.stress.max_consecutive_rests: expected an integer in "
+                              f"[0, {MAX_CONSECUTIVE_RESTS}], got {short_repr(mcr)}")
         return cls(
             enabled=enabled,
-            rate=check_number("scenario.stress.rate", cfg.get("rate", 0.02), positive=True),
+            rate=check_number("scenario.stress.rate", cfg.get("rate", 0.02), positive=True,
+                              maximum=MAX_STRESS_RATE),
             source=_choice("scenario.stress.source", cfg.get("source", "operator"),
                            ("operator", "both")),
             rest_mode=_choice("scenario.stress.rest_mode", cfg.get("rest_mode", "scale"),
                               ("scale", "subtract")),
             eta=check_number("scenario.stress.eta", cfg.get("eta", 0.1), positive=True, unit=True),
-            rest_minutes=check_number("scenario.stress.rest_minutes", cfg.get("rest_minutes", 1.0),
-                                      positive=True),
+            rest_minutes=check_minutes("scenario.stress.rest_minutes",
+                                       cfg.get("rest_minutes", 1.0)),
             threshold=check_number("scenario.stress.threshold", cfg.get("threshold", 0.6),
                                    unit=True),
             max_consecutive_rests=mcr,
@@ -87,7 +107,7 @@ class RewardConfig:
 
     @classmethod
     def from_cfg(cls, cfg: Mapping[str, Any] | None) -> RewardConfig:
-        cfg = dict(cfg or {})
+        cfg = _mapping("reward", cfg)
         unknown = set(cfg) - set(cls.__dataclass_fields__)
         if unknown:
             raise ConfigError(f"reward: unknown key(s) {sorted(unknown)}; expected "
@@ -95,6 +115,7 @@ class RewardConfig:
         return cls(
             kind=_choice("reward.kind", cfg.get("kind", "elapsed"), REWARD_KINDS),
             base=_choice("reward.base", cfg.get("base", "elapsed"), ("elapsed", "task_duration")),
-            beta=check_number("reward.beta", cfg.get("beta", 100.0), nonneg=True),
+            beta=check_number("reward.beta", cfg.get("beta", 100.0), nonneg=True,
+                              maximum=MAX_BETA),
             threshold=check_number("reward.threshold", cfg.get("threshold", 0.6), unit=True),
         )

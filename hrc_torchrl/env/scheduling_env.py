@@ -50,8 +50,11 @@ class HRCSchedulingEnv(EnvBase):
     ============== ======== ============================================================
 
     ``obs_mode="extended"`` appends: elapsed minutes of each agent's task in progress (2), minutes
-    since the iteration started (1), iteration index / I (1), 1 at an iteration boundary (1).
-    The operator's sampled durations are never observed.
+    since the iteration started (1; at a boundary: minutes rested since the previous folder ended),
+    iteration index / I (1), 1 at an iteration boundary (1).
+    The operator's sampled durations are not part of the observation. Note that with stress
+    enabled Λ jumps by λΔ when an operator task is assigned (SPEC §4, eq. 1), so Δ can be read
+    off the stress field, and ``reward=task_duration`` reveals Δ in the reward.
 
     Other outputs: ``"action_mask"`` bool ``[N, T+1]`` (valid actions; at a terminal state only
     action 0 is set: a placeholder no-op that leaves the env frozen with reward 0, so a batch whose

@@ -5,6 +5,8 @@ A checkpoint is one ``torch.save`` file (``last.pt`` during training, ``final.pt
 resolved training config, the actor and loss (online + target) parameters, the optimizer, the
 counters, the RNG states and optionally the replay buffer. Writes go to a temporary file in the
 same directory followed by ``os.replace``, so a kill mid-write never leaves a corrupt file.
+Reads unpickle with ``weights_only=True`` (tensors, containers, numpy RNG arrays only), so a
+hostile ``.pt`` file cannot run code; everything else about the file is validated before use.
 """
 
 from __future__ import annotations
@@ -14,8 +16,9 @@ import tempfile
 from pathlib import Path
 from typing import Any
 
+import numpy as np
 import torch
-from omegaconf import DictConfig, OmegaConf
+from omegaconf import DictConfig, ListConfig, OmegaConf
 
 from hrc_torchrl.assembly import ConfigError
 
@@ -26,6 +29,12 @@ REQUIRED_KEYS = ("format", "obs_dim", "num_actions", "obs_mode", "config", "acto
 
 class CheckpointError(ValueError):
     """A checkpoint is missing, unreadable, or does not fit the run; the message says which."""
+
+
+# What a checkpoint holds besides tensors and plain containers: numpy's RNG state (an ndarray of
+# uint32) from ``np.random.get_state()``. Nothing else may be unpickled.
+_SAFE_GLOBALS = [np._core.multiarray._reconstruct, np.ndarray, np.dtype,
+                 type(np.dtype(np.uint32))]
 
 
 def atomic_torch_save(obj: Any, path: str | Path) -> None:
@@ -68,17 +77,42 @@ def read_checkpoint(path: str | Path, map_location: str | torch.device = "cpu",
     """Load and structurally validate a checkpoint; raise :class:`CheckpointError` otherwise."""
     p = resolve_checkpoint_path(path, prefer)
     try:
-        ckpt = torch.load(p, map_location=map_location, weights_only=False)
-    except Exception as exc:  # truncated, not a torch file, ...
+        with torch.serialization.safe_globals(_SAFE_GLOBALS):
+            ckpt = torch.load(p, map_location=map_location, weights_only=True)
+    except Exception as exc:  # truncated, not a torch file, foreign pickled objects, ...
+        first = str(exc).strip().splitlines()[-1] if str(exc).strip() else ""
         raise CheckpointError(f"checkpoint {str(p)!r} is unreadable ({type(exc).__name__}: "
-                              f"{exc}); is it truncated or not a hrc_torchrl checkpoint?") from None
+                              f"{first[:300]}); is it truncated or not a hrc_torchrl "
+                              "checkpoint?") from None
     if not isinstance(ckpt, dict) or ckpt.get("format") != FORMAT:
         raise CheckpointError(f"checkpoint {str(p)!r} is not a {FORMAT} checkpoint")
     missing = [k for k in REQUIRED_KEYS if k not in ckpt]
     if missing:
         raise CheckpointError(f"checkpoint {str(p)!r} lacks {missing}")
+    _check_structure(ckpt, str(p))
     ckpt["path"] = str(p)
     return ckpt
+
+
+def _check_structure(ckpt: dict[str, Any], where: str) -> None:
+    """Types of the header and of the state blocks, so later code fails here, not deep inside."""
+    for key in ("obs_dim", "num_actions"):
+        v = ckpt[key]
+        if not isinstance(v, int) or isinstance(v, bool) or v < 1:
+            raise CheckpointError(f"checkpoint {where!r}: {key} is {v!r}, expected a positive "
+                                  "integer")
+    for key in ("config", "actor", "loss", "optim", "counters", "rng"):
+        if not isinstance(ckpt[key], dict):
+            raise CheckpointError(f"checkpoint {where!r}: {key} is a {type(ckpt[key]).__name__}, "
+                                  "expected a mapping")
+    for key in ("actor", "loss"):
+        bad = [k for k, v in ckpt[key].items() if not isinstance(v, torch.Tensor)]
+        if bad:
+            raise CheckpointError(f"checkpoint {where!r}: {key} entries {bad[:5]} are not tensors")
+    frames = ckpt["counters"].get("frames")
+    if not isinstance(frames, int) or isinstance(frames, bool) or frames < 0:
+        raise CheckpointError(f"checkpoint {where!r}: counters.frames is {frames!r}, expected a "
+                              "non-negative integer")
 
 
 def check_compatible(ckpt: dict[str, Any], obs_dim: int, num_actions: int) -> None:
@@ -89,6 +123,15 @@ def check_compatible(ckpt: dict[str, Any], obs_dim: int, num_actions: int) -> No
             f"{ckpt['num_actions']} actions (obs_mode={ckpt['obs_mode']!r}), but this env has "
             f"observation size {obs_dim} and {num_actions} actions; use the same assembly and "
             "env.obs_mode")
+    # the header must also describe the weights: first layer [hidden, obs_dim], last [A, hidden]
+    weights = [v for k, v in ckpt["actor"].items() if k.endswith("weight") and v.dim() == 2]
+    if not weights or weights[0].shape[1] != obs_dim or weights[-1].shape[0] != num_actions:
+        shapes = [tuple(w.shape) for w in weights]
+        raise CheckpointError(
+            f"checkpoint {ckpt['path']!r}: the network's weight shapes {shapes} do not fit "
+            f"observation size {obs_dim} and {num_actions} actions (its header says "
+            f"obs_dim={ckpt['obs_dim']}, num_actions={ckpt['num_actions']}); the file is "
+            "inconsistent or was not written by hrc_torchrl")
 
 
 def load_policy(path: str | Path, device: str | torch.device = "cpu"):
@@ -119,10 +162,34 @@ def config_of(ckpt: dict[str, Any]) -> DictConfig:
 
 
 def validate_resume(ckpt: dict[str, Any], cfg: DictConfig) -> None:
-    """A resumed run must be the same problem: scenario, assembly size and obs layout."""
-    old = config_of(ckpt)
-    for key in ("scenario.name", "env.obs_mode", "reward.kind"):
+    """A resumed run must be the same problem (scenario, assembly, obs layout, reward) and the
+    same network (its weights are loaded as they are)."""
+    try:
+        old = config_of(ckpt)
+    except Exception as exc:
+        raise CheckpointError(f"checkpoint {ckpt['path']!r}: its config is unusable "
+                              f"({type(exc).__name__}: {exc})") from None
+    for key in ("scenario.name", "env.obs_mode", "reward.kind", "env.assembly_file", "assembly",
+                "network.num_cells", "network.activation"):
         a, b = OmegaConf.select(old, key), OmegaConf.select(cfg, key)
+        if isinstance(a, DictConfig | ListConfig):
+            a = OmegaConf.to_container(a, resolve=True)
+        if isinstance(b, DictConfig | ListConfig):
+            b = OmegaConf.to_container(b, resolve=True)
         if a != b:
-            raise ConfigError(f"resume: checkpoint {ckpt['path']!r} has {key}={a!r} but this run "
-                              f"has {key}={b!r}")
+            where, a, b = _first_difference(key, a, b)
+            raise ConfigError(f"resume: checkpoint {ckpt['path']!r} has {where}={a!r} but this "
+                              f"run has {where}={b!r}")
+
+
+def _first_difference(key: str, a: Any, b: Any) -> tuple[str, Any, Any]:
+    """The first leaf where two config values differ: (dotted key, old value, new value)."""
+    if isinstance(a, dict) and isinstance(b, dict):
+        for k in sorted(set(a) | set(b), key=str):
+            if a.get(k) != b.get(k):
+                return _first_difference(f"{key}.{k}", a.get(k), b.get(k))
+    if isinstance(a, list) and isinstance(b, list) and len(a) == len(b):
+        for i, (x, y) in enumerate(zip(a, b, strict=True)):
+            if x != y:
+                return _first_difference(f"{key}[{i}]", x, y)
+    return key, a, b
