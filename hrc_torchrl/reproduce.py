@@ -57,7 +57,7 @@ def evaluate_run(run_dir: Path, out_dir: Path, scenario: str, episodes: int,
     from hrc_torchrl.factory import compose_config
 
     ovs = [f"scenario={scenario}", f"episodes={episodes}",
-           f"checkpoint={run_dir / 'checkpoints' / 'final.pt'}", *extra]
+           f"checkpoint={run_dir / 'checkpoints' / 'best.pt'}", "logger=none", *extra]
     if schedulers:
         ovs.append(f"schedulers=[{','.join(schedulers)}]")
     cfg = compose_config(ovs, config_name="evaluate")

@@ -103,13 +103,14 @@ def greedy_eval(actor, eval_env, times: torch.Tensor, threshold: float) -> dict[
     eval_env.operator_model = OperatorTimeBank(eval_env.assembly, times, device=eval_env.device)
     ep = run_to_termination(eval_env, actor)
     tt = ep["total_time"].double()
-    steps = ep["num_steps"].clamp(min=1).double()
+    steps = ep["num_steps"].sum().clamp(min=1).double()
     return {
         "eval_total_time_mean": float(tt.mean()),
         "eval_total_time_p95": float(torch.quantile(tt, 0.95)),
         "eval_return_mean": float(ep["episode_return"].double().mean()),
         "eval_final_stress_mean": float(ep["iteration_stress"][:, -1].double().mean()),
-        "eval_steps_above_share": float((ep["steps_above_threshold"] / steps).mean()),
+        # pooled over all decision steps, as in hrc_torchrl.evaluation.report
+        "eval_steps_above_share": float(ep["steps_above_threshold"].sum() / steps),
         "eval_rests_mean": float(ep["num_rests"].double().mean()),
     }
 
@@ -228,8 +229,8 @@ def train(cfg: DictConfig, run_dir: str | Path) -> dict[str, Any]:
                 ep = batch["next", "episode"][done]
                 recent_tt = (recent_tt + ep["total_time"].tolist())[-200:]
                 recent_ret = (recent_ret + ep["episode_return"].tolist())[-200:]
-                share = (ep["steps_above_threshold"] / ep["num_steps"].clamp(min=1)).tolist()
-                recent_above = (recent_above + share)[-200:]
+                share = float(ep["steps_above_threshold"].sum() / ep["num_steps"].sum().clamp(min=1))
+                recent_above = (recent_above + [share])[-200:]
             buffer.extend(batch.select(*BUFFER_KEYS).reshape(-1))
 
             # ---- gradient updates
@@ -247,7 +248,7 @@ def train(cfg: DictConfig, run_dir: str | Path) -> dict[str, Any]:
                 if not torch.isfinite(loss):
                     path = save("last.pt", with_buffer=False)
                     raise FloatingPointError(
-                        f"non-finite loss ({float(loss)}) at frame {counters['frames']} (update "
+                        f"non-finite loss ({float(loss.detach())}) at frame {counters['frames']} (update "
                         f"{counters['updates']}); last finite state saved to {path}")
                 optim.zero_grad(set_to_none=True)
                 loss.backward()

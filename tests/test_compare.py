@@ -185,5 +185,20 @@ def test_evaluation_logs_table_and_figures_to_offline_wandb(eval_runs: list[Path
               (runs[0] / "files" / "media" / "images" / "figures").glob("*.png")}
     assert images == {"boxplot_total_time", "gantt_static"}
     record = b"".join(p.read_bytes() for p in runs[0].glob("run-*.wandb"))
-    for token in (b"eval", b"high_variance", b"summary_table", b"eval_seed"):
+    # run name (scenario, eval seed), the table key and the full config
+    for token in (b"high_variance-eval-e10001-", b"summary_table", b"static_saa"):
         assert token in record
+
+
+def test_evaluation_logger_config_is_validated() -> None:
+    from hrc_torchrl.assembly import ConfigError
+    from hrc_torchrl.evaluate import validate
+
+    with pytest.raises(ConfigError, match="logger.backend: expected one of"):
+        validate(compose_config(["logger.backend=tensorboard"], config_name="evaluate"))
+    with pytest.raises(ConfigError, match="logger.mode: expected offline, online or disabled"):
+        validate(compose_config(["logger.mode=shared"], config_name="evaluate"))
+    cfg = compose_config(["scenario=stress"], config_name="evaluate")
+    assert (cfg.logger.backend, cfg.logger.mode, cfg.logger.job_type) == ("wandb", "offline", "eval")
+    assert cfg.logger.group == "stress" and list(cfg.logger.tags) == ["eval", "stress", "stress"]
+    assert compose_config(["logger=none"], config_name="evaluate").logger.backend == "none"
