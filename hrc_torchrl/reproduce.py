@@ -56,8 +56,13 @@ def evaluate_run(run_dir: Path, out_dir: Path, scenario: str, episodes: int,
     from hrc_torchrl.evaluate import _load_policy, evaluate
     from hrc_torchrl.factory import compose_config
 
-    ovs = [f"scenario={scenario}", f"episodes={episodes}",
-           f"checkpoint={run_dir / 'checkpoints' / 'best.pt'}", "logger=none", *extra]
+    # the policy with the best greedy return on the training run's validation folders
+    # (train.eval_seed, disjoint from the evaluation folders); the last policy if none was kept
+    ckpt = run_dir / "checkpoints" / "best.pt"
+    if not ckpt.is_file():
+        ckpt = run_dir / "checkpoints" / "final.pt"
+    ovs = [f"scenario={scenario}", f"episodes={episodes}", f"checkpoint={ckpt}", "logger=none",
+           *extra]
     if schedulers:
         ovs.append(f"schedulers=[{','.join(schedulers)}]")
     cfg = compose_config(ovs, config_name="evaluate")
@@ -152,6 +157,10 @@ def write_report(out: Path, work: Path, evals: dict[str, list[dict]],
              "- wall time: " + ", ".join(f"{k} {v / 60:.1f} min" for k, v in wall.items()),
              f"- raw outputs: `{work}` (training run dirs with metrics.csv / checkpoints, "
              "evaluation dirs with results.json / episodes.csv)", "",
+             "- `rl` is each training run's `checkpoints/best.pt`: the greedy policy with the best "
+             "return on that run's validation folders (`train.eval_seed`, evaluated every "
+             "`train.eval_every_frames` frames), which are disjoint from the evaluation folders "
+             "used here", "",
              "All times in minutes. Tables show the first seed's evaluation (every scheduler); "
              "the `rl` line across seeds is below each table.", ""]
     lines += claims_text(evals)
