@@ -27,12 +27,27 @@ def _group_choices(group: str) -> list[str]:
 
 
 def compose_config(overrides: list[str] | None = None, config_name: str = "config") -> DictConfig:
-    """Compose ``conf/<config_name>.yaml`` with Hydra overrides, outside a Hydra app."""
+    """Compose ``conf/<config_name>.yaml`` with Hydra overrides, outside a Hydra app.
+
+    An unknown scenario/reward/assembly, or an override that is not valid Hydra syntax, raises
+    :class:`ConfigError` naming the override; unknown keys and groups raise Hydra's own
+    ``ConfigCompositionException`` / ``MissingConfigException`` (which name them).
+    """
     from hydra import compose, initialize_config_dir
     from hydra.core.global_hydra import GlobalHydra
+    from hydra.core.override_parser.overrides_parser import OverridesParser
+    from hydra.errors import OverrideParseException
 
     overrides = list(overrides or [])
+    parser = OverridesParser.create()
     for ov in overrides:
+        if not isinstance(ov, str):
+            raise ConfigError(f"override {short_repr(ov)}: expected a string 'key=value'")
+        try:
+            parser.parse_overrides([ov])
+        except OverrideParseException as exc:
+            raise ConfigError(f"override {ov!r} is not valid Hydra syntax: "
+                              f"{str(exc).splitlines()[0]}") from None
         key, _, value = ov.partition("=")
         group = key.lstrip("+~")
         if group in ("scenario", "reward", "assembly") and value not in _group_choices(group):

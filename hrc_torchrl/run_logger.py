@@ -74,8 +74,18 @@ class RunLogger:
             return 0
         with open(csv_path, newline="") as f:
             reader = csv.DictReader(f)
-            rows = [r for r in reader if r.get("frames") and int(float(r["frames"])) <= frames]
             fieldnames = reader.fieldnames or list(METRIC_COLUMNS)
+            rows, last = [], -1
+            for r in reader:
+                # a torn or garbled row (power loss, full disk) ends the trusted part of the file
+                try:
+                    fr = int(float(r.get("frames") or "nan"))
+                except (ValueError, OverflowError):
+                    break
+                if fr <= last or fr > frames or None in r.values():
+                    break
+                rows.append(r)
+                last = fr
         tmp = csv_path.with_suffix(".csv.tmp")
         with open(tmp, "w", newline="") as f:
             w = csv.DictWriter(f, fieldnames=fieldnames, extrasaction="ignore")

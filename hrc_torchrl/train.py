@@ -17,6 +17,7 @@ import json
 import math
 import random
 import signal
+import sys
 import time
 from pathlib import Path
 from typing import Any
@@ -28,10 +29,12 @@ from omegaconf import DictConfig, OmegaConf
 from torchrl.collectors import Collector
 from torchrl.data import LazyTensorStorage, TensorDictReplayBuffer
 
-from hrc_torchrl.assembly import ConfigError, check_number, default_conf_dir
+from hrc_torchrl.assembly import AssemblyError, ConfigError, check_number, default_conf_dir
+from hrc_torchrl.evaluation.io import write_json
 from hrc_torchrl.factory import make_env_from_cfg
 from hrc_torchrl.learners.checkpoint import (
     FORMAT,
+    CheckpointError,
     atomic_torch_save,
     check_compatible,
     read_checkpoint,
@@ -47,37 +50,95 @@ BUFFER_KEYS = ("observation", "action_mask", "action", ("next", "observation"),
                ("next", "terminated"))
 
 
+MAX_FRAMES_PER_ITEM = 10**8  # caps on sizes that would otherwise allocate without bound
+
+
 def validate_train_cfg(cfg: DictConfig) -> None:
-    """Fail before any training starts, naming the bad key and value."""
-    def positive_int(key: str) -> int:
-        v = OmegaConf.select(cfg, key)
-        if not isinstance(v, int) or isinstance(v, bool) or v < 1:
-            raise ConfigError(f"{key}: expected a positive integer, got {v!r}")
+    """Fail before anything is written or allocated, naming the bad key and value."""
+    from hrc_torchrl.learners.dqn import ACTIVATIONS, LOSS_FUNCTIONS
+
+    def get(key: str) -> Any:
+        return OmegaConf.select(cfg, key)
+
+    def integer(key: str, lo: int, hi: int = MAX_FRAMES_PER_ITEM) -> int:
+        v = get(key)
+        if not isinstance(v, int) or isinstance(v, bool) or not lo <= v <= hi:
+            raise ConfigError(f"{key}: expected an integer in [{lo}, {hi}], got {v!r}")
         return v
 
-    check_number("optim.lr", cfg.optim.lr, positive=True)
-    check_number("optim.updates_per_frame", cfg.optim.updates_per_frame, nonneg=True)
-    if cfg.optim.max_grad_norm is not None:
-        check_number("optim.max_grad_norm", cfg.optim.max_grad_norm, positive=True)
-    check_number("loss.gamma", cfg.loss.gamma, unit=True)
-    check_number("loss.tau", cfg.loss.tau, positive=True, unit=True)
-    for key in ("buffer.batch_size", "buffer.size", "collector.frames_per_batch",
-                "env.num_envs", "train.episodes", "train.eval_episodes",
-                "train.final_eval_episodes", "checkpointing.every_frames"):
-        positive_int(key)
+    def boolean(key: str) -> None:
+        if not isinstance(get(key), bool):
+            raise ConfigError(f"{key}: expected true or false, got {get(key)!r}")
+
+    def choice(key: str, options) -> None:
+        if get(key) not in options:
+            raise ConfigError(f"{key}: expected one of {list(options)}, got {get(key)!r}")
+
+    integer("seed", 0, 2**63 - 1)
+    check_number("optim.lr", get("optim.lr"), positive=True, maximum=10.0)
+    check_number("optim.updates_per_frame", get("optim.updates_per_frame"), nonneg=True,
+                 maximum=64.0)
+    if get("optim.max_grad_norm") is not None:
+        check_number("optim.max_grad_norm", get("optim.max_grad_norm"), positive=True)
+    check_number("loss.gamma", get("loss.gamma"), unit=True)
+    check_number("loss.tau", get("loss.tau"), positive=True, unit=True)
+    boolean("loss.double_dqn")
+    choice("loss.loss_function", LOSS_FUNCTIONS)
+    cells = get("network.num_cells")
+    if (not OmegaConf.is_list(cells) and not isinstance(cells, list)) or not cells or any(
+            not isinstance(c, int) or isinstance(c, bool) or not 1 <= c <= 65536 for c in cells):
+        raise ConfigError(f"network.num_cells: expected a non-empty list of positive integers, "
+                          f"got {cells!r}")
+    choice("network.activation", ACTIVATIONS)
+    size = integer("buffer.size", 1)
+    batch = integer("buffer.batch_size", 1)
+    fpb = integer("collector.frames_per_batch", 1)
+    integer("collector.init_random_frames", 0)
+    num_envs = integer("env.num_envs", 1, 2**24)
+    for key in ("train.episodes", "train.eval_episodes", "train.final_eval_episodes"):
+        integer(key, 1, 10**7)
+    integer("train.eval_every_frames", 0)
+    integer("train.eps_anneal_iterations", 0)
+    integer("train.eval_seed", 0, 2**63 - 1)
     for key in ("train.eps_init", "train.eps_end"):
-        check_number(key, OmegaConf.select(cfg, key), unit=True)
-    if cfg.collector.frames_per_batch % cfg.env.num_envs:
-        raise ConfigError(f"collector.frames_per_batch={cfg.collector.frames_per_batch} must be a "
-                          f"multiple of env.num_envs={cfg.env.num_envs}")
-    if cfg.buffer.batch_size > cfg.buffer.size:
-        raise ConfigError(f"buffer.batch_size={cfg.buffer.batch_size} exceeds buffer.size="
-                          f"{cfg.buffer.size}")
-    if cfg.train.eval_seed == cfg.seed:
-        raise ConfigError(f"train.eval_seed={cfg.train.eval_seed} equals seed={cfg.seed}; "
+        check_number(key, get(key), unit=True)
+    if get("train.num_threads") is not None:
+        integer("train.num_threads", 1, 1024)
+    boolean("train.progress_bar")
+    choice("logger.backend", ("wandb", "csv", "none"))
+    if get("logger.backend") == "wandb":
+        choice("logger.mode", ("offline", "online", "disabled"))
+    integer("logger.log_every_frames", 1)
+    integer("checkpointing.every_frames", 1)
+    boolean("checkpointing.save_buffer")
+    boolean("checkpointing.keep_best")
+    resume = get("resume")
+    if resume is not None and not isinstance(resume, str):
+        raise ConfigError(f"resume: expected a run directory or checkpoint path, got {resume!r}")
+    device = get("env.device")
+    if not isinstance(device, str) or not (device == "cpu" or device.startswith("cuda")):
+        raise ConfigError(f"env.device: expected 'cpu' or 'cuda[:N]', got {device!r}")
+    if device.startswith("cuda") and not torch.cuda.is_available():
+        raise ConfigError(f"env.device={device!r} but CUDA is not available")
+    if fpb % num_envs:
+        raise ConfigError(f"collector.frames_per_batch={fpb} must be a multiple of "
+                          f"env.num_envs={num_envs}")
+    if batch > size:
+        raise ConfigError(f"buffer.batch_size={batch} exceeds buffer.size={size}")
+    if get("train.eval_seed") == get("seed"):
+        raise ConfigError(f"train.eval_seed={get('train.eval_seed')} equals seed={get('seed')}; "
                           "evaluation folders must be disjoint from training")
-    if cfg.env.device.startswith("cuda") and not torch.cuda.is_available():
-        raise ConfigError(f"env.device={cfg.env.device!r} but CUDA is not available")
+
+
+def buffer_contents(buffer: TensorDictReplayBuffer):
+    """The stored transitions, oldest first (only the filled part, not the whole storage), so
+    that ``extend`` on an empty buffer restores the same contents and eviction order."""
+    n = len(buffer)
+    data = buffer.storage[:n]
+    if n == buffer.storage.max_size:
+        cursor = int(buffer._writer._cursor) % n
+        data = torch.cat([data[cursor:], data[:cursor]]) if cursor else data
+    return data.clone()
 
 
 def seed_everything(seed: int) -> None:
@@ -142,6 +203,8 @@ def train(cfg: DictConfig, run_dir: str | Path) -> dict[str, Any]:
     # nothing is written before the whole configuration has been validated
     ckpt_dir = run_dir / "checkpoints"
     ckpt_dir.mkdir(parents=True, exist_ok=True)
+    for stale in ckpt_dir.glob(".*.pt.*.tmp"):  # left by a kill during a checkpoint write
+        stale.unlink(missing_ok=True)
     resolved = OmegaConf.to_container(cfg, resolve=True)
     if ckpt is None:
         (run_dir / "config.yaml").write_text(OmegaConf.to_yaml(cfg, resolve=True))
@@ -167,7 +230,7 @@ def train(cfg: DictConfig, run_dir: str | Path) -> dict[str, Any]:
         counters.update(ckpt["counters"])
         set_rng_state(ckpt["rng"], env)
         if ckpt.get("buffer") is not None:
-            buffer.load_state_dict(ckpt["buffer"])
+            buffer.extend(ckpt["buffer"])
         RunLogger.truncate_after(run_dir / "metrics.csv", counters["frames"])
         RunLogger.truncate_after(run_dir / "timings.csv", counters["frames"])
         print(f"[hrc_torchrl] resumed from {ckpt['path']} at frame {counters['frames']}, "
@@ -189,7 +252,7 @@ def train(cfg: DictConfig, run_dir: str | Path) -> dict[str, Any]:
             "obs_mode": env.obs_mode, "num_tasks": env.T, "config": resolved,
             "actor": actor.state_dict(), "loss": loss_module.state_dict(),
             "optim": optim.state_dict(), "counters": dict(counters), "rng": rng_state(env),
-            "buffer": buffer.state_dict() if with_buffer and len(buffer) else None,
+            "buffer": buffer_contents(buffer) if with_buffer and len(buffer) else None,
         }
         path = ckpt_dir / name
         atomic_torch_save(state, path)
@@ -217,7 +280,9 @@ def train(cfg: DictConfig, run_dir: str | Path) -> dict[str, Any]:
         egreedy.eps.fill_(epsilon_at(counters["frames"], cfg.train.eps_init, cfg.train.eps_end,
                                      anneal_frames))
         t0 = time.perf_counter()
-        for batch in collector:
+        # a resumed run that had already reached its target goes straight to the final save
+        batches = collector if counters["episodes"] < target_episodes else ()
+        for batch in batches:
             # ---- collect & store
             t_collect = time.perf_counter() - t0
             n = batch.numel()
@@ -333,7 +398,7 @@ def train(cfg: DictConfig, run_dir: str | Path) -> dict[str, Any]:
     save("last.pt", with_buffer=bool(cfg.checkpointing.save_buffer))
     final_path = save("final.pt", with_buffer=False)
     summary = final_summary(actor, cfg, counters, final_path)
-    _atomic_json(run_dir / "eval_summary.json", summary)
+    write_json(run_dir / "eval_summary.json", summary)
     logger.log_summary({k: v for k, v in summary.items() if isinstance(v, (int, float))})
     logger.close()
     return summary
@@ -358,17 +423,15 @@ def _mean(xs: list[float]) -> float:
     return float(np.mean(xs)) if xs else math.nan
 
 
-def _atomic_json(path: Path, obj: Any) -> None:
-    tmp = path.with_suffix(path.suffix + ".tmp")
-    tmp.write_text(json.dumps(obj, indent=2))
-    tmp.replace(path)
-
-
 @hydra.main(config_path=str(default_conf_dir()), config_name="config", version_base="1.3")
 def main(cfg: DictConfig) -> float:
     from hydra.core.hydra_config import HydraConfig
 
-    summary = train(cfg, HydraConfig.get().runtime.output_dir)
+    try:
+        summary = train(cfg, HydraConfig.get().runtime.output_dir)
+    except (ConfigError, AssemblyError, CheckpointError) as exc:
+        print(f"error: {exc}", file=sys.stderr)
+        sys.exit(2)
     print(json.dumps(summary, indent=2))
     return summary["eval_total_time_mean"]  # the objective of Hydra sweepers (Optuna)
 

@@ -33,7 +33,7 @@ from typing import Any
 import pytest
 import torch
 import yaml
-from hypothesis import HealthCheck, given, settings
+from hypothesis import HealthCheck, event, given, settings
 from hypothesis import strategies as st
 from tensordict import TensorDict
 
@@ -109,6 +109,7 @@ def assert_names_field(msg: str, source: str = "assembly") -> None:
     m = re.match(re.escape(source) + FIELD_RE, msg)
     assert m, f"the message does not start with the field's path: {msg!r}"
     path = m.group("path") or ""
+    event(f"error at {re.sub(r'[0-9]+', 'k', path) or '<root>'}")
     if path == "" or re.fullmatch(r"\.tasks\[\d+\]", path):
         assert "unknown" in msg or "expected a mapping" in msg, msg
 
@@ -127,14 +128,18 @@ hostile = st.one_of(
                      "cobot", {"cobot": 1}]),
 )
 task_ids = st.one_of(st.integers(-1, 23), hostile)
+# a field value: a good time, a numeric edge case, or anything at all, in equal shares
+field_values = st.one_of(valid_times, numbers_hostile, hostile)
+WEIGHTED_FIELDS = ("cobot_time",) * 3 + ("operator_mean",) * 3 + ("operator_sd",) * 3 + (
+    "agents", "agents", "id", "operator_n")
 
 
 def mutate(d: dict[str, Any], data: st.DataObject) -> None:
     """One random mutation of an assembly dict, in place."""
-    kind = data.draw(st.sampled_from([
-        "task_set", "task_set", "task_set", "task_del", "task_extra", "task_replace", "top_set",
-        "top_del", "top_extra", "tasks_empty", "tasks_subset", "tasks_dup", "precedence",
-        "precedence_dag", "cycle"]), label="mutation")
+    kind = data.draw(st.sampled_from(
+        ["task_set"] * 6 + ["tasks_subset"] * 2 + ["precedence_dag"] * 2 + [
+            "task_del", "task_extra", "task_replace", "top_set", "top_del", "top_extra",
+            "tasks_empty", "tasks_dup", "precedence", "cycle"]), label="mutation")
     tasks = d.get("tasks")
     has_tasks = isinstance(tasks, list) and len(tasks) > 0
     if kind.startswith("task_") and not has_tasks:
@@ -142,8 +147,8 @@ def mutate(d: dict[str, Any], data: st.DataObject) -> None:
     if kind == "task_set":
         k = data.draw(st.integers(0, len(tasks) - 1), label="task")
         if isinstance(tasks[k], dict):
-            tasks[k][data.draw(st.sampled_from(TASK_FIELDS), label="field")] = \
-                data.draw(hostile, label="value")
+            tasks[k][data.draw(st.sampled_from(WEIGHTED_FIELDS), label="field")] = \
+                data.draw(field_values, label="value")
     elif kind == "task_del":
         k = data.draw(st.integers(0, len(tasks) - 1), label="task")
         if isinstance(tasks[k], dict):
@@ -201,7 +206,7 @@ def assert_env_runs(asm: Assembly, kind: str, seed: int) -> None:
 @given(data=st.data())
 def test_fuzzed_assembly_is_valid_or_fails_naming_the_field(data: st.DataObject) -> None:
     d = copy.deepcopy(BASE)
-    for _ in range(data.draw(st.integers(1, 3), label="n_mutations")):
+    for _ in range(data.draw(st.sampled_from([1, 1, 1, 2, 2, 3]), label="n_mutations")):
         mutate(d, data)
     with time_limit(20):
         try:
@@ -210,6 +215,7 @@ def test_fuzzed_assembly_is_valid_or_fails_naming_the_field(data: st.DataObject)
             assert_names_field(str(exc))
             return
         assert asm.num_tasks == len(d["tasks"])
+        event("valid assembly: env stepped")
         assert_env_runs(asm, data.draw(st.sampled_from(["gaussian", "lognormal"])),
                         data.draw(st.integers(0, 100)))
 
@@ -228,7 +234,7 @@ def test_specific_nasties_name_the_field() -> None:
         "mixed-type unknown keys (TypeError in sorted)": ({1: 2, "zz": 3}, "unknown top-level"),
         "int beyond float range (OverflowError)": (
             {"measured_sd_default": 10**400}, "measured_sd_default"),
-        "int beyond str conversion (ValueError)": (
+        "100k-character string (unbounded message)": (
             {"measured_sd_default": "x" * 10**5}, "measured_sd_default"),
         "time beyond float32 (inf in the env)": ({"tasks": [
             {"id": 1, "agents": ["cobot"], "cobot_time": 1e300}]}, "cobot_time"),
@@ -314,11 +320,13 @@ def test_fuzzed_yaml_is_valid_or_fails_naming_the_file_and_field(raw: bytes, see
             except AssemblyError as exc:
                 msg = str(exc)
                 if msg.startswith("assembly file"):
+                    event(msg.split(":")[0].replace(repr(str(path)), "<path>"))
                     assert repr(str(path)) in msg, msg
                     assert len(msg) < 2000
                 else:
                     assert_names_field(msg, source=str(path))
                 return
+            event("valid assembly: env stepped")
             assert_env_runs(asm, "gaussian", seed)
 
 
@@ -413,13 +421,13 @@ BAD_OVERRIDES = [
                          ids=[f"{s}:{o}" for o, s, _ in BAD_OVERRIDES])
 def test_bad_override_is_a_config_error_naming_the_key(overrides: str, stage: str,
                                                        fragment: str) -> None:
-    with pytest.raises((ConfigError, AssemblyError)) as info:
+    if stage == "compose":
+        with pytest.raises(ConfigError) as info:
+            compose_config(overrides.split())
+    else:
         cfg = compose_config(overrides.split())
-        if stage == "train":
-            validate_train_cfg(cfg)
-        elif stage == "env":
-            make_env_from_cfg(cfg, num_envs=None)
-    assert stage == "compose" or "compose" not in str(info.value)
+        with pytest.raises((ConfigError, AssemblyError)) as info:
+            validate_train_cfg(cfg) if stage == "train" else make_env_from_cfg(cfg)
     msg = str(info.value)
     assert fragment in msg, msg
     assert "\n" not in msg and len(msg) < 600, msg
@@ -439,8 +447,6 @@ UNVALIDATED_TRAIN_KEYS = [
 ]
 
 
-@pytest.mark.xfail(strict=True, reason="BUG: validate_train_cfg (hrc_torchrl/train.py) does not "
-                   "check this key, so the bad value fails late, unclearly, or after writing files")
 @pytest.mark.parametrize("override", UNVALIDATED_TRAIN_KEYS)
 def test_validate_train_cfg_checks_every_key(override: str) -> None:
     cfg = compose_config([override])
@@ -449,25 +455,31 @@ def test_validate_train_cfg_checks_every_key(override: str) -> None:
         validate_train_cfg(cfg)
 
 
+@pytest.mark.parametrize("override", ["optim.lr=[", "optim.lr=]", "optim.lr=${",
+                                      "optim.lr='abc"])
+def test_unparsable_override_is_a_config_error_naming_it(override: str) -> None:
+    with pytest.raises(ConfigError, match=re.escape(repr(override))):
+        compose_config([override])
+
+
+def test_override_with_extra_equals_is_a_string_value() -> None:
+    with pytest.raises(ConfigError, match="optim.lr"):
+        validate_train_cfg(compose_config(["optim.lr=1=2="]))  # Hydra reads the string '1=2='
+
+
 @pytest.mark.parametrize("override,exc_name,fragment", [
-    ("optim.lr=[", "OverrideParseException", "optim.lr"),
-    ("optim.lr=1=2=", None, None),  # Hydra accepts it as the string '1=2=' -> our ConfigError
     ("foo.bar=1", "ConfigCompositionException", "foo.bar"),
     ("optim=nope", "MissingConfigException", "optim/nope"),
 ])
-def test_syntactically_bad_overrides_fail_in_hydra(override: str, exc_name: str | None,
-                                                   fragment: str | None) -> None:
-    """Acceptable: Hydra's own exception, raised before any config exists, naming the override."""
+def test_syntactically_bad_overrides_fail_in_hydra(override: str, exc_name: str,
+                                                   fragment: str) -> None:
+    """Acceptable: Hydra's own exception, raised before any config exists, naming the key."""
     from hydra.errors import HydraException
 
-    if exc_name is None:
-        with pytest.raises(ConfigError, match="optim.lr"):
-            validate_train_cfg(compose_config([override]))
-        return
     with pytest.raises(HydraException) as info:
         compose_config([override])
     assert type(info.value).__name__ == exc_name
-    assert fragment in str(info.value) or fragment in repr(info.value.__cause__)
+    assert fragment in str(info.value)
 
 
 def _run_cli(module: str, tmp: Path, *overrides: str) -> subprocess.CompletedProcess:
@@ -500,11 +512,6 @@ def test_cli_bad_override_exits_nonzero_naming_the_key_and_writes_nothing(cli_re
         assert set(written) <= {".hydra", "train.log"}, (overrides, written)
 
 
-@pytest.mark.xfail(strict=True, reason="BUG: hrc_torchrl/train.py main() lets ConfigError "
-                   "propagate, so Hydra prints 'Error executing job' and a Python traceback; "
-                   "evaluate.py's main() catches (ConfigError, AssemblyError), prints one "
-                   "'error: ...' line and exits 2; train's main should do the same (and catch "
-                   "CheckpointError)")
 def test_cli_bad_override_prints_one_clear_line_without_traceback(cli_results) -> None:
     for overrides, key, proc, _ in cli_results:
         out = proc.stdout + proc.stderr
@@ -572,15 +579,14 @@ def test_bad_action_raises_clearly_and_changes_nothing(name: str) -> None:
     env, td = _stress_env_mid_episode()
     action = make_action(td)
     before = snapshot(env)
-    if action.device.type == "meta":  # a TensorDict on cpu cannot hold it: pass it unbatched
-        td = TensorDict({**{k: v for k, v in td.items()}, "action": action}, batch_size=[4])
-    elif action.shape[:1] == (4,):
-        td.set("action", action)
-    else:
-        td = TensorDict({**{k: v for k, v in td.items()}}, batch_size=[4])
-        td._tensordict["action"] = action  # bypass the batch-shape check of set()
     with pytest.raises(exc, match=match):
-        env.step(td)
+        if action.device.type == "meta":  # a cpu TensorDict cannot hold it: a device-less one can
+            env.step(TensorDict({**dict(td.items()), "action": action}, batch_size=[4]))
+        elif action.shape[:1] == (4,):
+            td.set("action", action)
+            env.step(td)
+        else:  # a TensorDict of batch [4] refuses it already; the env's own check is the same
+            env._check_action(action)
     assert_same_state(before, snapshot(env))
     # the env is not wedged: a valid action goes through
     td = td.exclude("action")

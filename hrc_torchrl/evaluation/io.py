@@ -18,6 +18,12 @@ from pathlib import Path
 from typing import IO, Any
 
 
+def _umask() -> int:
+    mask = os.umask(0)
+    os.umask(mask)
+    return mask
+
+
 def atomic_write(path: str | os.PathLike, write: Callable[[IO], None], *, binary: bool = False
                  ) -> Path:
     """Call ``write(f)`` on a temporary file next to ``path``, then atomically rename it onto
@@ -32,6 +38,7 @@ def atomic_write(path: str | os.PathLike, write: Callable[[IO], None], *, binary
             write(f)
             f.flush()
             os.fsync(f.fileno())
+        os.chmod(tmp, 0o666 & ~_umask())  # mkstemp creates 0600; give the usual permissions
         os.replace(tmp, path)
     except BaseException:
         try:

@@ -11,8 +11,6 @@ hostile ``.pt`` file cannot run code; everything else about the file is validate
 
 from __future__ import annotations
 
-import os
-import tempfile
 from pathlib import Path
 from typing import Any
 
@@ -39,19 +37,9 @@ _SAFE_GLOBALS = [np._core.multiarray._reconstruct, np.ndarray, np.dtype,
 
 def atomic_torch_save(obj: Any, path: str | Path) -> None:
     """``torch.save`` to ``path`` through a temp file + ``os.replace`` (atomic on POSIX)."""
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
-    try:
-        with os.fdopen(fd, "wb") as f:
-            torch.save(obj, f)
-            f.flush()
-            os.fsync(f.fileno())
-        os.replace(tmp, path)
-    except BaseException:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
-        raise
+    from hrc_torchrl.evaluation.io import atomic_write
+
+    atomic_write(path, lambda f: torch.save(obj, f), binary=True)
 
 
 def resolve_checkpoint_path(path: str | Path, prefer: tuple[str, ...] = ("last.pt", "final.pt")
