@@ -82,6 +82,22 @@ def _seed_summary(per_seed: list[dict], name: str, key: str) -> str:
     return f"{vals.mean():.3f} (seeds: {', '.join(f'{v:.3f}' for v in vals)})"
 
 
+def paired_vs(result: dict, name: str, base: str) -> dict:
+    """Paired difference ``name - base`` of total time over the evaluation's folders."""
+    import csv
+
+    from hrc_torchrl.evaluation.metrics import paired_difference
+
+    times: dict[str, dict[int, float]] = {name: {}, base: {}}
+    with open(Path(result["_dir"]) / "episodes.csv", newline="") as f:
+        for row in csv.DictReader(f):
+            if row["scheduler"] in times:
+                times[row["scheduler"]][int(row["episode"])] = float(row["total_time"])
+    eps = sorted(times[name])
+    return paired_difference(np.array([times[name][e] for e in eps]),
+                             np.array([times[base][e] for e in eps]), seed=0)
+
+
 def _delta(stats: dict, name: str) -> tuple[float, float, float]:
     d = stats[name]["vs_static"]
     return float(d["mean"]), float(d["ci_low"]), float(d["ci_high"])
@@ -118,6 +134,16 @@ def claims_text(evals: dict[str, list[dict]]) -> list[str]:
                 + f"; outliers RL {out_rl} vs static {out_st}. Beats static: "
                 f"**{'yes' if beats else 'no'}**; fewer outliers: **{'yes' if fewer else 'no'}**.",
                 ""]
+    for scen in ("high_variance", "bimodal"):
+        if scen not in evals or "dispatch" not in evals[scen][0]["stats"]:
+            continue
+        ds = [paired_vs(r, "rl", "dispatch") for r in evals[scen]]
+        verdict = ("RL is better" if all(d["ci_high"] < 0 for d in ds) else
+                   "dispatch is better" if all(d["ci_low"] > 0 for d in ds) else "no clear winner")
+        out += [f"**(beyond the paper) {scen}: RL vs the online `dispatch` rule.** Paired RL − "
+                "dispatch per seed: " + "; ".join(
+                    f"{d['mean']:+.3f} [{d['ci_low']:+.3f}, {d['ci_high']:+.3f}]" for d in ds)
+                + f". **{verdict}** (95% CI on every seed).", ""]
     if "stress" in evals:
         rows = evals["stress"]
         sh_rl = [r["stats"]["rl"]["steps_above_threshold"]["share"] for r in rows]
@@ -145,7 +171,8 @@ def claims_text(evals: dict[str, list[dict]]) -> list[str]:
 
 def write_report(out: Path, work: Path, evals: dict[str, list[dict]],
                  ablations: dict[str, dict[str, list[dict]]], seeds, command: str,
-                 wall: dict[str, float], eval_episodes: int) -> Path:
+                 wall: dict[str, float], eval_episodes: int,
+                 train_overrides: list[str] = ()) -> Path:
     fig_dir = out / "figures"
     fig_dir.mkdir(parents=True, exist_ok=True)
     lines = ["# Reproduction report", "",
@@ -157,6 +184,10 @@ def write_report(out: Path, work: Path, evals: dict[str, list[dict]],
              "- wall time: " + ", ".join(f"{k} {v / 60:.1f} min" for k, v in wall.items()),
              f"- raw outputs: `{work}` (training run dirs with metrics.csv / checkpoints, "
              "evaluation dirs with results.json / episodes.csv)", "",
+             "- training: the defaults of `conf/config.yaml` (SPEC Table II: 2×[32, ReLU], lr "
+             "1e-3, batch 128, replay 1e5, γ = 1, τ = 1e-3; 6000 episodes in setup 1, 500 in "
+             "setup 2; `optim.updates_per_frame=0.25`, `env.num_envs=32`, paper observation)"
+             + (f" with `{' '.join(train_overrides)}`" if train_overrides else ""),
              "- `rl` is each training run's `checkpoints/best.pt`: the greedy policy with the best "
              "return on that run's validation folders (`train.eval_seed`, evaluated every "
              "`train.eval_every_frames` frames), which are disjoint from the evaluation folders "
@@ -171,12 +202,11 @@ def write_report(out: Path, work: Path, evals: dict[str, list[dict]],
                   f"p95 {_seed_summary(rows, 'rl', 'p95')}.", ""]
         if scen != "stress" and "dispatch" in first["stats"]:
             for base in ("static_saa", "dispatch"):
-                ds = []
-                for r in rows:
-                    st = r["stats"]
-                    ds.append(_tt(st, "rl") - _tt(st, base))
-                lines.append(f"- RL − {base} (mean total time, per seed): "
-                             + ", ".join(f"{d:+.3f}" for d in ds))
+                ds = [paired_vs(r, "rl", base) for r in rows]
+                lines.append(f"- RL − {base}, paired over the same folders, mean [95% bootstrap "
+                             "CI] per seed: " + "; ".join(
+                                 f"{d['mean']:+.3f} [{d['ci_low']:+.3f}, {d['ci_high']:+.3f}]"
+                                 for d in ds))
             if "clairvoyant" in first["stats"]:
                 gaps = [r["stats"]["rl"]["vs_clairvoyant"] for r in rows]
                 lines.append("- RL gap to clairvoyant (per seed): " + ", ".join(
@@ -223,6 +253,8 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--no-ablations", action="store_true")
     p.add_argument("--train-override", action="append", default=[],
                    help="extra Hydra override for every training run (e.g. train.episodes=200)")
+    p.add_argument("--skip-train", action="store_true",
+                   help="reuse the training runs already in --work (re-evaluate, rewrite report)")
     args = p.parse_args(argv)
     unknown = [s for s in args.scenarios if s not in PAPER_SCENARIOS]
     if unknown:
@@ -233,18 +265,24 @@ def main(argv: list[str] | None = None) -> int:
     log = print
     wall: dict[str, float] = {}
     t0 = time.perf_counter()
-    wall["training"] = train_multirun(work, "train", args.scenarios, args.seeds,
-                                      args.train_override, args.jobs, log)
-    ablation_dirs = {}
-    if not args.no_ablations:
-        scen = [s for s in ABLATION_SCENARIOS if s in args.scenarios]
+    scen = [s for s in ABLATION_SCENARIOS if s in args.scenarios]
+    ablation_dirs = {name: scen for name in ABLATIONS} if scen and not args.no_ablations else {}
+    summary_path = work / "reproduce_summary.json"
+    if args.skip_train:
+        if not summary_path.is_file():
+            p.error(f"--skip-train: no earlier run in {work} ({summary_path.name} missing)")
+        earlier = json.loads(summary_path.read_text())
+        wall = {k: v for k, v in earlier["wall_s"].items() if "training" in k}
+        command = (f"{earlier['command']}` (training), report regenerated by `{command}")
+    else:
+        wall["training"] = train_multirun(work, "train", args.scenarios, args.seeds,
+                                          args.train_override, args.jobs, log)
         t1 = time.perf_counter()
-        for name, ovs in ABLATIONS.items():
-            if scen:
-                train_multirun(work, f"ablation_{name}", scen, args.seeds,
-                               ovs + args.train_override, args.jobs, log)
-                ablation_dirs[name] = scen
-        wall["ablation training"] = time.perf_counter() - t1
+        for name, scens in ablation_dirs.items():
+            train_multirun(work, f"ablation_{name}", scens, args.seeds,
+                           ABLATIONS[name] + args.train_override, args.jobs, log)
+        if ablation_dirs:
+            wall["ablation training"] = time.perf_counter() - t1
     t2 = time.perf_counter()
     evals: dict[str, list[dict]] = {}
     for scen in args.scenarios:
@@ -265,11 +303,12 @@ def main(argv: list[str] | None = None) -> int:
                                    ["output.figures=false"])
                 ablations.setdefault(name, {}).setdefault(scen, []).append(res)
     wall["evaluation"] = time.perf_counter() - t2
-    wall["total"] = time.perf_counter() - t0
+    wall["total"] = sum(wall.values()) if args.skip_train else time.perf_counter() - t0
     path = write_report(args.out, work, evals, ablations, args.seeds, command, wall,
-                        args.eval_episodes)
-    (work / "reproduce_summary.json").write_text(json.dumps(
-        {"wall_s": wall, "command": command, "report": str(path)}, indent=2))
+                        args.eval_episodes, args.train_override)
+    if not args.skip_train:
+        summary_path.write_text(json.dumps(
+            {"wall_s": wall, "command": command, "report": str(path)}, indent=2))
     log(f"report written to {path}")
     return 0
 
