@@ -19,13 +19,13 @@ import time
 
 STAGES = {
     "collection (env + policy)": [("collectors/_single.py", "iterator")],
-    "replay sampling": [("data/replay_buffers/replay_buffers.py", "sample")],
+    "replay sampling": [("replay_buffers/replay_buffers/tensordict.py", "sample")],
     "loss forward (DQNLoss)": [("objectives/dqn.py", "forward")],
     "backward": [("torch/_tensor.py", "backward")],
     "optimizer step (+ grad clip)": [("torch/optim/optimizer.py", "wrapper"),
                                      ("torch/nn/utils/clip_grad.py", "clip_grad_norm_")],
     "target update (SoftUpdate)": [("objectives/utils.py", "step")],
-    "replay extend": [("data/replay_buffers/replay_buffers.py", "extend")],
+    "replay extend": [("replay_buffers/replay_buffers/tensordict.py", "extend")],
     "validation evaluation": [("hrc_torchrl/train.py", "greedy_eval")],
     "checkpoint writes": [("hrc_torchrl/learners/checkpoint.py", "atomic_torch_save")],
     "logging (CSV, W&B)": [("hrc_torchrl/run_logger.py", "log")],

@@ -125,13 +125,16 @@ def check_compatible(ckpt: dict[str, Any], obs_dim: int, num_actions: int) -> No
 def load_policy(path: str | Path, device: str | torch.device = "cpu"):
     """The greedy actor of a trained checkpoint, and its resolved training config.
 
+    ``path`` is a ``.pt`` file or a run directory; for a directory the validation-selected
+    ``best.pt`` is used if present, else ``final.pt``, else ``last.pt``.
+
     Returns ``(actor, cfg)``: ``actor`` is a ``QValueActor`` (reads ``observation`` and
     ``action_mask``, writes ``action``); build the evaluation env with ``cfg.env.obs_mode``.
     """
     from hrc_torchrl.factory import make_env_from_cfg
     from hrc_torchrl.learners.dqn import make_qvalue_actor
 
-    ckpt = read_checkpoint(path, map_location=device, prefer=("final.pt", "last.pt"))
+    ckpt = read_checkpoint(path, map_location=device, prefer=("best.pt", "final.pt", "last.pt"))
     cfg = OmegaConf.create(ckpt["config"])
     probe = make_env_from_cfg(cfg, num_envs=1, seed=0, device=str(device))
     check_compatible(ckpt, probe.obs_dim, probe.A)
