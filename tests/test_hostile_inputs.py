@@ -726,8 +726,7 @@ def test_forged_header_that_does_not_match_the_weights(runs, tmp_path: Path) -> 
     """An extended-obs checkpoint whose header and config claim paper obs."""
     run = tmp_path / "forged"
     shutil.copytree(runs["extended"], run)
-    for name in ("last.pt", "final.pt"):
-        path = run / "checkpoints" / name
+    for path in sorted((run / "checkpoints").glob("*.pt")):  # last, final and best
         ckpt = torch.load(path, weights_only=False)
         ckpt["obs_dim"], ckpt["obs_mode"] = 70, "paper"
         ckpt["config"]["env"]["obs_mode"] = "paper"

@@ -132,6 +132,10 @@ class HRCSchedulingEnv(EnvBase):
         self.cobot_idx = torch.tensor(asm.cobot_tasks, dtype=torch.long, device=dev)
         self.op_idx = torch.tensor(asm.operator_tasks, dtype=torch.long, device=dev)
         self.Tc, self.To = len(asm.cobot_tasks), len(asm.operator_tasks)
+        self._cobot_times_obs = self.cobot_time[self.cobot_idx]  # constant observation field
+        eye = torch.eye(T, dtype=torch.float32, device=dev)
+        self._select_cobot = eye[:, self.cobot_idx].contiguous()  # [T, Tc]
+        self._select_op = eye[:, self.op_idx].contiguous()  # [T, To]
         # position of a busy task in the one-hot of each agent; index 0 = "none" (busy == -1)
         pos = torch.full((2, T + 1), -1, dtype=torch.long, device=dev)
         pos[0, 0], pos[1, 0] = self.Tc, self.To
@@ -339,10 +343,12 @@ class HRCSchedulingEnv(EnvBase):
             self.busy[fi, fa] = -1
             self.busy_end[fi, fa] = _INF
             self.waiting &= ~advancing.unsqueeze(1)
-            iter_done = advancing & self.done.all(-1)
+            iter_done = advancing & (self.done.sum(-1) == self.T)  # faster than .all(-1)
             if bool(iter_done.any()):
                 self._end_iteration(iter_done)
-        avail_mask = self._available() & self.feasible[self.agent]
+        avail = self._available()
+        is_cobot = (self.agent == COBOT).unsqueeze(-1)
+        avail_mask = avail & torch.where(is_cobot, self.feasible[COBOT], self.feasible[OPERATOR])
         live = ~self.terminated
         rest_ok = torch.zeros_like(live)
         if self.stress_cfg.rest_enabled:
@@ -352,7 +358,7 @@ class HRCSchedulingEnv(EnvBase):
             other = 1 - self.agent
             other_busy = self.busy[ar, other] >= 0
             other_can = ((self.busy[ar, other] < 0) & ~self.waiting[ar, other]
-                         & (self._available() & self.feasible[other]).any(-1))
+                         & (avail & self.feasible[other]).any(-1))
             rest_ok |= live & ~self.at_boundary & (other_busy | other_can)
         self.mask = torch.cat([(rest_ok | self.terminated).unsqueeze(-1),
                                avail_mask & live.unsqueeze(-1)], dim=-1)
@@ -426,14 +432,15 @@ class HRCSchedulingEnv(EnvBase):
     # ------------------------------------------------------------------ outputs
     def _observation(self) -> torch.Tensor:
         N, ar, f32 = self.num_envs, self._arange, torch.float32
-        done_c = self.done_by[:, COBOT, self.cobot_idx]
-        done_o = self.done_by[:, OPERATOR, self.op_idx]
+        # column selection as a matmul with a 0/1 matrix: cheaper than fancy indexing on CPU
+        done_c = self.done_by[:, COBOT].to(f32) @ self._select_cobot
+        done_o = self.done_by[:, OPERATOR].to(f32) @ self._select_op
         busy_c = torch.zeros(N, self.Tc + 1, dtype=f32, device=self.device)
         busy_c[ar, self._busy_pos[0, self.busy[:, COBOT] + 1]] = 1.0
         busy_o = torch.zeros(N, self.To + 1, dtype=f32, device=self.device)
         busy_o[ar, self._busy_pos[1, self.busy[:, OPERATOR] + 1]] = 1.0
-        parts = [done_c.to(f32), done_o.to(f32), busy_c, busy_o,
-                 self.cobot_time[self.cobot_idx].expand(N, self.Tc), self.stress.unsqueeze(-1),
+        parts = [done_c, done_o, busy_c, busy_o,
+                 self._cobot_times_obs.expand(N, self.Tc), self.stress.unsqueeze(-1),
                  torch.nn.functional.one_hot(self.agent, 2).to(f32)]
         if self.obs_mode == "extended":
             elapsed = torch.where(self.busy >= 0, self.clock.unsqueeze(-1) - self.busy_start,
@@ -470,9 +477,10 @@ class HRCSchedulingEnv(EnvBase):
     def rand_action(self, tensordict: TensorDictBase | None = None) -> TensorDictBase:
         """Uniform over the *valid* actions of each env (the current ``action_mask``)."""
         mask = self.mask if tensordict is None else tensordict.get("action_mask", self.mask)
-        # argmax of U(0,1) noise over the valid entries = a uniform draw among them
-        noise = torch.rand(mask.shape, generator=self.rng, device=self.device)
-        action = noise.masked_fill(~mask, -1.0).argmax(-1)
+        # the argmax of U(0, 1] noise over the valid entries is a uniform draw among them; the
+        # invalid entries are zeroed, which can never win since valid noise is > 0
+        noise = torch.rand(mask.shape, generator=self.rng, device=self.device).neg_().add_(1.0)
+        action = (noise * mask).max(-1).indices
         if tensordict is None:
             return TensorDict({"action": action}, batch_size=self.batch_size, device=self.device)
         tensordict.set("action", action)
