@@ -8,6 +8,7 @@ from typing import Any
 
 import pytest
 import torch
+from env_state import assert_same_state, snapshot
 from tensordict import TensorDictBase
 from torchrl.envs import check_env_specs
 from torchrl.envs.utils import step_mdp
@@ -496,19 +497,6 @@ def test_nominal_schedule_repeated_in_stress_scenario(folder_assembly: Assembly)
 
 
 # ---- errors -------------------------------------------------------------------------------------
-def snapshot(env: HRCSchedulingEnv) -> dict[str, Any]:
-    out: dict[str, Any] = {k: v.clone() for k, v in vars(env).items()
-                           if isinstance(v, torch.Tensor)}
-    out["__rng__"] = env.rng.get_state()
-    return out
-
-
-def assert_same_state(a: dict[str, Any], b: dict[str, Any]) -> None:
-    assert a.keys() == b.keys()
-    for k in a:
-        torch.testing.assert_close(a[k], b[k], rtol=0, atol=0, equal_nan=True, msg=k)
-
-
 def test_forbidden_action_raises_and_leaves_state_unchanged() -> None:
     env = make_env("high_variance", num_envs=3, seed=1, log_schedule=True)
     td = env.reset()

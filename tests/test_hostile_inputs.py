@@ -33,6 +33,7 @@ from typing import Any
 import pytest
 import torch
 import yaml
+from env_state import assert_same_state, snapshot
 from hypothesis import HealthCheck, event, given, settings
 from hypothesis import strategies as st
 from tensordict import TensorDict
@@ -523,20 +524,6 @@ def test_cli_bad_override_prints_one_clear_line_without_traceback(cli_results) -
 # ================================================================================================
 # 3. bad actions
 # ================================================================================================
-def snapshot(env: HRCSchedulingEnv) -> dict[str, Any]:
-    """Every state tensor of the env (and its RNG)."""
-    out: dict[str, Any] = {k: v.clone() for k, v in vars(env).items()
-                           if isinstance(v, torch.Tensor)}
-    out["__rng__"] = env.rng.get_state()
-    return out
-
-
-def assert_same_state(a: dict[str, Any], b: dict[str, Any]) -> None:
-    assert a.keys() == b.keys()
-    for k in a:
-        torch.testing.assert_close(a[k], b[k], rtol=0, atol=0, equal_nan=True, msg=k)
-
-
 def _stress_env_mid_episode(num_envs: int = 4):
     env = make_env("stress", num_envs=num_envs, seed=3, log_schedule=True)
     td = env.reset()
