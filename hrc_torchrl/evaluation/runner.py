@@ -24,6 +24,7 @@ from omegaconf import DictConfig, OmegaConf
 from hrc_torchrl.assembly import Assembly
 from hrc_torchrl.baselines.schedulers import Clairvoyant, Scheduler
 from hrc_torchrl.factory import assembly_from_cfg, make_env_from_cfg
+from hrc_torchrl.learners.rollout import run_to_termination
 from hrc_torchrl.operator_models import OperatorTimeBank, OperatorTimeModel, make_operator_model
 
 
@@ -103,28 +104,22 @@ def _run_chunk(cfg, scheduler, times, device, check_actions) -> dict:
     td = env.reset()
     op_times = env.op_times.clone().cpu()
     scheduler.reset(env)
-    # Each iteration needs at most T assignments, T idles and the rests at its boundary.
-    max_rests = env.stress_cfg.max_consecutive_rests if env.stress_cfg.rest_enabled else 0
-    budget = env.iterations * (2 * env.T + max_rests + 2) + 10
-    steps = 0
-    while True:
-        done = td["done"].squeeze(-1)
-        if bool(done.all()):
-            break
-        if steps > budget:
-            raise RuntimeError(f"{scheduler.name}: {int((~done).sum())} episodes did not "
-                               f"terminate within {budget} steps")
+
+    def policy(td):
         action = scheduler.act(td)
         if check_actions:
-            ok = td["action_mask"].gather(1, action.unsqueeze(-1)).squeeze(-1)
+            live = ~td["done"].squeeze(-1)
+            ok = td["action_mask"].gather(1, action.unsqueeze(-1)).squeeze(-1) | ~live
             if not bool(ok.all()):
                 bad = (~ok).nonzero().squeeze(-1)[:5].tolist()
                 raise AssertionError(f"{scheduler.name}: invalid action at env indices {bad}")
-        # terminated episodes take the placeholder action 0 (a no-op) until the batch ends
-        td.set("action", torch.where(done, torch.zeros_like(action), action))
-        td = env.step(td)["next"]
-        steps += 1
-    ep = td["episode"]
+        td.set("action", action)
+        return td
+
+    try:
+        ep = run_to_termination(env, policy, td=td)
+    except RuntimeError as exc:
+        raise RuntimeError(f"{scheduler.name}: {exc}") from None
     out = {k: ep[k].cpu().numpy().astype(np.float64 if ep[k].dtype.is_floating_point else np.int64)
            for k in ("total_time", "iteration_times", "iteration_stress", "num_rests",
                      "num_steps", "steps_above_threshold")}

@@ -24,20 +24,25 @@ def sample_eval_times(env: HRCSchedulingEnv, episodes: int, seed: int) -> torch.
 
 def run_to_termination(env: HRCSchedulingEnv,
                        policy: Callable[[TensorDictBase], TensorDictBase],
-                       max_steps: int | None = None) -> TensorDictBase:
-    """Reset ``env`` once and step ``policy`` greedily until every episode has terminated.
+                       max_steps: int | None = None,
+                       td: TensorDictBase | None = None) -> TensorDictBase:
+    """Step ``policy`` greedily until every episode of ``env`` has terminated.
 
-    ``policy`` reads the observation tensordict and writes ``"action"`` ``[N]``. Returns the final
-    ``episode`` statistics ``[N]`` (see :class:`HRCSchedulingEnv`).
+    ``policy`` reads the observation tensordict and writes ``"action"`` ``[N]``. ``td`` is the
+    output of an ``env.reset()`` the caller already did (else the env is reset here). Returns the
+    final ``episode`` statistics ``[N]`` (see :class:`HRCSchedulingEnv`).
     """
-    limit = max_steps or 50 * env.iterations * (env.T + env.stress_cfg.max_consecutive_rests + 1)
-    td = env.reset()
+    # an iteration needs at most T assignments, T idles and the rests at its boundary
+    limit = max_steps or env.iterations * (2 * env.T + env.stress_cfg.max_consecutive_rests + 2) + 10
+    td = env.reset() if td is None else td
     with set_exploration_type(ExplorationType.DETERMINISTIC), torch.no_grad():
-        for _ in range(limit):
+        for _ in range(limit + 1):
             done = td["done"].squeeze(-1)
             if bool(done.all()):
                 return td["episode"]
             td = policy(td)
+            # terminated episodes take the placeholder action 0 (a no-op) until the batch ends
             td.set("action", torch.where(done, torch.zeros_like(td["action"]), td["action"]))
             td = env.step(td)["next"]
-    raise RuntimeError(f"run_to_termination: episodes still running after {limit} steps")
+    raise RuntimeError(f"run_to_termination: {int((~done).sum())} episodes did not terminate "
+                       f"within {limit} steps")
