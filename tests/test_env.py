@@ -22,15 +22,6 @@ from hrc_torchrl.operator_models import GaussianTimeModel, OperatorTimeBank
 TOL = 1e-5
 
 
-@pytest.fixture(autouse=True, scope="module")
-def _single_thread():
-    """The env steps tiny tensors: intra-op threads only add synchronisation (and contention with
-    other jobs on a small CI machine), so this module runs single-threaded."""
-    n = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(n)
-
 # Times are binary fractions: exact in float32, so clocks and rewards can be compared exactly.
 TINY4 = {"name": "tiny4", "tasks": [
     {"id": 1, "agents": ["operator"], "operator_mean": 0.5},

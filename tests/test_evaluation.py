@@ -25,14 +25,6 @@ from hrc_torchrl.factory import compose_config
 REPO = Path(__file__).resolve().parents[1]
 
 
-@pytest.fixture(autouse=True)
-def _one_thread():
-    before = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(before)
-
-
 # ---- statistics -------------------------------------------------------------------------------
 def test_cvar_hand_computed() -> None:
     assert metrics.cvar(np.arange(1, 11), 0.9) == pytest.approx(10.0)

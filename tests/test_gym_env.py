@@ -28,15 +28,6 @@ STATS = ("total_time", "iteration_times", "iteration_stress", "num_rests", "num_
 INF_BOUND_WARNING = "maximum value is infinity"
 
 
-@pytest.fixture(autouse=True, scope="module")
-def _single_thread():
-    """The batched env steps tiny tensors; intra-op threads only add contention."""
-    n = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(n)
-
-
 Policy = Callable[[np.ndarray, np.random.Generator], int]
 POLICIES: dict[str, Policy] = {
     # lowest valid action: rests whenever allowed (up to max_consecutive_rests) in the stress setup

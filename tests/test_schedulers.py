@@ -32,15 +32,6 @@ SETUP1 = ("low_variance", "high_variance", "bimodal", "measured")
 E = 120
 
 
-@pytest.fixture(autouse=True)
-def _one_thread():
-    # Small batched ops: extra intra-op threads only contend (much slower on a busy machine).
-    before = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(before)
-
-
 @pytest.fixture(scope="module")
 def folder() -> Assembly:
     return load_assembly("folder")
