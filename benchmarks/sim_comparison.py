@@ -1,7 +1,8 @@
 """Simulator throughput: the batched ``HRCSchedulingEnv`` against per-episode envs.
 
 Same dynamics, same number of episodes N stepped together, uniform random *valid* actions (drawn
-from each env's action mask), automatic reset of finished episodes:
+from each env's action mask by the same algorithm, in torch or NumPy: one uniform per env, the
+floor(u * count)-th valid action), automatic reset of finished episodes:
 
 - ``batched``: ``HRCSchedulingEnv(num_envs=N)`` stepped with ``step_and_maybe_reset``;
 - ``gym SyncVectorEnv``: Gymnasium's ``SyncVectorEnv`` over N ``FolderAssemblyEnv`` (same-step
@@ -37,6 +38,7 @@ from torchrl.data import Binary
 from torchrl.envs import EnvBase, GymWrapper, ParallelEnv, SerialEnv
 from torchrl.envs.gym_like import default_info_dict_reader
 
+from hrc_torchrl.env.scheduling_env import uniform_valid
 from hrc_torchrl.factory import make_env
 from hrc_torchrl.gym_env import FolderAssemblyEnv
 
@@ -60,9 +62,16 @@ class Budget:
 
 
 def masked_uniform(mask: torch.Tensor, gen: torch.Generator) -> torch.Tensor:
-    """One uniform valid action per row of a bool mask ``[N, A]``. The noise lies in (0, 1]: a
-    draw of exactly 0 on a row's only valid entry would tie with the masked zeros."""
-    return ((1.0 - torch.rand(mask.shape, generator=gen)) * mask).argmax(-1)
+    """One uniform valid action per row of a bool mask ``[N, A]`` (the env's own sampler)."""
+    return uniform_valid(mask, torch.rand(mask.shape[:-1], generator=gen))
+
+
+def masked_uniform_np(mask: np.ndarray, rng: np.random.Generator) -> np.ndarray:
+    """The same algorithm in NumPy, for the Gymnasium vector: the floor(u * count)-th valid."""
+    count = mask.cumsum(1)
+    total = count[:, -1]
+    k = np.minimum((rng.random(len(mask)) * total).astype(np.int64), total - 1)
+    return (count <= k[:, None]).sum(1)
 
 
 # ---------------------------------------------------------------------------------------- TorchRL
@@ -107,7 +116,7 @@ def bench_sync_vector(scenario: str, n: int, budget: Budget,
     def call() -> int:
         nonlocal info
         mask = info["action_mask"]
-        _, _, _, _, info = venv.step((rng.random(mask.shape) * mask).argmax(1))
+        _, _, _, _, info = venv.step(masked_uniform_np(mask, rng))
         return n
 
     for _ in range(warmup):

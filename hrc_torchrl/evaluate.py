@@ -40,6 +40,7 @@ from hrc_torchrl.evaluation.runner import (
     scenario_model,
 )
 from hrc_torchrl.factory import assembly_from_cfg
+from hrc_torchrl.operator_models import expected_durations
 
 LOGGER_BACKENDS = ("wandb", "csv", "none")  # csv = none here: the result files are always written
 
@@ -110,8 +111,8 @@ def _build(name: str, cfg: DictConfig, assembly, nominal, policy, policy_obs_mod
         d = cfg.dispatch
         means = None
         if d.get("expected_times", "model") == "model":
-            means = sch.expected_operator_times(scenario_model(cfg, assembly),
-                                                samples=int(d.samples), seed=int(d.seed))
+            means = expected_durations(scenario_model(cfg, assembly), samples=int(d.samples),
+                                       seed=int(d.seed))
         sched = sch.DispatchScheduler(rule=d.rule, operator_means=means)
         return sched, {"rule": d.rule, "expected_times": d.get("expected_times", "model")}
     if name == "random":

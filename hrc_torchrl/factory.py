@@ -13,7 +13,7 @@ from omegaconf.errors import OmegaConfBaseException
 from hrc_torchrl.assembly import Assembly, ConfigError, default_conf_dir, short_repr
 from hrc_torchrl.env import HRCSchedulingEnv, RewardConfig, StressConfig
 from hrc_torchrl.env.config import OBS_MODES
-from hrc_torchrl.operator_models import OperatorTimeModel, make_operator_model
+from hrc_torchrl.operator_models import OperatorTimeModel, expected_durations, make_operator_model
 
 SCENARIOS = ("low_variance", "high_variance", "bimodal", "stress", "measured")
 # num_envs * iterations * tasks: the size of the operator-time table (4 bytes per entry), the
@@ -164,11 +164,16 @@ def make_env_from_cfg(
             f"num_envs={n} x scenario.iterations={iterations} x {assembly.num_tasks} tasks needs "
             f"{entries:.3g} state entries, more than {MAX_ENV_ENTRIES} (2**31); use fewer "
             "parallel envs (env.num_envs, train.eval_episodes, ...) or fewer iterations")
-    model = operator_model or make_operator_model(assembly, scen.get("operator_model", {}),
-                                                  device=dev)
+    scenario_model = make_operator_model(assembly, scen.get("operator_model", {}), device=dev)
+    model = operator_model or scenario_model
+    # the makespan estimate (shaping, planning observation) uses the scenario's true expectation,
+    # also when `operator_model` replays a bank of sampled folders
+    needs = reward.shaping != "none" or obs_mode == "planning"
+    means = expected_durations(scenario_model) if needs else None
     return HRCSchedulingEnv(
         assembly, model, num_envs=n, iterations=iterations, stress=stress, reward=reward,
-        obs_mode=obs_mode, allow_idle=allow_idle, log_schedule=log, device=dev, seed=seed)
+        obs_mode=obs_mode, allow_idle=allow_idle, log_schedule=log, device=dev, seed=seed,
+        expected_means=means)
 
 
 def make_env(

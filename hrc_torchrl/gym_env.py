@@ -59,6 +59,13 @@ class _Problem(NamedTuple):
         if env.allow_idle:
             raise ConfigError("FolderAssemblyEnv: allow_idle=True (open-loop baselines) is not "
                               "supported; build the batched env with allow_idle=False")
+        if env.obs_mode not in ("paper", "extended"):
+            raise ConfigError(f"FolderAssemblyEnv: obs_mode {env.obs_mode!r} is not supported; "
+                              "expected 'paper' or 'extended' (the planning features live in "
+                              "the batched env only)")
+        if env.reward_cfg.shaping != "none":
+            raise ConfigError(f"FolderAssemblyEnv: reward.shaping={env.reward_cfg.shaping!r} is "
+                              "not supported; expected 'none' (shaping lives in the batched env)")
         return cls(env.assembly, env.operator_model, env.iterations, env.stress_cfg,
                    env.reward_cfg, env.obs_mode, dict(env.obs_layout))
 

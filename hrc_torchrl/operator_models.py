@@ -56,6 +56,16 @@ class OperatorTimeModel:
         return self.means.to(torch.float32)
 
 
+def expected_durations(model: OperatorTimeModel, *, samples: int = 20_000,
+                       seed: int = 25_000) -> list[float]:
+    """Monte Carlo mean ``[T]`` (minutes, NaN where the operator cannot work) of the operator's
+    durations under ``model``: the true expectation, which differs from the nominal means for a
+    skewed model (``bimodal``: task 14 is 0.1 min longer on average) and slightly for the
+    truncated normals. Uses its own generator (``seed``): no caller's random stream moves."""
+    gen = torch.Generator(device=model.device).manual_seed(int(seed))
+    return model.sample((samples,), gen).double().mean(0).cpu().tolist()
+
+
 def truncated_normal(mean: torch.Tensor, sd: torch.Tensor, low: torch.Tensor, shape, generator,
                      device) -> torch.Tensor:
     """Samples of N(mean, sd) truncated to ``[low, inf)``, by inverse CDF, in float64.

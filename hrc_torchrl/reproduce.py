@@ -5,11 +5,14 @@
 
 Steps (each one a command whose outputs stay under ``--work``):
 1. a Hydra multirun of ``hrc_torchrl.train`` over scenario × seed (the four paper scenarios);
-2. two ablation multiruns on ``high_variance`` and ``bimodal``: ``env.obs_mode=extended`` and
-   ``reward=task_duration`` (the paper's literal eq. 2);
-3. ``hrc_torchrl.evaluate`` of every trained policy against every applicable baseline on the
+2. three ablation multiruns on ``high_variance`` and ``bimodal``: ``env.obs_mode=extended``,
+   ``reward=task_duration`` (the paper's literal eq. 2) and ``reward.shaping=makespan``;
+3. the ``+experiment=tuned`` multirun on the same two scenarios (beyond the paper: extended
+   observation + potential-based shaping + 8x the budget, ``conf/experiment/tuned.yaml``), which
+   answers the quality target (RL vs static, static_saa and dispatch on mean and p95);
+4. ``hrc_torchrl.evaluate`` of every trained policy against every applicable baseline on the
    same evaluation folders (common random numbers, ``eval_seed`` disjoint from training seeds);
-4. the report: tables, the paper's claims answered with these numbers (the criteria are stated
+5. the report: tables, the paper's claims answered with these numbers (the criteria are stated
    next to each verdict), and figures copied to ``<out>/figures``.
 """
 
@@ -29,7 +32,9 @@ import numpy as np
 PAPER_SCENARIOS = ("low_variance", "high_variance", "bimodal", "stress")
 ABLATION_SCENARIOS = ("high_variance", "bimodal")
 ABLATIONS = {"obs_extended": ["env.obs_mode=extended"], "reward_task_duration":
-             ["reward=task_duration"]}
+             ["reward=task_duration"], "reward_shaping": ["reward.shaping=makespan"]}
+TUNED = ["+experiment=tuned"]
+TUNED_BASELINES = ("static", "static_saa", "dispatch")  # the quality target's opponents
 SIMILAR_PCT = 1.0  # claim 1: "RL ≈ static" means |mean paired difference| < 1% of static's mean
 
 
@@ -169,10 +174,45 @@ def claims_text(evals: dict[str, list[dict]]) -> list[str]:
     return out
 
 
+def tuned_text(tuned: dict[str, list[dict]]) -> list[str]:
+    """The quality target, answered by the ``+experiment=tuned`` policies (every seed)."""
+    out = ["## Tuned RL (beyond the paper): the quality target", "",
+           "`+experiment=tuned` (`conf/experiment/tuned.yaml`): the same Double DQN and network, "
+           "with the extended observation, potential-based reward shaping "
+           "(`reward.shaping=makespan`: Φ = −certainty-equivalent minutes left; every policy's "
+           "return moves by the same constant, so the optimum is unchanged), 48000 training "
+           "episodes with the learning rate decayed linearly to 1e-4, and best.pt chosen on 1000 "
+           "validation folders. The search that led to it: `docs/tuning.md`. Target: RL beats each "
+           "baseline on mean total time with a paired 95% CI below 0, and on p95, for every "
+           "seed.", ""]
+    for scen, rows in tuned.items():
+        out += [f"### {scen}", "", rows[0]["table"], "",
+                f"Tuned RL across seeds — mean {_seed_summary(rows, 'rl', 'mean')}; p95 "
+                f"{_seed_summary(rows, 'rl', 'p95')}.", ""]
+        for base in TUNED_BASELINES:
+            ds = [paired_vs(r, "rl", base) for r in rows]
+            p95 = [(_tt(r["stats"], "rl", "p95"), _tt(r["stats"], base, "p95")) for r in rows]
+            mean_ok = all(d["ci_high"] < 0 for d in ds)
+            p95_ok = all(a < b for a, b in p95)
+            out.append(f"- vs {base}: paired RL − {base} per seed " + "; ".join(
+                f"{d['mean']:+.3f} [{d['ci_low']:+.3f}, {d['ci_high']:+.3f}]" for d in ds)
+                + "; p95 RL/" + base + " " + ", ".join(f"{a:.3f}/{b:.3f}" for a, b in p95)
+                + f". Beats on mean: **{'yes' if mean_ok else 'no'}**; on p95: "
+                f"**{'yes' if p95_ok else 'no'}**.")
+        gaps = [r["stats"]["rl"]["vs_clairvoyant"] for r in rows if "vs_clairvoyant" in
+                r["stats"]["rl"]]
+        if gaps:
+            out.append("- gap to clairvoyant (per seed): " + ", ".join(
+                f"{g['mean']:.3f} ({g['pct']:.2f}%)" for g in gaps))
+        out.append("")
+    return out
+
+
 def write_report(out: Path, work: Path, evals: dict[str, list[dict]],
                  ablations: dict[str, dict[str, list[dict]]], seeds, command: str,
                  wall: dict[str, float], eval_episodes: int,
-                 train_overrides: list[str] = ()) -> Path:
+                 train_overrides: list[str] = (),
+                 tuned: dict[str, list[dict]] | None = None) -> Path:
     fig_dir = out / "figures"
     fig_dir.mkdir(parents=True, exist_ok=True)
     lines = ["# Reproduction report", "",
@@ -217,6 +257,8 @@ def write_report(out: Path, work: Path, evals: dict[str, list[dict]],
             dst = fig_dir / f"{scen}_{fig}"
             shutil.copyfile(src / fig, dst)
             lines += [f"![{scen} {fig}](figures/{dst.name})", ""]
+    if tuned:
+        lines += tuned_text(tuned)
     if ablations:
         lines += ["## Ablations (beyond the paper)", "",
                   "Same training budget and seeds; each variant's greedy policy evaluated on the "
@@ -251,6 +293,7 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--out", type=Path, default=Path("docs"))
     p.add_argument("--jobs", type=int, default=1, help="parallel training jobs (joblib)")
     p.add_argument("--no-ablations", action="store_true")
+    p.add_argument("--no-tuned", action="store_true", help="skip the +experiment=tuned runs")
     p.add_argument("--train-override", action="append", default=[],
                    help="extra Hydra override for every training run (e.g. train.episodes=200)")
     p.add_argument("--skip-train", action="store_true",
@@ -267,6 +310,7 @@ def main(argv: list[str] | None = None) -> int:
     t0 = time.perf_counter()
     scen = [s for s in ABLATION_SCENARIOS if s in args.scenarios]
     ablation_dirs = {name: scen for name in ABLATIONS} if scen and not args.no_ablations else {}
+    tuned_scens = scen if not args.no_tuned else []
     summary_path = work / "reproduce_summary.json"
     if args.skip_train:
         if not summary_path.is_file():
@@ -283,6 +327,9 @@ def main(argv: list[str] | None = None) -> int:
                            ABLATIONS[name] + args.train_override, args.jobs, log)
         if ablation_dirs:
             wall["ablation training"] = time.perf_counter() - t1
+        if tuned_scens:
+            wall["tuned training"] = train_multirun(work, "tuned", tuned_scens, args.seeds,
+                                                    TUNED + args.train_override, args.jobs, log)
     t2 = time.perf_counter()
     evals: dict[str, list[dict]] = {}
     for scen in args.scenarios:
@@ -302,10 +349,19 @@ def main(argv: list[str] | None = None) -> int:
                                    args.eval_episodes, ["static", "rl"],
                                    ["output.figures=false"])
                 ablations.setdefault(name, {}).setdefault(scen, []).append(res)
+    tuned: dict[str, list[dict]] = {}
+    for scen in tuned_scens:
+        for seed in args.seeds:
+            d = work / "eval" / f"tuned-{scen}-s{seed}"
+            res = evaluate_run(work / "tuned" / f"{scen}-s{seed}", d, scen, args.eval_episodes,
+                               [*TUNED_BASELINES, "rl", "clairvoyant"], ["output.figures=false"])
+            res["_dir"] = str(d)
+            tuned.setdefault(scen, []).append(res)
+            log(f"evaluated tuned {scen} seed {seed}: rl mean {_tt(res['stats'], 'rl'):.3f}")
     wall["evaluation"] = time.perf_counter() - t2
     wall["total"] = sum(wall.values()) if args.skip_train else time.perf_counter() - t0
     path = write_report(args.out, work, evals, ablations, args.seeds, command, wall,
-                        args.eval_episodes, args.train_override)
+                        args.eval_episodes, args.train_override, tuned)
     if not args.skip_train:
         summary_path.write_text(json.dumps(
             {"wall_s": wall, "command": command, "report": str(path)}, indent=2))

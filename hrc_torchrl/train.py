@@ -55,7 +55,7 @@ MAX_FRAMES_PER_ITEM = 10**8  # caps on sizes that would otherwise allocate witho
 
 def validate_train_cfg(cfg: DictConfig) -> None:
     """Fail before anything is written or allocated, naming the bad key and value."""
-    from hrc_torchrl.learners.dqn import ACTIVATIONS, LOSS_FUNCTIONS
+    from hrc_torchrl.learners.dqn import ACTIVATIONS, LOSS_FUNCTIONS, LOSS_IMPLS
 
     def get(key: str) -> Any:
         return OmegaConf.select(cfg, key)
@@ -78,12 +78,15 @@ def validate_train_cfg(cfg: DictConfig) -> None:
     check_number("optim.lr", get("optim.lr"), positive=True, maximum=10.0)
     check_number("optim.updates_per_frame", get("optim.updates_per_frame"), nonneg=True,
                  maximum=64.0)
+    if get("optim.lr_end") is not None:
+        check_number("optim.lr_end", get("optim.lr_end"), nonneg=True, maximum=10.0)
     if get("optim.max_grad_norm") is not None:
         check_number("optim.max_grad_norm", get("optim.max_grad_norm"), positive=True)
     check_number("loss.gamma", get("loss.gamma"), unit=True)
     check_number("loss.tau", get("loss.tau"), positive=True, unit=True)
     boolean("loss.double_dqn")
     choice("loss.loss_function", LOSS_FUNCTIONS)
+    choice("loss.impl", LOSS_IMPLS)
     cells = get("network.num_cells")
     if (not OmegaConf.is_list(cells) and not isinstance(cells, list)) or not cells or any(
             not isinstance(c, int) or isinstance(c, bool) or not 1 <= c <= 65536 for c in cells):
@@ -212,10 +215,13 @@ def train(cfg: DictConfig, run_dir: str | Path) -> dict[str, Any]:
     actor = make_qvalue_actor(env.obs_dim, spec, cfg.network, device)
     policy, egreedy = make_exploration(actor, spec, cfg.train.eps_init, device)
     loss_module, target_updater = make_loss(actor, cfg.loss)
-    optim = torch.optim.Adam(loss_module.parameters(), lr=float(cfg.optim.lr))
-    buffer = TensorDictReplayBuffer(
-        storage=LazyTensorStorage(int(cfg.buffer.size), device=device),
-        batch_size=int(cfg.buffer.batch_size))
+    params = list(loss_module.parameters())
+    # fused: one kernel for the whole parameter list (CPU and CUDA); the same Adam update as the
+    # for-loop implementation up to float rounding
+    optim = torch.optim.Adam(params, lr=float(cfg.optim.lr), fused=True)
+    batch_size = int(cfg.buffer.batch_size)
+    # no batch_size here: every draw names its own (n_updates batches at once, see below)
+    buffer = TensorDictReplayBuffer(storage=LazyTensorStorage(int(cfg.buffer.size), device=device))
     eval_env = make_env_from_cfg(cfg, num_envs=cfg.train.eval_episodes, seed=seed)
     eval_times = sample_eval_times(eval_env, cfg.train.eval_episodes, cfg.train.eval_seed)
     threshold = env.stress_cfg.threshold
@@ -276,6 +282,7 @@ def train(cfg: DictConfig, run_dir: str | Path) -> dict[str, Any]:
     t_start = time.perf_counter() - counters["wall_s"]
     upf = float(cfg.optim.updates_per_frame)
     max_norm = cfg.optim.max_grad_norm
+    lr0, lr_end = float(cfg.optim.lr), OmegaConf.select(cfg, "optim.lr_end")
     try:
         egreedy.eps.fill_(epsilon_at(counters["frames"], cfg.train.eps_init, cfg.train.eps_end,
                                      anneal_frames))
@@ -300,14 +307,20 @@ def train(cfg: DictConfig, run_dir: str | Path) -> dict[str, Any]:
 
             # ---- gradient updates
             t1 = time.perf_counter()
+            if lr_end is not None:  # linear in training progress (episodes), resume-exact
+                frac = min(1.0, counters["episodes"] / target_episodes)
+                for group in optim.param_groups:
+                    group["lr"] = lr0 + frac * (float(lr_end) - lr0)
             n_updates = 0
             if counters["frames"] >= cfg.collector.init_random_frames and \
                     len(buffer) >= cfg.buffer.batch_size:
                 counters["update_credit"] += upf * n
                 n_updates = int(counters["update_credit"])
                 counters["update_credit"] -= n_updates
-            for _ in range(n_updates):
-                sample = buffer.sample()
+            # uniform sampling with replacement and no buffer change in between: one draw of
+            # n_updates batches is the same distribution as n_updates draws, at 1/n the overhead
+            samples = buffer.sample(n_updates * batch_size).split(batch_size) if n_updates else ()
+            for sample in samples:
                 loss_td = loss_module(sample)
                 loss = loss_td["loss"]
                 if not torch.isfinite(loss):
@@ -318,8 +331,8 @@ def train(cfg: DictConfig, run_dir: str | Path) -> dict[str, Any]:
                 optim.zero_grad(set_to_none=True)
                 loss.backward()
                 if max_norm is not None:
-                    grad_norm = float(torch.nn.utils.clip_grad_norm_(loss_module.parameters(),
-                                                                     float(max_norm)))
+                    grad_norm = float(torch.nn.utils.clip_grad_norm_(params, float(max_norm),
+                                                                     foreach=True))
                 optim.step()
                 target_updater.step()
                 counters["updates"] += 1

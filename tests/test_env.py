@@ -884,20 +884,27 @@ def test_rand_action_only_valid_and_roughly_uniform() -> None:
     assert freq.tolist() == pytest.approx([1 / int(valid.sum())] * int(valid.sum()), abs=0.01)
 
 
-def test_rand_action_valid_even_when_noise_is_zero() -> None:
+def test_uniform_valid_edges() -> None:
+    from hrc_torchrl.env.scheduling_env import uniform_valid
+
+    mask = torch.tensor([[False, True, False, True, True]] * 4 + [[True] + [False] * 4])
+    below_one = 1.0 - 2.0 ** -24  # the largest float32 below 1: u * 3 rounds up to 3.0
+    u = torch.tensor([0.0, 0.34, 0.67, below_one, below_one])
+    assert uniform_valid(mask, u).tolist() == [1, 3, 4, 4, 0]
+    batched = uniform_valid(mask.expand(2, 5, 5), u.expand(2, 5))  # any leading batch dims
+    assert batched.tolist() == [[1, 3, 4, 4, 0]] * 2
+    wide = torch.ones(1, 40_000, dtype=torch.bool)  # int32 running count
+    assert uniform_valid(wide, torch.tensor([below_one])).tolist() == [39_999]
+
+
+def test_rand_action_single_valid_action() -> None:
     env = tiny_env()
     td = env.reset()
     td = act(env, td, [3])
     td = act(env, td, [4])
     assert set(td["action_mask"][0].nonzero().flatten().tolist()) == {1}  # a single valid action
-    # seed 716 draws an exact 0.0 as value 155071 of its float32 stream (found offline)
-    env.rng.manual_seed(716)
-    torch.rand(155070, generator=env.rng)
-    probe = env.rng.get_state()
-    assert float(torch.rand((1, env.action_spec.n), generator=env.rng)[0, 1]) == 0.0
-    env.rng.set_state(probe)
-    a = int(env.rand_action(td)["action"][0])
-    assert a == 1
+    for _ in range(20):
+        assert int(env.rand_action(td)["action"][0]) == 1
 
 
 def test_operator_times_hidden_and_bank_used() -> None:

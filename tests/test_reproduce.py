@@ -18,9 +18,12 @@ def test_reproduce_tiny(tmp_path):
     report = (tmp_path / "docs" / "results.md").read_text()
     assert "python -m hrc_torchrl.reproduce" in report
     for needle in ("## high_variance", "## stress", "(2) high_variance", "(4) Stress",
-                   "## Ablations", "obs_extended", "reward_task_duration"):
+                   "## Ablations", "obs_extended", "reward_task_duration", "reward_shaping",
+                   "## Tuned RL", "### high_variance", "vs dispatch: paired RL − dispatch"):
         assert needle in report, needle
     assert "Beats static: **" in report and "Less stress: **" in report
+    assert "Beats on mean: **" in report and "on p95: **" in report
+    assert "### stress" not in report  # the tuned recipe is for setup 1 only
     figs = list((tmp_path / "docs" / "figures").glob("*.png"))
     assert any("boxplot" in f.name for f in figs)
     assert any(f.name.startswith("stress_iteration_stress") for f in figs)

@@ -26,7 +26,7 @@ from hrc_torchrl.evaluation.runner import (
     scenario_model,
 )
 from hrc_torchrl.factory import assembly_from_cfg, compose_config
-from hrc_torchrl.operator_models import OperatorTimeBank
+from hrc_torchrl.operator_models import OperatorTimeBank, expected_durations
 
 SETUP1 = ("low_variance", "high_variance", "bimodal", "measured")
 E = 120
@@ -249,7 +249,7 @@ def test_no_scheduler_beats_clairvoyant(folder, nominal, scenario) -> None:
     bound = run_clairvoyant(cfg, sch.Clairvoyant(), times)
     assert bound.optimal.all()
     saa, _ = sch.static_saa_scheduler(folder, scenario_model(cfg, folder), samples=300, seed=1)
-    means = sch.expected_operator_times(scenario_model(cfg, folder), samples=2000, seed=3)
+    means = expected_durations(scenario_model(cfg, folder), samples=2000, seed=3)
     schedulers = [sch.static_scheduler(folder, schedule=nominal), saa,
                   sch.DispatchScheduler(operator_means=means),
                   sch.DispatchScheduler(rule="greedy"), sch.RandomScheduler(seed=0),

@@ -84,6 +84,78 @@ def test_double_dqn_target_uses_best_valid_action_of_online_net():
     assert not torch.isclose(loss, wrong)
 
 
+def _batch_for(env, B: int, seed: int) -> TensorDict:
+    g = torch.Generator().manual_seed(seed)
+    A = env.A
+    next_mask = torch.rand(B, A, generator=g) < 0.4
+    next_mask[:, 1] = True
+    term = torch.rand(B, 1, generator=g) < 0.2
+    return TensorDict({
+        "observation": torch.randn(B, env.obs_dim, generator=g),
+        "action_mask": torch.ones(B, A, dtype=torch.bool), "action": torch.randint(0, A, (B,), generator=g),
+        "next": {"observation": torch.randn(B, env.obs_dim, generator=g), "action_mask": next_mask,
+                 "reward": torch.randn(B, 1, generator=g), "done": term, "terminated": term},
+    }, [B])
+
+
+@pytest.mark.parametrize("loss_function", ["l2", "smooth_l1"])
+def test_fused_loss_and_target_update_equal_torchrl(loss_function):
+    """loss.impl=fused computes TorchRL's DQNLoss (Double DQN, masked) and SoftUpdate exactly."""
+    env = make_env("high_variance", num_envs=1)
+    torch.manual_seed(3)
+    actor = make_qvalue_actor(env.obs_dim, env.action_spec_unbatched, {"num_cells": [16, 16]})
+    cfg = {"gamma": 0.9, "double_dqn": True, "tau": 0.05, "loss_function": loss_function}
+    ref, ref_upd = make_loss(actor, {**cfg, "impl": "torchrl"})
+    fused, fused_upd = make_loss(actor, {**cfg, "impl": "fused"})
+    assert type(fused).__name__ == "FusedDoubleDQNLoss" and type(ref).__name__ == "DQNLoss"
+    with torch.no_grad():  # same (distinct) target nets in both
+        for p_ref, p_fused in zip(ref.target_value_network_params.values(True, True),
+                                  fused.target_value_network_params.values(True, True),
+                                  strict=True):
+            p_ref.add_(0.3 * torch.randn_like(p_ref))
+            p_fused.copy_(p_ref)
+    for seed in range(3):
+        batch = _batch_for(env, 64, seed)
+        grads = []
+        for module in (ref, fused):
+            module.zero_grad(set_to_none=True)
+            b = batch.clone()
+            loss = module(b)["loss"]
+            loss.backward()
+            grads.append([p.grad.clone() for p in actor.parameters()])
+            if module is ref:
+                ref_loss, ref_err = loss.detach(), b["td_error"]
+            else:
+                torch.testing.assert_close(loss.detach(), ref_loss, rtol=1e-6, atol=1e-7)
+                torch.testing.assert_close(b["td_error"], ref_err, rtol=1e-6, atol=1e-7)
+        for g_ref, g_fused in zip(*grads, strict=True):
+            torch.testing.assert_close(g_fused, g_ref, rtol=1e-5, atol=1e-7)
+    # the target updates move the targets identically, and the state dicts have the same keys
+    with torch.no_grad():
+        for p in actor.parameters():
+            p.add_(1.0)
+    ref_upd.step()
+    fused_upd.step()
+    for p_ref, p_fused in zip(ref.target_value_network_params.values(True, True),
+                              fused.target_value_network_params.values(True, True), strict=True):
+        torch.testing.assert_close(p_fused, p_ref)
+    assert ref.state_dict().keys() == fused.state_dict().keys()
+
+
+def test_lr_decays_linearly_to_lr_end(tmp_path):
+    train(tiny_cfg("optim.lr_end=0.0001"), tmp_path)
+    ckpt = read_checkpoint(tmp_path / "checkpoints" / "final.pt")
+    assert ckpt["optim"]["param_groups"][0]["lr"] == pytest.approx(1e-4)
+    with pytest.raises(ConfigError, match="optim.lr_end"):
+        train(tiny_cfg("optim.lr_end=-1"), tmp_path / "bad")
+    assert not (tmp_path / "bad").exists()
+
+
+def test_loss_impl_is_validated():
+    with pytest.raises(ConfigError, match="loss.impl"):
+        train(tiny_cfg("loss.impl=fast"), Path("/nonexistent/never-written"))
+
+
 def test_epsilon_schedule_is_linear_then_flat():
     assert epsilon_at(0, 1.0, 0.05, 1000) == 1.0
     assert epsilon_at(500, 1.0, 0.05, 1000) == pytest.approx(0.525)
@@ -212,16 +284,16 @@ def test_resume_errors(tmp_path):
 
 
 def test_non_finite_loss_stops_with_frame_and_saves(tmp_path, monkeypatch):
-    from torchrl.objectives import DQNLoss
+    from hrc_torchrl.learners.dqn import FusedDoubleDQNLoss
 
-    real_forward = DQNLoss.forward
+    real_forward = FusedDoubleDQNLoss.forward
 
     def nan_forward(self, td):
         out = real_forward(self, td)
         out.set("loss", out["loss"] * float("nan"))
         return out
 
-    monkeypatch.setattr(DQNLoss, "forward", nan_forward)
+    monkeypatch.setattr(FusedDoubleDQNLoss, "forward", nan_forward)
     with pytest.raises(FloatingPointError, match="at frame"):
         train(tiny_cfg(), tmp_path)
     ckpt = read_checkpoint(tmp_path)

@@ -3,3 +3,4 @@ gamma: 1.0
 double_dqn: true
 loss_function: l2           # l2 | l1 | smooth_l1
 tau: 0.001                  # SoftUpdate: target <- (1 - tau) target + tau online
+impl: fused                 # fused (same maths, less per-update overhead) | torchrl (DQNLoss + SoftUpdate as is)

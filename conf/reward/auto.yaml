@@ -4,3 +4,4 @@ kind: ${scenario.default_reward}
 base: elapsed
 beta: 100.0
 threshold: ${oc.select:scenario.stress.threshold,0.6}
+shaping: none               # none | makespan (potential-based, beyond the paper)

@@ -3,3 +3,4 @@ kind: stress
 base: elapsed               # elapsed | task_duration
 beta: 100.0
 threshold: ${oc.select:scenario.stress.threshold,0.6}
+shaping: none               # none | makespan (potential-based, beyond the paper)

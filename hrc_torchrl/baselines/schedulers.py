@@ -46,6 +46,7 @@ from hrc_torchrl.baselines.solver import (
     nominal_schedule,
     solve_fixed_allocation,
 )
+from hrc_torchrl.env.potential import MakespanPotential
 from hrc_torchrl.operator_models import OperatorTimeModel
 
 SCHEDULER_NAMES = ("static", "static_rest", "static_saa", "dispatch", "random", "clairvoyant",
@@ -285,16 +286,6 @@ def static_saa_scheduler(assembly: Assembly, operator_model: OperatorTimeModel, 
 
 
 # ---- online dispatching -----------------------------------------------------------------------
-def expected_operator_times(operator_model: OperatorTimeModel, *, samples: int = 20_000,
-                            seed: int = 25_000) -> list[float]:
-    """Monte Carlo mean ``[T]`` (minutes, NaN where the operator cannot work) of the operator's
-    durations under ``operator_model``: the true expectation, which differs from the nominal
-    means for a skewed model (``bimodal``: task 14 is 0.1 min longer on average) and slightly for
-    the truncated normals."""
-    gen = torch.Generator(device=operator_model.device).manual_seed(int(seed))
-    return operator_model.sample((samples,), gen).double().mean(0).cpu().tolist()
-
-
 class DispatchScheduler(Scheduler):
     """Online, non-learning rule: re-plan on expected times at every decision (``rule="replan"``).
 
@@ -309,7 +300,7 @@ class DispatchScheduler(Scheduler):
     the operator's as max(start + mean, now) for its task in progress), ``L`` its remaining
     exclusive work (cobot times / operator expected times ``mu``) and the prime marks the effect
     of assigning ``j``. ``mu`` is ``operator_means`` if given (the evaluation passes the
-    scenario model's true expectation, :func:`expected_operator_times`: a scheduler may know the
+    scenario model's true expectation, :func:`~hrc_torchrl.operator_models.expected_durations`: a scheduler may know the
     distribution, not the draws), else the assembly's nominal means. It takes the task of least ``est``; ties go to exclusive tasks first (they
     must be done by this agent anyway, so committing a common task is *deferred* until more of
     the operator's actual pace is known), then to the longest task. Every split is enumerated
@@ -350,58 +341,20 @@ class DispatchScheduler(Scheduler):
         self.mu = torch.nan_to_num(mu, nan=0.0)  # [T]
         feas = env.feasible  # [2, T]
         self.common = feas[COBOT] & feas[OPERATOR]
-        self.cobot_only = feas[COBOT] & ~feas[OPERATOR]
-        self.op_only = feas[OPERATOR] & ~feas[COBOT]
         self.dur = torch.stack([self.cob, self.mu])  # [2, T] expected durations by agent
-        idx = torch.tensor(asm.common_tasks, dtype=torch.long, device=dev)
-        self.common_idx = idx
-        k = idx.numel()
+        k = len(asm.common_tasks)
         self.enumerate = self.rule == "replan" and k <= self.max_enum_common
         if self.rule == "replan" and not self.enumerate:
             raise ValueError(f"dispatch replan: {k} common tasks exceed max_enum_common="
                              f"{self.max_enum_common}; use rule=greedy or raise the limit")
-        m = torch.arange(1 << k, device=dev)
-        self.bits = ((m.unsqueeze(-1) >> torch.arange(k, device=dev)) & 1).double()  # [2^k, k]
-
-    def _free_times(self) -> tuple[torch.Tensor, torch.Tensor]:
-        env = self.env
-        t = env.clock.double()
-        bc, bo = env.busy[:, COBOT], env.busy[:, OPERATOR]
-        fc = torch.where(bc >= 0, env.busy_start[:, COBOT].double() + self.cob[bc.clamp(min=0)], t)
-        fo = torch.where(bo >= 0, torch.maximum(env.busy_start[:, OPERATOR].double()
-                                                + self.mu[bo.clamp(min=0)], t), t)
-        return fc, fo
+        if self.enumerate:
+            self.estimate = MakespanPotential(env, self.mu.tolist(), max_common=k)
 
     def _replan_scores(self, td: TensorDictBase) -> torch.Tensor:
-        """est(j) for every action [N, A] (inf where invalid or rest)."""
-        env = self.env
-        mask, agent = td["action_mask"], td["agent"]
-        N, T = mask.shape[0], env.T
-        t = env.clock.double()
-        fc, fo = self._free_times()
-        rem = (~env.done & ~env.in_progress).double()  # [N, T] unstarted tasks
-        lc = (rem * self.cob * self.cobot_only).sum(-1)
-        lo = (rem * self.mu * self.op_only).sum(-1)
-        eye = torch.eye(T, dtype=torch.float64, device=mask.device)  # candidate j: row j
-        is_cobot = (agent == COBOT).view(N, 1)
-        # committed work per agent after assigning candidate j: [N, T]
-        d_c = self.cob.view(1, T).expand(N, T)
-        d_o = self.mu.view(1, T).expand(N, T)
-        excl_c = (self.cobot_only.double() * self.cob).view(1, T)
-        excl_o = (self.op_only.double() * self.mu).view(1, T)
-        commit_c = torch.where(is_cobot, t.view(N, 1) + d_c + lc.view(N, 1) - excl_c,
-                               fc.view(N, 1) + lc.view(N, 1))
-        commit_o = torch.where(is_cobot, fo.view(N, 1) + lo.view(N, 1),
-                               t.view(N, 1) + d_o + lo.view(N, 1) - excl_o)
-        # remaining common tasks after assigning j: [N, T(j), k]
-        ci = self.common_idx
-        rc = rem[:, ci].unsqueeze(1) * (1.0 - eye[:, ci]).unsqueeze(0)
-        c_w = rc * self.cob[ci]
-        o_w = rc * self.mu[ci]
-        op_sum = torch.einsum("mk,njk->njm", self.bits, o_w)
-        cob_sum = c_w.sum(-1, keepdim=True) - torch.einsum("mk,njk->njm", self.bits, c_w)
-        est = torch.maximum(commit_c.unsqueeze(-1) + cob_sum,
-                            commit_o.unsqueeze(-1) + op_sum).min(-1).values  # [N, T]
+        """est(j) for every action [N, A] (minutes left after assigning j; inf where invalid or
+        rest): :meth:`~hrc_torchrl.env.potential.MakespanPotential.candidate_left`."""
+        mask = td["action_mask"]
+        est = self.estimate.candidate_left(td["agent"])
         scores = torch.full(mask.shape, math.inf, dtype=torch.float64, device=mask.device)
         scores[:, 1:] = torch.where(mask[:, 1:], est, torch.full_like(est, math.inf))
         return scores

@@ -13,7 +13,8 @@ from typing import Any
 from hrc_torchrl.assembly import ConfigError, check_minutes, check_number, short_repr
 
 REWARD_KINDS = ("elapsed", "task_duration", "stress")
-OBS_MODES = ("paper", "extended")
+SHAPING_KINDS = ("none", "makespan")
+OBS_MODES = ("paper", "extended", "planning")
 # Upper bounds that keep every float32 quantity of the simulator finite (see assembly.MAX_MINUTES).
 MAX_STRESS_RATE = 1e3  # per minute; Λ saturates at 1 within a millisecond of work at this rate
 MAX_CONSECUTIVE_RESTS = 10_000
@@ -98,12 +99,17 @@ class StressConfig:
 @dataclass(frozen=True)
 class RewardConfig:
     """``elapsed``: r = -clock advance; ``task_duration``: r = -duration of the assigned task
-    (rest: -rest length); ``stress``: ``base`` reward - β (Λ' - Λ*) 1{Λ' >= Λ*}."""
+    (rest: -rest length); ``stress``: ``base`` reward - β (Λ' - Λ*) 1{Λ' >= Λ*}.
+
+    ``shaping="makespan"`` (beyond the paper) adds the potential-based term Φ(s') - Φ(s) with
+    Φ = -(certainty-equivalent minutes left, :class:`~hrc_torchrl.env.potential.MakespanPotential`):
+    every policy's return shifts by the same constant, so the optimal policy is unchanged."""
 
     kind: str = "elapsed"
     base: str = "elapsed"  # base reward of the `stress` kind
     beta: float = 100.0
     threshold: float = 0.6
+    shaping: str = "none"
 
     @classmethod
     def from_cfg(cls, cfg: Mapping[str, Any] | None) -> RewardConfig:
@@ -118,4 +124,5 @@ class RewardConfig:
             beta=check_number("reward.beta", cfg.get("beta", 100.0), nonneg=True,
                               maximum=MAX_BETA),
             threshold=check_number("reward.threshold", cfg.get("threshold", 0.6), unit=True),
+            shaping=_choice("reward.shaping", cfg.get("shaping", "none"), SHAPING_KINDS),
         )

@@ -18,9 +18,27 @@ from torchrl.envs import EnvBase
 
 from hrc_torchrl.assembly import AGENT_NAMES, COBOT, OPERATOR, Assembly, ConfigError
 from hrc_torchrl.env.config import OBS_MODES, RewardConfig, StressConfig
+from hrc_torchrl.env.potential import MakespanPotential
 from hrc_torchrl.operator_models import OperatorTimeModel
 
 _INF = math.inf
+
+
+def _as_f32(b: torch.Tensor) -> torch.Tensor:
+    """0/1 float32 of a bool tensor. Through uint8: bool -> float32 is not vectorised on CPU,
+    uint8 -> float32 is (about 5x faster at [4096, 20] on the 2-core CI machine)."""
+    return b.view(torch.uint8).to(torch.float32)
+
+
+def uniform_valid(mask: torch.Tensor, u: torch.Tensor) -> torch.Tensor:
+    """The ``floor(u * count)``-th valid action of each row: uniform over the valid entries of a
+    bool mask ``[*B, A]`` for ``u ~ U[0, 1)`` ``[*B]``. Every row needs one valid entry. One draw
+    per row and a running count (about 3x cheaper on CPU than an argmax over ``[N, A]`` noise)."""
+    dtype = torch.int16 if mask.shape[-1] < 2**15 else torch.int32
+    count = mask.view(torch.uint8).cumsum(-1, dtype=dtype)  # [*B, A] valid entries so far
+    total = count[..., -1]
+    k = torch.minimum((u * total).to(dtype), total - 1)  # float rounding can reach u * total
+    return (count <= k.unsqueeze(-1)).view(torch.uint8).sum(-1, dtype=torch.int64)
 
 
 class HRCSchedulingEnv(EnvBase):
@@ -52,6 +70,11 @@ class HRCSchedulingEnv(EnvBase):
     ``obs_mode="extended"`` appends: elapsed minutes of each agent's task in progress (2), minutes
     since the iteration started (1; at a boundary: minutes rested since the previous folder ended),
     iteration index / I (1), 1 at an iteration boundary (1).
+    ``obs_mode="planning"`` (beyond the paper) appends to ``extended``: ``candidate_regret`` (T):
+    for each valid task j, the certainty-equivalent minutes left after assigning j to the agent
+    being decided for, minus those left now (0 where j is not valid), and ``minutes_left`` (1):
+    the estimate now (:class:`~hrc_torchrl.env.potential.MakespanPotential`). They are computed from
+    state a controller has plus the operator's *expected* durations, never the sampled ones.
     The operator's sampled durations are not part of the observation. Note that with stress
     enabled Λ jumps by λΔ when an operator task is assigned (SPEC §4, eq. 1), so Δ can be read
     off the stress field, and ``reward=task_duration`` reveals Δ in the reward.
@@ -72,7 +95,11 @@ class HRCSchedulingEnv(EnvBase):
     ``ValueError`` and leaves the state unchanged.
 
     Reward ``[N, 1]`` (γ = 1): see :class:`~hrc_torchrl.env.config.RewardConfig`. With ``elapsed``
-    the undiscounted return is exactly ``-total_time``.
+    the undiscounted return is exactly ``-total_time``. With ``reward.shaping="makespan"`` every
+    reward also gets Φ(s') - Φ(s), Φ = -minutes_left, so the return is
+    ``-total_time + minutes_left(s_0)``. The estimate (shaping, planning observation) is built on
+    ``expected_means`` (the operator's expected durations ``[T]``; default: the operator model's
+    nominal means; the factory passes the scenario model's true expectation).
 
     Termination: ``terminated = done = True`` when the last task of the last iteration completes;
     ``truncated`` is always False.
@@ -94,6 +121,7 @@ class HRCSchedulingEnv(EnvBase):
         log_schedule: bool = False,
         device: torch.device | str = "cpu",
         seed: int | None = None,
+        expected_means: list[float] | None = None,
     ):
         if not isinstance(num_envs, int) or num_envs < 1:
             raise ConfigError(f"num_envs: expected a positive integer, got {num_envs!r}")
@@ -114,6 +142,12 @@ class HRCSchedulingEnv(EnvBase):
         self._build_static(assembly)
         self._make_specs()
         self._alloc_state()
+        self.shaping = self.reward_cfg.shaping == "makespan"
+        self.estimate = None  # certainty-equivalent makespan estimate, when something needs it
+        if self.shaping or self.obs_mode == "planning":
+            means = expected_means if expected_means is not None else \
+                self.operator_model.expected_times().tolist()
+            self.estimate = MakespanPotential(self, means)
         self.rng = torch.Generator(device=device)
         self._set_seed(seed if seed is not None else int(torch.empty((), dtype=torch.int64)
                                                           .random_().item()))
@@ -132,16 +166,21 @@ class HRCSchedulingEnv(EnvBase):
         self.cobot_idx = torch.tensor(asm.cobot_tasks, dtype=torch.long, device=dev)
         self.op_idx = torch.tensor(asm.operator_tasks, dtype=torch.long, device=dev)
         self.Tc, self.To = len(asm.cobot_tasks), len(asm.operator_tasks)
-        self._cobot_times_obs = self.cobot_time[self.cobot_idx]  # constant observation field
-        eye = torch.eye(T, dtype=torch.float32, device=dev)
-        self._select_cobot = eye[:, self.cobot_idx].contiguous()  # [T, Tc]
-        self._select_op = eye[:, self.op_idx].contiguous()  # [T, To]
+        # columns of done_by [N, 2T] that make [cobot_done | operator_done]: [Tc + To]
+        self._done_cols = torch.cat([self.cobot_idx, T + self.op_idx])
+        # [cobot_times | stress (0, written per step) | agent one-hot] for agent 0 / 1: [2, Tc+3]
+        const = self.cobot_time[self.cobot_idx]
+        self._agent_rows = torch.stack([torch.cat([const, torch.zeros(1, device=dev),
+                                                   torch.eye(2, device=dev)[a]]) for a in (0, 1)])
         # position of a busy task in the one-hot of each agent; index 0 = "none" (busy == -1)
         pos = torch.full((2, T + 1), -1, dtype=torch.long, device=dev)
         pos[0, 0], pos[1, 0] = self.Tc, self.To
         pos[0, self.cobot_idx + 1] = torch.arange(self.Tc, device=dev)
         pos[1, self.op_idx + 1] = torch.arange(self.To, device=dev)
-        self._busy_pos = pos
+        # one-hot rows of the busy fields, indexed by busy task + 1 (row 0: none): [T+1, Tc+1/To+1]
+        self._busy_onehot = [torch.eye(w + 1, dtype=torch.float32, device=dev)[pos[a]]
+                             for a, w in ((COBOT, self.Tc), (OPERATOR, self.To))]
+        # (table lookups on the hot path use torch.index_select: ~5x faster than x[idx] on CPU)
         self.has_precedence = len(asm.precedence) > 0
         pred = torch.zeros(T, T, dtype=torch.float32, device=dev)  # pred[j, i] = 1: i before j
         for a, b in asm.precedence:
@@ -149,8 +188,10 @@ class HRCSchedulingEnv(EnvBase):
         self._pred = pred
         widths = {"cobot_done": self.Tc, "operator_done": self.To, "cobot_busy": self.Tc + 1,
                   "operator_busy": self.To + 1, "cobot_times": self.Tc, "stress": 1, "agent": 2}
-        if self.obs_mode == "extended":
+        if self.obs_mode in ("extended", "planning"):
             widths.update(busy_elapsed=2, iteration_clock=1, iteration_index=1, at_boundary=1)
+        if self.obs_mode == "planning":
+            widths.update(candidate_regret=T, minutes_left=1)
         self.obs_layout: dict[str, slice] = {}
         start = 0
         for name, w in widths.items():
@@ -247,6 +288,8 @@ class HRCSchedulingEnv(EnvBase):
                 self._log[idx] = math.nan
                 self._log_len[idx] = 0
         self._advance()
+        if self.shaping:
+            self._phi = -self._left.float()
         return self._output(reward=None)
 
     def _step(self, tensordict: TensorDictBase) -> TensorDictBase:
@@ -256,8 +299,9 @@ class HRCSchedulingEnv(EnvBase):
         clock_before = self.clock.clone()
         is_task = action > 0
         k = (action - 1).clamp(min=0)
-        op_dur = self.op_times[ar, self.iter_index, k]
-        dur = torch.where(agent == COBOT, self.cobot_time[k], op_dur)
+        op_dur = self.op_times.reshape(self.num_envs, -1).gather(
+            1, (self.iter_index * self.T + k).unsqueeze(-1)).squeeze(-1)
+        dur = torch.where(agent == COBOT, torch.index_select(self.cobot_time, 0, k), op_dur)
         dur = torch.where(is_task, dur, torch.zeros_like(dur))
         frozen = self.terminated.clone()  # terminated envs take action 0 as a no-op
         is_rest = ~is_task & self.at_boundary
@@ -292,6 +336,10 @@ class HRCSchedulingEnv(EnvBase):
         stress_after = self.stress.clone()
         self._advance()
         reward = self._reward(self.clock - clock_before, dur, is_rest, stress_after)
+        if self.shaping:
+            phi = -self._left.float()
+            reward = reward + (phi - self._phi).unsqueeze(-1)
+            self._phi = phi
         reward = torch.where(frozen.unsqueeze(-1), torch.zeros_like(reward), reward)
         self.episode_return += reward.squeeze(-1)
         return self._output(reward=reward)
@@ -313,7 +361,7 @@ class HRCSchedulingEnv(EnvBase):
         done = self.done
         avail = ~done & ~self.in_progress
         if self.has_precedence:
-            blocked = ((~done).float() @ self._pred.T) > 0
+            blocked = (_as_f32(~done) @ self._pred.T) > 0
             avail &= ~blocked
         return avail
 
@@ -323,7 +371,7 @@ class HRCSchedulingEnv(EnvBase):
         while True:
             avail = self._available()
             idle = (self.busy < 0) & ~self.waiting
-            can = idle & ((avail.float() @ self._feasible_t) > 0)  # [N, 2]
+            can = idle & ((_as_f32(avail) @ self._feasible_t) > 0)  # [N, 2]
             live = ~self.terminated & ~self.at_boundary
             decide = can.any(-1)
             self.agent = torch.where(can[:, COBOT], COBOT, OPERATOR)
@@ -347,8 +395,7 @@ class HRCSchedulingEnv(EnvBase):
             if bool(iter_done.any()):
                 self._end_iteration(iter_done)
         avail = self._available()
-        is_cobot = (self.agent == COBOT).unsqueeze(-1)
-        avail_mask = avail & torch.where(is_cobot, self.feasible[COBOT], self.feasible[OPERATOR])
+        avail_mask = avail & torch.index_select(self.feasible, 0, self.agent)
         live = ~self.terminated
         rest_ok = torch.zeros_like(live)
         if self.stress_cfg.rest_enabled:
@@ -362,6 +409,8 @@ class HRCSchedulingEnv(EnvBase):
             rest_ok |= live & ~self.at_boundary & (other_busy | other_can)
         self.mask = torch.cat([(rest_ok | self.terminated).unsqueeze(-1),
                                avail_mask & live.unsqueeze(-1)], dim=-1)
+        if self.estimate is not None:
+            self._left = self.estimate()  # [N] minutes left (float64), for shaping / observation
 
     def _end_iteration(self, iter_done: torch.Tensor) -> None:
         ii = iter_done.nonzero().squeeze(-1)
@@ -431,24 +480,25 @@ class HRCSchedulingEnv(EnvBase):
 
     # ------------------------------------------------------------------ outputs
     def _observation(self) -> torch.Tensor:
-        N, ar, f32 = self.num_envs, self._arange, torch.float32
-        # column selection as a matmul with a 0/1 matrix: cheaper than fancy indexing on CPU
-        done_c = self.done_by[:, COBOT].to(f32) @ self._select_cobot
-        done_o = self.done_by[:, OPERATOR].to(f32) @ self._select_op
-        busy_c = torch.zeros(N, self.Tc + 1, dtype=f32, device=self.device)
-        busy_c[ar, self._busy_pos[0, self.busy[:, COBOT] + 1]] = 1.0
-        busy_o = torch.zeros(N, self.To + 1, dtype=f32, device=self.device)
-        busy_o[ar, self._busy_pos[1, self.busy[:, OPERATOR] + 1]] = 1.0
-        parts = [done_c, done_o, busy_c, busy_o,
-                 self._cobot_times_obs.expand(N, self.Tc), self.stress.unsqueeze(-1),
-                 torch.nn.functional.one_hot(self.agent, 2).to(f32)]
-        if self.obs_mode == "extended":
+        N, f32 = self.num_envs, torch.float32
+        # the fixed-width head as four table lookups (layout: obs_layout)
+        done = _as_f32(torch.index_select(self.done_by.reshape(N, 2 * self.T), 1, self._done_cols))
+        busy_c = torch.index_select(self._busy_onehot[COBOT], 0, self.busy[:, COBOT] + 1)
+        busy_o = torch.index_select(self._busy_onehot[OPERATOR], 0, self.busy[:, OPERATOR] + 1)
+        parts = [done, busy_c, busy_o, torch.index_select(self._agent_rows, 0, self.agent)]
+        if self.obs_mode in ("extended", "planning"):
             elapsed = torch.where(self.busy >= 0, self.clock.unsqueeze(-1) - self.busy_start,
                                   torch.zeros_like(self.busy_start))
             parts += [elapsed, (self.clock - self.iter_start).unsqueeze(-1),
                       (self.iter_index.to(f32) / self.iterations).unsqueeze(-1),
-                      self.at_boundary.to(f32).unsqueeze(-1)]
-        return torch.cat(parts, dim=-1)
+                      _as_f32(self.at_boundary).unsqueeze(-1)]
+        if self.obs_mode == "planning":
+            regret = self.estimate.candidate_left(self.agent) - self._left.unsqueeze(-1)
+            regret = torch.where(self.mask[:, 1:], regret, torch.zeros_like(regret))
+            parts += [regret.to(f32), self._left.to(f32).unsqueeze(-1)]
+        obs = torch.cat(parts, dim=-1)
+        obs[:, self.obs_layout["stress"].start] = self.stress
+        return obs
 
     def _output(self, reward: torch.Tensor | None) -> TensorDictBase:
         N = self.num_envs
@@ -477,10 +527,8 @@ class HRCSchedulingEnv(EnvBase):
     def rand_action(self, tensordict: TensorDictBase | None = None) -> TensorDictBase:
         """Uniform over the *valid* actions of each env (the current ``action_mask``)."""
         mask = self.mask if tensordict is None else tensordict.get("action_mask", self.mask)
-        # the argmax of U(0, 1] noise over the valid entries is a uniform draw among them; the
-        # invalid entries are zeroed, which can never win since valid noise is > 0
-        noise = torch.rand(mask.shape, generator=self.rng, device=self.device).neg_().add_(1.0)
-        action = (noise * mask).max(-1).indices
+        u = torch.rand(mask.shape[:-1], generator=self.rng, device=self.device)
+        action = uniform_valid(mask, u)
         if tensordict is None:
             return TensorDict({"action": action}, batch_size=self.batch_size, device=self.device)
         tensordict.set("action", action)

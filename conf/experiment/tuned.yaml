@@ -1,0 +1,19 @@
+# @package _global_
+# Beyond the paper: the Double DQN recipe that matches or beats the online `dispatch` baseline
+# on the setup-1 scenarios (high_variance, bimodal), found by the search in docs/results.md.
+#   python -m hrc_torchrl.train +experiment=tuned scenario=high_variance
+# Same learner and network as SPEC Table II; what changes:
+# - observation `extended` (elapsed time of each task in progress, iteration clock, ...),
+# - potential-based reward shaping (reward.shaping=makespan; leaves the optimal policy unchanged),
+# - 8x the training budget, the learning rate decayed linearly to 1e-4, and best.pt chosen on
+#   1000 validation folders instead of 200.
+env:
+  obs_mode: extended
+reward:
+  shaping: makespan
+optim:
+  lr_end: 0.0001
+train:
+  episodes: 48000
+  eval_episodes: 1000
+  eval_every_frames: 20000

@@ -1,0 +1,121 @@
+"""The certainty-equivalent makespan estimate: hand-computed values, potential-based shaping (the
+return moves by a constant for every policy), the planning observation, and where it is refused."""
+
+from __future__ import annotations
+
+import itertools
+
+import pytest
+import torch
+from test_env import TINY4, act, tiny_env
+
+from hrc_torchrl.assembly import ConfigError
+from hrc_torchrl.env import RewardConfig
+from hrc_torchrl.env.potential import MakespanPotential
+from hrc_torchrl.factory import compose_config, make_env, make_env_from_cfg
+from hrc_torchrl.gym_env import FolderAssemblyEnv
+
+
+def brute_force_left(cob, mu, excl_c, excl_o, common, free_c, free_o, now):
+    """min over every split of the common tasks of max(cobot end, operator end) - now."""
+    best = float("inf")
+    for bits in itertools.product((0, 1), repeat=len(common)):
+        end_c = free_c + excl_c + sum(cob[j] for j, b in zip(common, bits, strict=True) if not b)
+        end_o = free_o + excl_o + sum(mu[j] for j, b in zip(common, bits, strict=True) if b)
+        best = min(best, max(end_c, end_o))
+    return best - now
+
+
+def test_tiny_assembly_by_hand():
+    env = tiny_env(TINY4, obs_mode="planning")
+    td = env.reset()
+    lay = env.obs_layout
+    # at t = 0 the best split gives task 4 to the operator: max(0.25 + 0.75, 0.5 + 0.25) = 1.0
+    assert td["observation"][0, lay["minutes_left"]].item() == pytest.approx(1.0)
+    assert env.estimate.fresh_iteration == pytest.approx(1.0)
+    # cobot deciding: task 2 (its own) and task 3 keep 1.0; task 4 on the cobot costs 0.5 more;
+    # task 1 is the operator's (not valid): 0
+    assert td["observation"][0, lay["candidate_regret"]].tolist() == pytest.approx(
+        [0.0, 0.0, 0.0, 0.5])
+    td = act(env, td, [3])  # cobot takes task 3 (0.75): the operator decides at t = 0
+    assert int(td["agent"][0]) == 1
+    assert td["observation"][0, lay["minutes_left"]].item() == pytest.approx(1.0)
+
+
+def test_estimate_matches_brute_force_and_regret_is_nonnegative():
+    """On random states of the default folder: __call__ equals a brute-force enumeration, every
+    valid candidate's regret is >= 0 and the deciding agent's exclusive tasks have regret 0."""
+    env = make_env("high_variance", num_envs=64, seed=5, obs_mode="planning")
+    est = env.estimate
+    cob, mu = est.cob.tolist(), est.mu.tolist()
+    common = est.common_idx.tolist()
+    feas = env.feasible
+    td = env.reset()
+    checked = 0
+    for _ in range(25):
+        left = est()
+        fc, fo = est.free_times()
+        rem = ~env.done & ~env.in_progress
+        for i in range(0, 64, 7):
+            if bool(env.terminated[i]):
+                continue
+            r = rem[i].tolist()
+            excl_c = sum(cob[j] for j in range(env.T) if r[j] and feas[0, j] and not feas[1, j])
+            excl_o = sum(mu[j] for j in range(env.T) if r[j] and feas[1, j] and not feas[0, j])
+            want = brute_force_left(cob, mu, excl_c, excl_o, [j for j in common if r[j]],
+                                    float(fc[i]), float(fo[i]), float(env.clock[i]))
+            assert float(left[i]) == pytest.approx(want, abs=1e-9)
+            checked += 1
+        regret = td["observation"][:, env.obs_layout["candidate_regret"]]
+        valid = td["action_mask"][:, 1:]
+        assert (regret[valid] >= -1e-5).all()
+        own = feas[td["agent"]] & ~(feas[0] & feas[1])  # exclusive tasks of the deciding agent
+        assert regret[valid & own].abs().max() < 1e-5
+        td["action"] = env.rand_action(td)["action"]
+        td = env.step_and_maybe_reset(td)[1]
+    assert checked > 50
+
+
+@pytest.mark.parametrize("scenario", ["high_variance", "bimodal", "stress"])
+def test_shaping_moves_every_return_by_the_same_constant(scenario):
+    """Potential-based shaping with γ = 1: shaped return = unshaped return + minutes_left(s_0),
+    the same constant for every episode and every (here: random) policy."""
+    plain = make_env_from_cfg(compose_config([f"scenario={scenario}"]), num_envs=48, seed=3)
+    shaped = make_env_from_cfg(compose_config([f"scenario={scenario}", "reward.shaping=makespan"]),
+                               num_envs=48, seed=3)
+    const = shaped.estimate.fresh_iteration * shaped.iterations
+    returns = []
+    for env in (plain, shaped):
+        td = env.reset()
+        gen = torch.Generator().manual_seed(1)
+        while not bool(td["done"].all()):
+            noise = torch.rand(td["action_mask"].shape, generator=gen)
+            td["action"] = (noise * td["action_mask"]).argmax(-1)
+            td = env.step(td)["next"]
+        returns.append(td["episode", "episode_return"].double())
+    assert torch.equal(plain.clock, shaped.clock)  # same dynamics, same draws
+    diff = returns[1] - returns[0]
+    # float32 sums of ~20 (setup 1) or ~300 (stress) rewards
+    assert diff.sub(const).abs().max() < (1e-4 if shaped.iterations == 1 else 2e-2)
+
+
+def test_shaping_and_planning_are_validated_and_refused_where_unsupported():
+    with pytest.raises(ConfigError, match="reward.shaping"):
+        RewardConfig.from_cfg({"shaping": "potential"})
+    with pytest.raises(ConfigError, match="obs_mode"):
+        FolderAssemblyEnv("high_variance", obs_mode="planning")
+    with pytest.raises(ConfigError, match="shaping"):
+        FolderAssemblyEnv("high_variance", overrides=["reward.shaping=makespan"])
+    env = make_env("high_variance", num_envs=1)
+    with pytest.raises(ValueError, match="operator_means"):
+        MakespanPotential(env, [0.5] * 3)
+
+
+def test_planning_observation_width_and_estimate_from_the_true_expectation():
+    cfg = compose_config(["scenario=bimodal", "env.obs_mode=planning"])
+    env = make_env_from_cfg(cfg, num_envs=2, seed=0)
+    ext = make_env("bimodal", num_envs=2, obs_mode="extended")
+    assert env.obs_dim == ext.obs_dim + env.T + 1
+    # bimodal task 14: the expectation is 0.1 min above the nominal mean, and the estimate uses it
+    k = env.assembly.index_of(14)
+    assert float(env.estimate.mu[k]) == pytest.approx(0.980 + 0.1, abs=0.01)
