@@ -9,11 +9,12 @@ import pytest
 import torch
 from test_env import TINY4, act, tiny_env
 
-from hrc_torchrl.assembly import ConfigError
-from hrc_torchrl.env import RewardConfig
+from hrc_torchrl.assembly import Assembly, ConfigError
+from hrc_torchrl.env import HRCSchedulingEnv, RewardConfig
 from hrc_torchrl.env.potential import MakespanPotential
 from hrc_torchrl.factory import compose_config, make_env, make_env_from_cfg
 from hrc_torchrl.gym_env import FolderAssemblyEnv
+from hrc_torchrl.operator_models import GaussianTimeModel
 
 
 def brute_force_left(cob, mu, excl_c, excl_o, common, free_c, free_o, now):
@@ -109,6 +110,13 @@ def test_shaping_and_planning_are_validated_and_refused_where_unsupported():
     env = make_env("high_variance", num_envs=1)
     with pytest.raises(ValueError, match="operator_means"):
         MakespanPotential(env, [0.5] * 3)
+    many = Assembly.from_dict({"name": "many_common", "tasks": [
+        {"id": i, "agents": ["cobot", "operator"], "cobot_time": 0.5, "operator_mean": 0.5}
+        for i in range(1, 15)]})
+    model = GaussianTimeModel(many, sigma=0.1)
+    with pytest.raises(ConfigError, match="14 common tasks exceed max_common=12"):
+        HRCSchedulingEnv(many, model, obs_mode="planning")
+    HRCSchedulingEnv(many, model)  # fine without the estimate
 
 
 def test_planning_observation_width_and_estimate_from_the_true_expectation():

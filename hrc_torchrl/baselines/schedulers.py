@@ -300,8 +300,9 @@ class DispatchScheduler(Scheduler):
     the operator's as max(start + mean, now) for its task in progress), ``L`` its remaining
     exclusive work (cobot times / operator expected times ``mu``) and the prime marks the effect
     of assigning ``j``. ``mu`` is ``operator_means`` if given (the evaluation passes the
-    scenario model's true expectation, :func:`~hrc_torchrl.operator_models.expected_durations`: a scheduler may know the
-    distribution, not the draws), else the assembly's nominal means. It takes the task of least ``est``; ties go to exclusive tasks first (they
+    scenario model's true expectation, :func:`~hrc_torchrl.operator_models.expected_durations`:
+    a scheduler may know the distribution, not the draws), else the assembly's nominal means.
+    It takes the task of least ``est``; ties go to exclusive tasks first (they
     must be done by this agent anyway, so committing a common task is *deferred* until more of
     the operator's actual pace is known), then to the longest task. Every split is enumerated
     vectorised (``2^k`` for ``k`` common tasks), so the rule is the certainty-equivalent optimum

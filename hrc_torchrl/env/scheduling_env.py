@@ -147,7 +147,11 @@ class HRCSchedulingEnv(EnvBase):
         if self.shaping or self.obs_mode == "planning":
             means = expected_means if expected_means is not None else \
                 self.operator_model.expected_times().tolist()
-            self.estimate = MakespanPotential(self, means)
+            try:
+                self.estimate = MakespanPotential(self, means)
+            except ValueError as exc:
+                raise ConfigError(f"reward.shaping={self.reward_cfg.shaping!r} / obs_mode="
+                                  f"{obs_mode!r} need the makespan estimate: {exc}") from None
         self.rng = torch.Generator(device=device)
         self._set_seed(seed if seed is not None else int(torch.empty((), dtype=torch.int64)
                                                           .random_().item()))
