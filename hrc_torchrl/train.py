@@ -313,7 +313,7 @@ def train(cfg: DictConfig, run_dir: str | Path) -> dict[str, Any]:
                     group["lr"] = lr0 + frac * (float(lr_end) - lr0)
             n_updates = 0
             if counters["frames"] >= cfg.collector.init_random_frames and \
-                    len(buffer) >= cfg.buffer.batch_size:
+                    len(buffer) >= batch_size:
                 counters["update_credit"] += upf * n
                 n_updates = int(counters["update_credit"])
                 counters["update_credit"] -= n_updates

@@ -68,10 +68,20 @@ class MakespanPotential:
                              f"(2^k splits are enumerated)")
         self.bits = split_masks(k, dev)  # [2^k, k]
         self._not_self = 1.0 - torch.eye(T, dtype=torch.float64, device=dev)[:, self.common_idx]
-        c_w, o_w = self.cob[self.common_idx], self.mu[self.common_idx]
-        fresh = torch.maximum(self.excl_c.sum() + c_w.sum() - self.bits @ c_w,
-                              self.excl_o.sum() + self.bits @ o_w).min()
+        all_common = torch.ones(1, k, dtype=torch.float64, device=dev)
+        fresh = self._best_split(self.excl_c.sum().view(1), self.excl_o.sum().view(1), all_common)
         self.fresh_iteration = float(fresh)  # C, minutes
+
+    def _best_split(self, load_c: torch.Tensor, load_o: torch.Tensor,
+                    common_left: torch.Tensor) -> torch.Tensor:
+        """min over splits S of the common tasks still to do (``common_left [*B, k]``, 0/1) of
+        max(load_c + their cobot times outside S, load_o + their operator times in S): ``[*B]``."""
+        c_w = common_left * self.cob[self.common_idx]
+        o_w = common_left * self.mu[self.common_idx]
+        cob_sum = c_w.sum(-1, keepdim=True) - c_w @ self.bits.T  # [*B, 2^k]
+        op_sum = o_w @ self.bits.T
+        return torch.maximum(load_c.unsqueeze(-1) + cob_sum,
+                             load_o.unsqueeze(-1) + op_sum).min(-1).values
 
     def free_times(self) -> tuple[torch.Tensor, torch.Tensor]:
         """Expected free times ``[N]`` (minutes, float64) of the cobot and the operator."""
@@ -87,14 +97,9 @@ class MakespanPotential:
         env = self.env
         fc, fo = self.free_times()
         rem = (~env.done & ~env.in_progress).double()  # [N, T] unstarted tasks
-        load_c = fc + rem @ self.excl_c
-        load_o = fo + rem @ self.excl_o
-        rc = rem[:, self.common_idx]  # [N, k]
-        c_w, o_w = rc * self.cob[self.common_idx], rc * self.mu[self.common_idx]
-        cob_sum = c_w.sum(-1, keepdim=True) - c_w @ self.bits.T  # [N, 2^k]
-        op_sum = o_w @ self.bits.T
-        end = torch.maximum(load_c.unsqueeze(-1) + cob_sum, load_o.unsqueeze(-1) + op_sum)
-        left = end.min(-1).values - env.clock.double()
+        end = self._best_split(fc + rem @ self.excl_c, fo + rem @ self.excl_o,
+                               rem[:, self.common_idx])
+        left = end - env.clock.double()
         to_start = (env.iterations - 1 - env.iter_index).double()
         return torch.where(env.terminated, torch.zeros_like(left),
                            left + to_start * self.fresh_iteration)
@@ -117,10 +122,6 @@ class MakespanPotential:
         commit_c = torch.where(is_cobot, t + self.cob - self.excl_c + lc, fc.view(N, 1) + lc)
         commit_o = torch.where(is_cobot, fo.view(N, 1) + lo, t + self.mu - self.excl_o + lo)
         rc = rem[:, self.common_idx].unsqueeze(1) * self._not_self  # [N, T(j), k] left after j
-        c_w, o_w = rc * self.cob[self.common_idx], rc * self.mu[self.common_idx]
-        cob_sum = c_w.sum(-1, keepdim=True) - c_w @ self.bits.T  # [N, T, 2^k]
-        op_sum = o_w @ self.bits.T
-        end = torch.maximum(commit_c.unsqueeze(-1) + cob_sum,
-                            commit_o.unsqueeze(-1) + op_sum).min(-1).values
+        end = self._best_split(commit_c, commit_o, rc)
         to_start = (env.iterations - 1 - env.iter_index).double().view(N, 1)
         return end - t + to_start * self.fresh_iteration
