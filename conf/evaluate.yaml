@@ -30,6 +30,9 @@ logger:
 # Which to run, in table order; inapplicable ones are skipped with a note (clairvoyant: setup 1
 # only; static_rest: stress setup only; rl: needs a checkpoint).
 schedulers: [static, static_rest, static_saa, dispatch, random, rl, clairvoyant]
+# Paired differences (this scheduler - ref, mean total time, bootstrap CI): one `vs_<ref>` entry in
+# results.json and one table column per ref that was run, e.g. paired_with=[static,dispatch].
+paired_with: [static]
 
 static_saa:
   samples: 2000         # folders of the sample average approximation

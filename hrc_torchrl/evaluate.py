@@ -70,6 +70,11 @@ def validate(cfg: DictConfig) -> list[str]:
                           f"{list(sch.SCHEDULER_NAMES)}")
     if len(names) == 0:
         raise ConfigError("schedulers: expected at least one scheduler")
+    refs = cfg.get("paired_with", ["static"])
+    if refs is None or isinstance(refs, str) or not all(
+            isinstance(n, str) and n in sch.SCHEDULER_NAMES for n in refs):
+        raise ConfigError(f"paired_with: expected a list of scheduler names from "
+                          f"{list(sch.SCHEDULER_NAMES)}, got {refs!r}")
     backend = OmegaConf.select(cfg, "logger.backend", default="none")
     if backend not in LOGGER_BACKENDS:
         raise ConfigError(f"logger.backend: expected one of {list(LOGGER_BACKENDS)}, got "
@@ -171,8 +176,10 @@ def evaluate(cfg: DictConfig, out_dir: str | Path, *, policy: Callable | None = 
         results[n], objects[n] = res, obj
         log(f"{n}: {episodes} episodes in {res.wall_s:.2f} s")
 
+    paired_with = list(cfg.get("paired_with", ["static"]))
     stats = {n: report.scheduler_stats(r, results, threshold=threshold,
-                                       bootstrap=cfg.bootstrap, iterations=iterations)
+                                       bootstrap=cfg.bootstrap, iterations=iterations,
+                                       paired_with=paired_with)
              for n, r in results.items()}
     ids = assembly.task_ids
     payload = {
@@ -200,7 +207,7 @@ def evaluate(cfg: DictConfig, out_dir: str | Path, *, policy: Callable | None = 
                                       iterations, threshold, device)
     payload["meta"]["wall_s"] = time.perf_counter() - t_start
     io.write_json(out / "results.json", payload)
-    table = report.markdown_table(stats, iterations)
+    table = report.markdown_table(stats, iterations, paired_with)
     payload["table"] = table
     wandb_dir = log_to_wandb(cfg, out, payload)
     if wandb_dir is not None:

@@ -55,7 +55,7 @@ MAX_FRAMES_PER_ITEM = 10**8  # caps on sizes that would otherwise allocate witho
 
 def validate_train_cfg(cfg: DictConfig) -> None:
     """Fail before anything is written or allocated, naming the bad key and value."""
-    from hrc_torchrl.learners.dqn import ACTIVATIONS, LOSS_FUNCTIONS, LOSS_IMPLS
+    from hrc_torchrl.learners.dqn import ACTIVATIONS, LOSS_FUNCTIONS, LOSS_IMPLS, PRIORS
 
     def get(key: str) -> Any:
         return OmegaConf.select(cfg, key)
@@ -93,6 +93,12 @@ def validate_train_cfg(cfg: DictConfig) -> None:
         raise ConfigError(f"network.num_cells: expected a non-empty list of positive integers, "
                           f"got {cells!r}")
     choice("network.activation", ACTIVATIONS)
+    choice("network.prior", PRIORS)
+    if get("network.prior") == "makespan":
+        check_number("network.tie_break", get("network.tie_break"), nonneg=True, maximum=1e-3)
+        if get("env.obs_mode") != "planning":
+            raise ConfigError(f"network.prior=makespan reads the planning features: it needs "
+                              f"env.obs_mode=planning, got {get('env.obs_mode')!r}")
     size = integer("buffer.size", 1)
     batch = integer("buffer.batch_size", 1)
     fpb = integer("collector.frames_per_batch", 1)
@@ -212,7 +218,7 @@ def train(cfg: DictConfig, run_dir: str | Path) -> dict[str, Any]:
     if ckpt is None:
         (run_dir / "config.yaml").write_text(OmegaConf.to_yaml(cfg, resolve=True))
     spec = env.action_spec_unbatched
-    actor = make_qvalue_actor(env.obs_dim, spec, cfg.network, device)
+    actor = make_qvalue_actor(env.obs_dim, spec, cfg.network, device, env=env)
     policy, egreedy = make_exploration(actor, spec, cfg.train.eps_init, device)
     loss_module, target_updater = make_loss(actor, cfg.loss)
     params = list(loss_module.parameters())

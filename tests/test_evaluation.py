@@ -144,13 +144,16 @@ def test_validate_errors() -> None:
     with pytest.raises(ConfigError, match=r"checkpoint: file or run directory not found"):
         validate(_eval_cfg("checkpoint=/nonexistent/policy.pt"))
     assert validate(_eval_cfg("schedulers=[static,static,random]")) == ["static", "random"]
+    with pytest.raises(ConfigError, match=r"paired_with: expected a list of scheduler names"):
+        validate(_eval_cfg("paired_with=[static,fifo]"))
 
 
 def test_evaluate_cli_end_to_end(tmp_path: Path) -> None:
     env = {**os.environ, "OMP_NUM_THREADS": "1"}
     proc = subprocess.run(
         [sys.executable, "-m", "hrc_torchrl.evaluate", "scenario=high_variance", "episodes=60",
-         "static_saa.samples=300", "bootstrap.resamples=500", f"hydra.run.dir={tmp_path}"],
+         "static_saa.samples=300", "bootstrap.resamples=500", "paired_with=[static,dispatch]",
+         f"hydra.run.dir={tmp_path}"],
         capture_output=True, text=True, cwd=REPO, timeout=300, env=env)
     assert proc.returncode == 0, proc.stderr[-3000:]
     assert "| scheduler | mean |" in proc.stdout and "| static |" in proc.stdout
@@ -171,6 +174,13 @@ def test_evaluate_cli_end_to_end(tmp_path: Path) -> None:
     assert len(rows) == 5 * 60
     static_rows = [float(r["total_time"]) for r in rows if r["scheduler"] == "static"]
     assert np.mean(static_rows) == pytest.approx(st["static"]["total_time"]["mean"], abs=1e-5)
+    # paired_with=[static,dispatch]: a vs_dispatch entry and table column, from the same folders
+    by = {n: np.array([float(r["total_time"]) for r in rows if r["scheduler"] == n])
+          for n in ("random", "dispatch")}
+    d = st["random"]["vs_dispatch"]
+    assert d["mean"] == pytest.approx(float((by["random"] - by["dispatch"]).mean()), abs=1e-5)
+    assert d["ci_low"] <= d["mean"] <= d["ci_high"] and "vs_dispatch" not in st["dispatch"]
+    assert "Δ vs static [95% CI] | Δ vs dispatch [95% CI]" in proc.stdout
     assert OmegaConf.load(tmp_path / "config.yaml").episodes == 60
     with open(tmp_path / "boxplot_total_time.png", "rb") as f:
         assert f.read(8) == b"\x89PNG\r\n\x1a\n"

@@ -252,6 +252,9 @@ def test_interrupted_run_resumes_and_ends_where_uninterrupted_would(tmp_path, mo
     ("train.eval_seed=0", "disjoint"),
     ("scenario=stress scenario.stress.eta=1.5", "eta"),
     ("scenario=stress scenario.stress.rate=0", "rate"),
+    ("network.prior=makespan", "env.obs_mode=planning"),
+    ("network.prior=learned", "network.prior"),
+    ("env.obs_mode=planning network.prior=makespan network.tie_break=-1", "network.tie_break"),
 ])
 def test_bad_config_fails_before_training(tmp_path, override, match):
     with pytest.raises(ConfigError, match=match):

@@ -1,6 +1,6 @@
 # @package _global_
-# Beyond the paper: the Double DQN recipe that matches or beats the online `dispatch` baseline
-# on the setup-1 scenarios (high_variance, bimodal), found by the search in docs/results.md.
+# Beyond the paper: the Double DQN recipe that ties the online `dispatch` baseline (does not beat it)
+# on the setup-1 scenarios (high_variance, bimodal), found by the search in docs/tuning.md.
 #   python -m hrc_torchrl.train +experiment=tuned scenario=high_variance
 # Same learner and network as SPEC Table II; what changes:
 # - observation `extended` (elapsed time of each task in progress, iteration clock, ...),

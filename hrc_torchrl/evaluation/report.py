@@ -3,7 +3,7 @@ the markdown summary table."""
 
 from __future__ import annotations
 
-from collections.abc import Mapping
+from collections.abc import Mapping, Sequence
 
 import numpy as np
 
@@ -15,15 +15,22 @@ BOUND = "clairvoyant"
 
 
 def scheduler_stats(res: EpisodeResults, all_results: Mapping[str, EpisodeResults], *,
-                    threshold: float, bootstrap: Mapping, iterations: int) -> dict:
-    """Statistics of one scheduler (SPEC §6); paired comparisons use the same folders."""
+                    threshold: float, bootstrap: Mapping, iterations: int,
+                    paired_with: Sequence[str] = (BASELINE,)) -> dict:
+    """Statistics of one scheduler (SPEC §6); paired comparisons use the same folders.
+
+    ``vs_<ref>`` for each ``ref`` of ``paired_with`` that was run (other than this scheduler):
+    the paired mean difference of total time, this scheduler minus ``ref``, with its bootstrap CI.
+    """
     out: dict = {"total_time": metrics.summary(res.total_time), "wall_s": res.wall_s}
-    base = all_results.get(BASELINE)
-    if base is not None and res.name != BASELINE:
-        out["vs_static"] = metrics.paired_difference(
-            res.total_time, base.total_time, resamples=int(bootstrap.get("resamples", 10_000)),
-            confidence=float(bootstrap.get("confidence", 0.95)),
-            seed=int(bootstrap.get("seed", 0)))
+    for ref in paired_with:
+        base = all_results.get(ref)
+        if base is not None and res.name != ref:
+            out[f"vs_{ref}"] = metrics.paired_difference(
+                res.total_time, base.total_time,
+                resamples=int(bootstrap.get("resamples", 10_000)),
+                confidence=float(bootstrap.get("confidence", 0.95)),
+                seed=int(bootstrap.get("seed", 0)))
     bound = all_results.get(BOUND)
     if bound is not None and res.name != BOUND:
         out["vs_clairvoyant"] = metrics.clairvoyant_gap(res.total_time, bound.total_time)
@@ -81,10 +88,13 @@ def _fmt(x, nd: int = 3) -> str:
     return "" if x is None else f"{x:.{nd}f}"
 
 
-def markdown_table(stats: Mapping[str, Mapping], iterations: int) -> str:
-    """The summary table printed by the evaluate entry point (times in minutes)."""
+def markdown_table(stats: Mapping[str, Mapping], iterations: int,
+                   paired_with: Sequence[str] = (BASELINE,)) -> str:
+    """The summary table printed by the evaluate entry point (times in minutes): one
+    "Δ vs <ref> [95% CI]" column per ``paired_with`` reference that was run."""
+    refs = [r for r in paired_with if r in stats] or [BASELINE]
     cols = ["scheduler", "mean", "median", "p90", "p95", "p99", "max", "CVaR90", "outliers",
-            "Δ vs static [95% CI]"]
+            *(f"Δ vs {r} [95% CI]" for r in refs)]
     has_bound = any("vs_clairvoyant" in s for s in stats.values())
     if has_bound:
         cols += ["gap to clairvoyant"]
@@ -95,8 +105,9 @@ def markdown_table(stats: Mapping[str, Mapping], iterations: int) -> str:
         t = s["total_time"]
         row = [name, _fmt(t["mean"]), _fmt(t["median"]), _fmt(t["p90"]), _fmt(t["p95"]),
                _fmt(t["p99"]), _fmt(t["max"]), _fmt(t["cvar90"]), str(t["outliers"])]
-        d = s.get("vs_static")
-        row.append(f"{d['mean']:+.3f} [{d['ci_low']:+.3f}, {d['ci_high']:+.3f}]" if d else "—")
+        for r in refs:
+            d = s.get(f"vs_{r}")
+            row.append(f"{d['mean']:+.3f} [{d['ci_low']:+.3f}, {d['ci_high']:+.3f}]" if d else "—")
         if has_bound:
             g = s.get("vs_clairvoyant")
             if g:

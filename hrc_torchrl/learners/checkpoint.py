@@ -138,7 +138,8 @@ def load_policy(path: str | Path, device: str | torch.device = "cpu"):
     cfg = OmegaConf.create(ckpt["config"])
     probe = make_env_from_cfg(cfg, num_envs=1, seed=0, device=str(device))
     check_compatible(ckpt, probe.obs_dim, probe.A)
-    actor = make_qvalue_actor(probe.obs_dim, probe.action_spec_unbatched, cfg.network, device)
+    actor = make_qvalue_actor(probe.obs_dim, probe.action_spec_unbatched, cfg.network, device,
+                              env=probe)
     try:
         actor.load_state_dict(ckpt["actor"])
     except RuntimeError as exc:
@@ -152,6 +153,10 @@ def config_of(ckpt: dict[str, Any]) -> DictConfig:
     return OmegaConf.create(ckpt["config"])
 
 
+# keys added to the config after checkpoints were written: their value in an older checkpoint
+_ADDED_KEYS = {"network.prior": "none"}
+
+
 def validate_resume(ckpt: dict[str, Any], cfg: DictConfig) -> None:
     """A resumed run must be the same problem (scenario, assembly, obs layout, reward) and the
     same network (its weights are loaded as they are)."""
@@ -161,8 +166,9 @@ def validate_resume(ckpt: dict[str, Any], cfg: DictConfig) -> None:
         raise CheckpointError(f"checkpoint {ckpt['path']!r}: its config is unusable "
                               f"({type(exc).__name__}: {exc})") from None
     for key in ("scenario.name", "env.obs_mode", "reward.kind", "env.assembly_file", "assembly",
-                "network.num_cells", "network.activation"):
-        a, b = OmegaConf.select(old, key), OmegaConf.select(cfg, key)
+                "network.num_cells", "network.activation", "network.prior"):
+        a = OmegaConf.select(old, key, default=_ADDED_KEYS.get(key))
+        b = OmegaConf.select(cfg, key)
         if isinstance(a, DictConfig | ListConfig):
             a = OmegaConf.to_container(a, resolve=True)
         if isinstance(b, DictConfig | ListConfig):

@@ -3,6 +3,8 @@
 - :func:`make_qvalue_actor`: MLP ``observation [*, D] -> action_value [*, A]`` wrapped in a
   ``QValueActor`` built with ``action_mask_key="action_mask"``: the greedy argmax (and therefore
   DQNLoss's online argmax of the next state in Double DQN) only ranges over valid actions.
+  ``network.prior=makespan`` (beyond the paper) makes the network a :class:`ResidualQNet`:
+  Q = the certainty-equivalent estimate of the ``dispatch`` rule + a learned MLP residual.
 - :func:`make_exploration`: ``EGreedyModule`` on the same mask; its ε is *set* from the training
   progress by :func:`epsilon_at` (linear in frames) rather than stepped frame by frame.
 - :func:`make_loss`: ``DQNLoss(double_dqn=True, delay_value=True)`` with γ from config, and a
@@ -30,23 +32,88 @@ from torchrl.objectives.utils import distance_loss
 from hrc_torchrl.assembly import ConfigError
 
 ACTIVATIONS = {"relu": nn.ReLU, "tanh": nn.Tanh, "elu": nn.ELU}
+PRIORS = ("none", "makespan")
 LOSS_FUNCTIONS = ("l2", "l1", "smooth_l1")
 LOSS_IMPLS = ("fused", "torchrl")
 
 
+class ResidualQNet(nn.Module):
+    """``Q(s, ·) = prior(s, ·) + mlp(s)`` ``[*, A]``: a Q-network on top of the ``dispatch`` rule.
+
+    ``prior`` is the ``dispatch`` rule as an advantage estimate, read from the
+    ``obs_mode="planning"`` observation ``obs [*, D]`` (minutes)::
+
+        prior(s, a) = -candidate_regret(s, a) + tie_break(agent(s), a)
+
+    ``candidate_regret`` ``[*, T]`` (0 for the rest action 0) is the certainty-equivalent
+    minutes an assignment adds to the estimated makespan; ``tie_break [2, A]`` (a fixed buffer,
+    per deciding agent: ``eps * (2 * exclusive + own duration / longest)``) is the rule's
+    tie-break, exclusive tasks first, then the longest. The argmax over valid actions is the
+    ``dispatch`` choice (a test checks the actions match at every decision; without the
+    tie-break, ties would go to the lowest task index instead, and the actions differ). With
+    ``reward.shaping=makespan`` the shaped Q is about this advantage plus what the estimate
+    misses (the operator's variance, the value of deferring a commitment, ...), which the MLP
+    learns; with an unshaped reward the MLP also learns the state value (-minutes left; it is
+    not put in the prior, where float32 would round the tie-break away). :func:`make_qvalue_actor`
+    zeroes the MLP's output layer, so the untrained greedy policy is ``dispatch``. The prior has
+    no trainable parameters: the target network shares it exactly.
+    """
+
+    def __init__(self, mlp: nn.Module, regret: slice, agent: slice, tie_break: torch.Tensor):
+        super().__init__()
+        self.mlp = mlp
+        self.regret_lo, self.regret_hi = int(regret.start), int(regret.stop)
+        self.agent_lo, self.agent_hi = int(agent.start), int(agent.stop)
+        self.register_buffer("tie_break", tie_break.float(), persistent=False)  # [2, A]
+
+    def prior(self, obs: torch.Tensor) -> torch.Tensor:
+        """The rule's advantage ``[*, A]`` (minutes) from ``obs [*, D]``."""
+        regret = torch.nn.functional.pad(obs[..., self.regret_lo:self.regret_hi], (1, 0))
+        return obs[..., self.agent_lo:self.agent_hi] @ self.tie_break - regret
+
+    def forward(self, obs: torch.Tensor) -> torch.Tensor:
+        return self.mlp(obs) + self.prior(obs)
+
+
+def _residual_on_dispatch(mlp: nn.Module, env, tie_eps: float) -> ResidualQNet:
+    obs_mode = getattr(env, "obs_mode", None)
+    if obs_mode != "planning":
+        raise ConfigError(f"network.prior=makespan reads the planning features: it needs "
+                          f"env.obs_mode=planning, got {obs_mode!r}")
+    est = env.estimate
+    own = torch.stack([est.cob, est.mu]).float()  # [2, T] each agent's (expected) durations
+    exclusive = (env.feasible.sum(0) == 1).float()  # [T]
+    tie = tie_eps * (2.0 * exclusive + own / own.max().clamp(min=1e-9))
+    tie = torch.nn.functional.pad(tie, (1, 0))  # [2, A]; the rest action: 0
+    last = mlp[-1]
+    with torch.no_grad():
+        last.weight.zero_()
+        last.bias.zero_()
+    return ResidualQNet(mlp, env.obs_layout["candidate_regret"], env.obs_layout["agent"], tie)
+
+
 def make_qvalue_actor(obs_dim: int, action_spec_unbatched, network_cfg: Mapping[str, Any],
-                      device: torch.device | str = "cpu") -> QValueActor:
+                      device: torch.device | str = "cpu", *, env=None) -> QValueActor:
     """Masked Q-value actor: reads ``observation`` and ``action_mask``, writes ``action``,
-    ``action_value`` ``[*, A]`` and ``chosen_action_value``."""
+    ``action_value`` ``[*, A]`` and ``chosen_action_value``.
+
+    ``network.prior=makespan`` needs ``env`` (an ``obs_mode="planning"`` env: its observation
+    layout and its makespan estimate); see :class:`ResidualQNet`.
+    """
     cells = list(network_cfg.get("num_cells", [32, 32]))
     act = network_cfg.get("activation", "relu")
+    prior = network_cfg.get("prior", "none")
     if act not in ACTIVATIONS:
         raise ConfigError(f"network.activation: expected one of {list(ACTIVATIONS)}, got {act!r}")
     if not cells or any(not isinstance(c, int) or c < 1 for c in cells):
         raise ConfigError(f"network.num_cells: expected a list of positive integers, got {cells!r}")
-    mlp = MLP(in_features=obs_dim, out_features=action_spec_unbatched.space.n, num_cells=cells,
+    if prior not in PRIORS:
+        raise ConfigError(f"network.prior: expected one of {list(PRIORS)}, got {prior!r}")
+    net = MLP(in_features=obs_dim, out_features=action_spec_unbatched.space.n, num_cells=cells,
               activation_class=ACTIVATIONS[act], device=device)
-    module = TensorDictModule(mlp, in_keys=["observation"], out_keys=["action_value"])
+    if prior == "makespan":
+        net = _residual_on_dispatch(net, env, float(network_cfg.get("tie_break", 1e-5))).to(device)
+    module = TensorDictModule(net, in_keys=["observation"], out_keys=["action_value"])
     return QValueActor(module, in_keys=["observation"], spec=action_spec_unbatched,
                        action_mask_key="action_mask")
 
@@ -82,25 +149,26 @@ class FusedDoubleDQNLoss(DQNLoss):
 
     The online net is evaluated once on ``cat(s, s')`` (``[2B, D]``); the target net's parameters
     are the loss module's ``target_value_network_params`` (updated in place by the target
-    updater). Writes ``td_error`` = (Q - target)^2 ``[B, 1]`` like DQNLoss, for prioritized replay.
+    updater). The network is the actor's module (an MLP or a :class:`ResidualQNet`). Writes
+    ``td_error`` = (Q - target)^2 ``[B, 1]`` like DQNLoss, for prioritized replay.
     """
 
     def __init__(self, actor: QValueActor, *, gamma: float, loss_function: str = "l2"):
         super().__init__(actor, loss_function=loss_function, delay_value=True, double_dqn=True)
         self.make_value_estimator(gamma=gamma)
         self.gamma = float(gamma)
-        mlp = actor.module[0].module
-        # the MLP's parameter names -> their nested keys in (target_)value_network_params
+        net = actor.module[0].module
+        # the network's parameter names -> their nested keys in (target_)value_network_params
         by_ptr = {v.data_ptr(): k for k, v in
                   self.value_network_params.items(include_nested=True, leaves_only=True)}
-        self._target_keys = {name: by_ptr[p.data_ptr()] for name, p in mlp.named_parameters()}
-        self.__dict__["_mlp"] = mlp  # not a submodule: its parameters are already registered
+        self._target_keys = {name: by_ptr[p.data_ptr()] for name, p in net.named_parameters()}
+        self.__dict__["_net"] = net  # not a submodule: its parameters are already registered
 
     def forward(self, tensordict):
         obs = tensordict.get("observation")
         nxt = tensordict.get(("next", "observation"))
         B = obs.shape[0]
-        q_all = self._mlp(torch.cat([obs, nxt]))  # [2B, A], online parameters
+        q_all = self._net(torch.cat([obs, nxt]))  # [2B, A], online parameters
         action = tensordict.get("action").reshape(B, 1)  # index (Categorical action spec)
         q_sa = q_all[:B].gather(-1, action).squeeze(-1)
         with torch.no_grad():
@@ -110,7 +178,7 @@ class FusedDoubleDQNLoss(DQNLoss):
             best = q_next.argmax(-1, keepdim=True)
             tp = self.target_value_network_params
             target_params = {name: tp.get(key) for name, key in self._target_keys.items()}
-            q_target = torch.func.functional_call(self._mlp, target_params, (nxt,))
+            q_target = torch.func.functional_call(self._net, target_params, (nxt,))
             next_v = q_target.gather(-1, best).squeeze(-1)
             reward = tensordict.get(("next", "reward")).reshape(B)
             live = ~tensordict.get(("next", "terminated")).reshape(B)

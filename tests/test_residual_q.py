@@ -1,0 +1,153 @@
+"""network.prior=makespan: a Q-network on top of the dispatch rule (ResidualQNet)."""
+
+from __future__ import annotations
+
+import pytest
+import torch
+from tensordict import TensorDict
+
+from hrc_torchrl.assembly import ConfigError
+from hrc_torchrl.baselines.schedulers import DispatchScheduler
+from hrc_torchrl.factory import make_env
+from hrc_torchrl.learners.checkpoint import load_policy
+from hrc_torchrl.learners.dqn import ResidualQNet, make_loss, make_qvalue_actor
+from hrc_torchrl.train import train
+from tests.test_train import tiny_cfg
+
+RESIDUAL = {"num_cells": [16, 16], "prior": "makespan", "tie_break": 1e-5}
+
+
+def _planning_env(scenario: str, shaping: str, num_envs: int = 1, seed: int = 0):
+    return make_env(scenario, num_envs=num_envs, seed=seed, obs_mode="planning",
+                    overrides=[f"reward.shaping={shaping}"])
+
+
+@pytest.mark.parametrize("scenario", ["high_variance", "bimodal"])
+@pytest.mark.parametrize("shaping", ["makespan", "none"])
+def test_untrained_residual_policy_takes_the_dispatch_actions(scenario, shaping):
+    """The zero-initialised residual's greedy action is dispatch's at every decision."""
+    env = _planning_env(scenario, shaping, num_envs=128, seed=5)
+    torch.manual_seed(0)
+    actor = make_qvalue_actor(env.obs_dim, env.action_spec_unbatched, RESIDUAL, env=env)
+    assert isinstance(actor.module[0].module, ResidualQNet)
+    rule = DispatchScheduler(operator_means=env.estimate.mu.tolist())
+    td = env.reset()
+    rule.reset(env)
+    decisions = 0
+    while not bool(td["done"].all()):
+        live = ~td["done"].squeeze(-1)
+        want = rule.act(td)
+        with torch.no_grad():
+            got = actor(td.clone())["action"]
+        assert torch.equal(got[live], want[live])
+        decisions += int(live.sum())
+        td = env.step(td.set("action", want))["next"]
+    assert decisions >= 128 * env.T
+
+
+def test_without_the_tie_break_the_actions_are_not_dispatch():
+    """The tie-break is what makes the prior's argmax the rule's choice (not the lowest index)."""
+    env = _planning_env("high_variance", "makespan", num_envs=128, seed=5)
+    actor = make_qvalue_actor(env.obs_dim, env.action_spec_unbatched,
+                              {**RESIDUAL, "tie_break": 0.0}, env=env)
+    rule = DispatchScheduler(operator_means=env.estimate.mu.tolist())
+    td = env.reset()
+    rule.reset(env)
+    differ = 0
+    while not bool(td["done"].all()):
+        live = ~td["done"].squeeze(-1)
+        want = rule.act(td)
+        with torch.no_grad():
+            differ += int((actor(td.clone())["action"] != want)[live].sum())
+        td = env.step(td.set("action", want))["next"]
+    assert differ > 0
+
+
+def test_prior_is_minus_the_regret_plus_the_tie_break():
+    env = _planning_env("high_variance", "makespan", num_envs=4)
+    actor = make_qvalue_actor(env.obs_dim, env.action_spec_unbatched, RESIDUAL, env=env)
+    td = env.reset()
+    obs = td["observation"]
+    q = actor.module[0](TensorDict({"observation": obs}, [4]))["action_value"]
+    net = actor.module[0].module
+    regret = torch.nn.functional.pad(obs[:, env.obs_layout["candidate_regret"]], (1, 0))
+    tie = net.tie_break[td["agent"]]
+    torch.testing.assert_close(q, tie - regret)
+    assert float(tie.max()) <= 3e-5 and float(tie[:, 0].abs().max()) == 0.0
+
+
+def test_residual_needs_the_planning_observation():
+    env = make_env("high_variance", num_envs=1, obs_mode="extended")
+    with pytest.raises(ConfigError, match="env.obs_mode=planning"):
+        make_qvalue_actor(env.obs_dim, env.action_spec_unbatched, RESIDUAL, env=env)
+    with pytest.raises(ConfigError, match="network.prior"):
+        make_qvalue_actor(env.obs_dim, env.action_spec_unbatched, {"prior": "heuristic"})
+
+
+@pytest.mark.parametrize("impl", ["fused", "torchrl"])
+def test_residual_loss_gradients_reach_the_mlp_only(impl):
+    """Both loss implementations train the residual MLP (the prior has no parameters) and agree."""
+    env = _planning_env("high_variance", "makespan")
+    torch.manual_seed(1)
+    actor = make_qvalue_actor(env.obs_dim, env.action_spec_unbatched, RESIDUAL, env=env)
+    with torch.no_grad():
+        for p in actor.parameters():
+            p.add_(0.1 * torch.randn_like(p))
+    names = [n for n, _ in actor.named_parameters()]
+    assert names and all(".mlp." in n for n in names)
+    cfg = {"gamma": 1.0, "double_dqn": True, "tau": 0.05, "loss_function": "l2"}
+    ref, _ = make_loss(actor, {**cfg, "impl": "torchrl"})
+    mod, _ = make_loss(actor, {**cfg, "impl": impl})
+    g = torch.Generator().manual_seed(2)
+    B, A = 32, env.A
+    obs = torch.rand(B, env.obs_dim, generator=g)
+    term = torch.rand(B, 1, generator=g) < 0.2
+    batch = TensorDict({
+        "observation": obs, "action_mask": torch.ones(B, A, dtype=torch.bool),
+        "action": torch.randint(0, A, (B,), generator=g),
+        "next": {"observation": torch.rand(B, env.obs_dim, generator=g),
+                 "action_mask": torch.rand(B, A, generator=g) < 0.5,
+                 "reward": torch.randn(B, 1, generator=g), "done": term, "terminated": term},
+    }, [B])
+    batch["next", "action_mask"][:, 1] = True
+    losses = []
+    for module in (ref, mod):
+        actor.zero_grad(set_to_none=True)
+        loss = module(batch.clone())["loss"]
+        loss.backward()
+        losses.append((loss.detach(), [p.grad.clone() for p in actor.parameters()]))
+    torch.testing.assert_close(losses[1][0], losses[0][0], rtol=1e-6, atol=1e-7)
+    for a, b in zip(losses[0][1], losses[1][1], strict=True):
+        torch.testing.assert_close(b, a, rtol=1e-5, atol=1e-7)
+    assert all(float(gr.abs().sum()) > 0 for gr in losses[1][1][-2:])
+
+
+def test_residual_training_checkpoint_reloads_the_same_q(tmp_path):
+    """A tiny run with the prior trains, and its checkpoint rebuilds the same residual Q."""
+    cfg = tiny_cfg("env.obs_mode=planning", "reward.shaping=makespan", "network.prior=makespan")
+    train(cfg, tmp_path)
+    policy, train_cfg = load_policy(tmp_path / "checkpoints" / "final.pt")
+    assert train_cfg.network.prior == "makespan"
+    net = policy.module[0].module
+    assert isinstance(net, ResidualQNet)
+    env = _planning_env("high_variance", "makespan", num_envs=8, seed=3)
+    td = env.reset()
+    with torch.no_grad():
+        q = policy.module[0](td.clone())["action_value"]
+        prior = net.prior(td["observation"])
+    assert not torch.equal(q, prior)  # the residual was trained away from zero
+    torch.testing.assert_close(q - prior, net.mlp(td["observation"]))
+
+
+def test_resume_of_a_checkpoint_from_before_network_prior():
+    """A checkpoint config without ``network.prior`` is a ``prior=none`` run."""
+    from omegaconf import OmegaConf
+
+    from hrc_torchrl.learners.checkpoint import validate_resume
+
+    cfg = tiny_cfg()
+    old = OmegaConf.to_container(cfg, resolve=True)
+    del old["network"]["prior"]
+    validate_resume({"path": "old.pt", "config": old}, cfg)
+    with pytest.raises(ConfigError, match="network.prior"):
+        validate_resume({"path": "old.pt", "config": old}, tiny_cfg("network.prior=makespan"))
