@@ -3,8 +3,9 @@
 Leaves in the run directory: ``config.yaml`` (resolved config), ``metrics.csv`` (deterministic
 for a seed on CPU), ``timings.csv`` (steps/s, wall time), ``checkpoints/last.pt`` (every
 ``checkpointing.every_frames``), ``checkpoints/final.pt`` (the last policy) and
-``checkpoints/best.pt`` (highest greedy validation return), ``eval_summary.json`` (final greedy
-policy on ``train.final_eval_episodes`` evaluation folders), and ``wandb/`` (offline run).
+``checkpoints/best.pt`` (highest greedy validation return, frame 0 included),
+``eval_summary.json`` (final greedy policy on ``train.final_eval_episodes`` evaluation folders),
+and ``wandb/`` (offline run).
 
 The loop (one screen, top to bottom): set ε -> collect a batch -> store -> k gradient updates
 (sample, loss, backward, clip, step, soft target update) -> log -> evaluate -> checkpoint.
@@ -289,6 +290,22 @@ def train(cfg: DictConfig, run_dir: str | Path) -> dict[str, Any]:
     upf = float(cfg.optim.updates_per_frame)
     max_norm = cfg.optim.max_grad_norm
     lr0, lr_end = float(cfg.optim.lr), OmegaConf.select(cfg, "optim.lr_end")
+
+    def validate() -> dict[str, float]:
+        """Greedy evaluation on the validation folders; best.pt if it is the best so far. Model
+        selection uses these folders (train.eval_seed), never hrc_torchrl.evaluate's test folders."""
+        result = greedy_eval(actor, eval_env, eval_times, threshold)
+        counters["last_eval_frames"] = counters["frames"]
+        if cfg.checkpointing.keep_best and result["eval_return_mean"] > counters["best_return"]:
+            counters["best_return"] = result["eval_return_mean"]
+            counters["best_frames"] = counters["frames"]
+            save("best.pt", with_buffer=False)
+        return result
+
+    if ckpt is None and cfg.train.eval_every_frames:
+        # the initial policy is a candidate too (with network.prior it is the dispatch rule)
+        logger.log({"frames": 0, "episodes": 0, "updates": 0,
+                    "epsilon": float(cfg.train.eps_init), **validate()})
     try:
         egreedy.eps.fill_(epsilon_at(counters["frames"], cfg.train.eps_init, cfg.train.eps_end,
                                      anneal_frames))
@@ -360,16 +377,8 @@ def train(cfg: DictConfig, run_dir: str | Path) -> dict[str, Any]:
             if cfg.train.eval_every_frames and (
                     counters["frames"] - counters["last_eval_frames"] >= cfg.train.eval_every_frames
                     or finished):
-                last_eval: dict[str, float] = greedy_eval(actor, eval_env, eval_times, threshold)
-                counters["last_eval_frames"] = counters["frames"]
+                last_eval = validate()
                 evaluated = True
-                # model selection on the validation folders (train.eval_seed), never on the
-                # test folders of hrc_torchrl.evaluate
-                if cfg.checkpointing.keep_best and \
-                        last_eval["eval_return_mean"] > counters["best_return"]:
-                    counters["best_return"] = last_eval["eval_return_mean"]
-                    counters["best_frames"] = counters["frames"]
-                    save("best.pt", with_buffer=False)
             log_due = counters["frames"] - counters["last_log_frames"] >= \
                 cfg.logger.log_every_frames
             if log_due or finished or evaluated:

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import csv
+
 import pytest
 import torch
 from tensordict import TensorDict
@@ -9,7 +11,7 @@ from tensordict import TensorDict
 from hrc_torchrl.assembly import ConfigError
 from hrc_torchrl.baselines.schedulers import DispatchScheduler
 from hrc_torchrl.factory import make_env
-from hrc_torchrl.learners.checkpoint import load_policy
+from hrc_torchrl.learners.checkpoint import load_policy, read_checkpoint
 from hrc_torchrl.learners.dqn import ResidualQNet, make_loss, make_qvalue_actor
 from hrc_torchrl.train import train
 from tests.test_train import tiny_cfg
@@ -137,6 +139,14 @@ def test_residual_training_checkpoint_reloads_the_same_q(tmp_path):
         prior = net.prior(td["observation"])
     assert not torch.equal(q, prior)  # the residual was trained away from zero
     torch.testing.assert_close(q - prior, net.mlp(td["observation"]))
+    # the untrained policy (here: dispatch) was validated at frame 0 and is a best.pt candidate
+    with open(tmp_path / "metrics.csv", newline="") as f:
+        rows = list(csv.DictReader(f))
+    assert rows[0]["frames"] == "0" and rows[0]["eval_return_mean"] != ""
+    best = read_checkpoint(tmp_path / "checkpoints" / "best.pt")["counters"]
+    evals = [float(r["eval_return_mean"]) for r in rows if r["eval_return_mean"]]
+    assert best["best_return"] == pytest.approx(max(evals), abs=1e-6)
+    assert best["best_return"] >= float(rows[0]["eval_return_mean"]) - 1e-6
 
 
 def test_resume_of_a_checkpoint_from_before_network_prior():
