@@ -147,9 +147,9 @@ def test_sigkilled_training_resumes_to_the_same_target_and_loses_nothing(tmp_pat
     frames = [int(r["frames"]) for r in rows]
     assert frames == sorted(set(frames)), "metrics rows duplicated or out of order"
     assert frames[-1] == final["counters"]["frames"]
-    # a row at every evaluation (every EVAL_EVERY frames, resumed runs included) and at the end:
-    # none lost, none repeated
-    assert frames == list(range(EVAL_EVERY, frames[-1], EVAL_EVERY)) + [frames[-1]]
+    # a row at every evaluation (frame 0 of the fresh start, every EVAL_EVERY frames, resumed
+    # runs included) and at the end: none lost, none repeated
+    assert frames == [0, *range(EVAL_EVERY, frames[-1], EVAL_EVERY), frames[-1]]
     by_frames = {int(r["frames"]): r for r in rows}
     for ckpt_frames, before in kept:
         assert before and int(before[-1]["frames"]) == ckpt_frames
