@@ -95,6 +95,7 @@ def validate_train_cfg(cfg: DictConfig) -> None:
                           f"got {cells!r}")
     choice("network.activation", ACTIVATIONS)
     choice("network.prior", PRIORS)
+    boolean("network.dueling")
     if get("network.prior") == "makespan":
         check_number("network.tie_break", get("network.tie_break"), nonneg=True, maximum=1e-3)
         if get("env.obs_mode") != "planning":

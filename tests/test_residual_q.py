@@ -24,13 +24,16 @@ def _planning_env(scenario: str, shaping: str, num_envs: int = 1, seed: int = 0)
                     overrides=[f"reward.shaping={shaping}"])
 
 
-@pytest.mark.parametrize("scenario", ["high_variance", "bimodal"])
-@pytest.mark.parametrize("shaping", ["makespan", "none"])
-def test_untrained_residual_policy_takes_the_dispatch_actions(scenario, shaping):
+@pytest.mark.parametrize(("scenario", "shaping", "dueling"), [
+    ("high_variance", "makespan", False), ("high_variance", "none", False),
+    ("bimodal", "makespan", False), ("bimodal", "none", False), ("high_variance", "makespan", True),
+])
+def test_untrained_residual_policy_takes_the_dispatch_actions(scenario, shaping, dueling):
     """The zero-initialised residual's greedy action is dispatch's at every decision."""
     env = _planning_env(scenario, shaping, num_envs=128, seed=5)
     torch.manual_seed(0)
-    actor = make_qvalue_actor(env.obs_dim, env.action_spec_unbatched, RESIDUAL, env=env)
+    actor = make_qvalue_actor(env.obs_dim, env.action_spec_unbatched,
+                              {**RESIDUAL, "dueling": dueling}, env=env)
     assert isinstance(actor.module[0].module, ResidualQNet)
     rule = DispatchScheduler(operator_means=env.estimate.mu.tolist())
     td = env.reset()

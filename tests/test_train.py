@@ -98,12 +98,14 @@ def _batch_for(env, B: int, seed: int) -> TensorDict:
     }, [B])
 
 
-@pytest.mark.parametrize("loss_function", ["l2", "smooth_l1"])
-def test_fused_loss_and_target_update_equal_torchrl(loss_function):
+@pytest.mark.parametrize(("loss_function", "dueling"),
+                         [("l2", False), ("smooth_l1", False), ("l2", True)])
+def test_fused_loss_and_target_update_equal_torchrl(loss_function, dueling):
     """loss.impl=fused computes TorchRL's DQNLoss (Double DQN, masked) and SoftUpdate exactly."""
     env = make_env("high_variance", num_envs=1)
     torch.manual_seed(3)
-    actor = make_qvalue_actor(env.obs_dim, env.action_spec_unbatched, {"num_cells": [16, 16]})
+    actor = make_qvalue_actor(env.obs_dim, env.action_spec_unbatched,
+                              {"num_cells": [16, 16], "dueling": dueling})
     cfg = {"gamma": 0.9, "double_dqn": True, "tau": 0.05, "loss_function": loss_function}
     ref, ref_upd = make_loss(actor, {**cfg, "impl": "torchrl"})
     fused, fused_upd = make_loss(actor, {**cfg, "impl": "fused"})
@@ -140,6 +142,22 @@ def test_fused_loss_and_target_update_equal_torchrl(loss_function):
                               fused.target_value_network_params.values(True, True), strict=True):
         torch.testing.assert_close(p_fused, p_ref)
     assert ref.state_dict().keys() == fused.state_dict().keys()
+
+
+def test_dueling_q_is_value_plus_centred_advantage():
+    from hrc_torchrl.learners.dqn import DuelingQNet
+
+    env = make_env("high_variance", num_envs=1)
+    torch.manual_seed(0)
+    actor = make_qvalue_actor(env.obs_dim, env.action_spec_unbatched,
+                              {"num_cells": [16, 8], "dueling": True})
+    net = actor.module[0].module
+    assert isinstance(net, DuelingQNet) and net.advantage.out_features == env.A
+    obs = torch.randn(5, env.obs_dim)
+    h = net.trunk(obs)
+    assert h.shape == (5, 8) and bool((h >= 0).all())  # the shared features are activated
+    adv = net.advantage(h)
+    torch.testing.assert_close(net(obs), net.value(h) + adv - adv.mean(-1, keepdim=True))
 
 
 def test_lr_decays_linearly_to_lr_end(tmp_path):
@@ -254,6 +272,7 @@ def test_interrupted_run_resumes_and_ends_where_uninterrupted_would(tmp_path, mo
     ("scenario=stress scenario.stress.rate=0", "rate"),
     ("network.prior=makespan", "env.obs_mode=planning"),
     ("network.prior=learned", "network.prior"),
+    ("network.dueling=maybe", "network.dueling"),
     ("env.obs_mode=planning network.prior=makespan network.tie_break=-1", "network.tie_break"),
 ])
 def test_bad_config_fails_before_training(tmp_path, override, match):

@@ -6,3 +6,4 @@ activation: relu            # relu | tanh | elu
 # starts at zero, so the untrained greedy policy is `dispatch`).
 prior: none
 tie_break: 1.0e-5           # prior=makespan: minutes, the rule's tie-break (exclusive tasks first, then the longest)
+dueling: false              # true: dueling heads, Q = V(s) + A(s, a) - mean A (the last num_cells entry is the shared feature width)

@@ -154,7 +154,7 @@ def config_of(ckpt: dict[str, Any]) -> DictConfig:
 
 
 # keys added to the config after checkpoints were written: their value in an older checkpoint
-_ADDED_KEYS = {"network.prior": "none"}
+_ADDED_KEYS = {"network.prior": "none", "network.dueling": False}
 
 
 def validate_resume(ckpt: dict[str, Any], cfg: DictConfig) -> None:
@@ -166,7 +166,7 @@ def validate_resume(ckpt: dict[str, Any], cfg: DictConfig) -> None:
         raise CheckpointError(f"checkpoint {ckpt['path']!r}: its config is unusable "
                               f"({type(exc).__name__}: {exc})") from None
     for key in ("scenario.name", "env.obs_mode", "reward.kind", "env.assembly_file", "assembly",
-                "network.num_cells", "network.activation", "network.prior"):
+                "network.num_cells", "network.activation", "network.prior", "network.dueling"):
         a = OmegaConf.select(old, key, default=_ADDED_KEYS.get(key))
         b = OmegaConf.select(cfg, key)
         if isinstance(a, DictConfig | ListConfig):

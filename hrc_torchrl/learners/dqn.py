@@ -5,6 +5,7 @@
   DQNLoss's online argmax of the next state in Double DQN) only ranges over valid actions.
   ``network.prior=makespan`` (beyond the paper) makes the network a :class:`ResidualQNet`:
   Q = the certainty-equivalent estimate of the ``dispatch`` rule + a learned MLP residual.
+  ``network.dueling=true``: a :class:`DuelingQNet` (value and advantage heads) instead.
 - :func:`make_exploration`: ``EGreedyModule`` on the same mask; its ε is *set* from the training
   progress by :func:`epsilon_at` (linear in frames) rather than stepped frame by frame.
 - :func:`make_loss`: ``DQNLoss(double_dqn=True, delay_value=True)`` with γ from config, and a
@@ -35,6 +36,29 @@ ACTIVATIONS = {"relu": nn.ReLU, "tanh": nn.Tanh, "elu": nn.ELU}
 PRIORS = ("none", "makespan")
 LOSS_FUNCTIONS = ("l2", "l1", "smooth_l1")
 LOSS_IMPLS = ("fused", "torchrl")
+
+
+class DuelingQNet(nn.Module):
+    """Dueling Q-network (Wang et al., 2016): ``Q(s, a) = V(s) + A(s, a) - mean_a' A(s, a')``.
+
+    ``trunk`` maps ``obs [*, D]`` to features ``[*, H]`` (hidden layers, last one activated);
+    ``value`` (``H -> 1``) and ``advantage`` (``H -> A``) are linear heads. The state value,
+    which varies much more between states than the action values differ within one, gets its
+    own output, so the advantages (what the argmax reads) need not carry it. The mean runs over
+    all ``A`` actions, valid or not: it is a per-state constant, so the masked argmax and the
+    TD target are the same as with the mean over valid actions only.
+    """
+
+    def __init__(self, trunk: nn.Module, width: int, num_actions: int, device=None):
+        super().__init__()
+        self.trunk = trunk
+        self.value = nn.Linear(width, 1, device=device)
+        self.advantage = nn.Linear(width, num_actions, device=device)
+
+    def forward(self, obs: torch.Tensor) -> torch.Tensor:
+        h = self.trunk(obs)
+        adv = self.advantage(h)
+        return self.value(h) + adv - adv.mean(-1, keepdim=True)
 
 
 class ResidualQNet(nn.Module):
@@ -85,10 +109,10 @@ def _residual_on_dispatch(mlp: nn.Module, env, tie_eps: float) -> ResidualQNet:
     exclusive = (env.feasible.sum(0) == 1).float()  # [T]
     tie = tie_eps * (2.0 * exclusive + own / own.max().clamp(min=1e-9))
     tie = torch.nn.functional.pad(tie, (1, 0))  # [2, A]; the rest action: 0
-    last = mlp[-1]
-    with torch.no_grad():
-        last.weight.zero_()
-        last.bias.zero_()
+    with torch.no_grad():  # the output layer(s) at zero: the residual starts at 0
+        for last in ((mlp.value, mlp.advantage) if isinstance(mlp, DuelingQNet) else (mlp[-1],)):
+            last.weight.zero_()
+            last.bias.zero_()
     return ResidualQNet(mlp, env.obs_layout["candidate_regret"], env.obs_layout["agent"], tie)
 
 
@@ -109,8 +133,14 @@ def make_qvalue_actor(obs_dim: int, action_spec_unbatched, network_cfg: Mapping[
         raise ConfigError(f"network.num_cells: expected a list of positive integers, got {cells!r}")
     if prior not in PRIORS:
         raise ConfigError(f"network.prior: expected one of {list(PRIORS)}, got {prior!r}")
-    net = MLP(in_features=obs_dim, out_features=action_spec_unbatched.space.n, num_cells=cells,
-              activation_class=ACTIVATIONS[act], device=device)
+    n_actions = action_spec_unbatched.space.n
+    if bool(network_cfg.get("dueling", False)):
+        trunk = MLP(in_features=obs_dim, out_features=cells[-1], num_cells=cells[:-1],
+                    activation_class=ACTIVATIONS[act], activate_last_layer=True, device=device)
+        net = DuelingQNet(trunk, cells[-1], n_actions, device=device)
+    else:
+        net = MLP(in_features=obs_dim, out_features=n_actions, num_cells=cells,
+                  activation_class=ACTIVATIONS[act], device=device)
     if prior == "makespan":
         net = _residual_on_dispatch(net, env, float(network_cfg.get("tie_break", 1e-5))).to(device)
     module = TensorDictModule(net, in_keys=["observation"], out_keys=["action_value"])
