@@ -100,6 +100,7 @@ class ResidualQNet(nn.Module):
 
 
 def _residual_on_dispatch(mlp: nn.Module, env, tie_eps: float) -> ResidualQNet:
+    """``mlp`` (its output layer zeroed) as the residual on ``env``'s dispatch prior."""
     obs_mode = getattr(env, "obs_mode", None)
     if obs_mode != "planning":
         raise ConfigError(f"network.prior=makespan reads the planning features: it needs "
@@ -179,7 +180,8 @@ class FusedDoubleDQNLoss(DQNLoss):
 
     The online net is evaluated once on ``cat(s, s')`` (``[2B, D]``); the target net's parameters
     are the loss module's ``target_value_network_params`` (updated in place by the target
-    updater). The network is the actor's module (an MLP or a :class:`ResidualQNet`). Writes
+    updater). The network is the actor's module (MLP, :class:`DuelingQNet` or
+    :class:`ResidualQNet`). Writes
     ``td_error`` = (Q - target)^2 ``[B, 1]`` like DQNLoss, for prioritized replay.
     """
 
