@@ -28,8 +28,9 @@ logger:
   tags: [eval, "${scenario.name}", "${reward.kind}"]
 
 # Which to run, in table order; inapplicable ones are skipped with a note (clairvoyant: setup 1
-# only; static_rest: stress setup only; rl: needs a checkpoint).
-schedulers: [static, static_rest, static_saa, dispatch, random, rl, clairvoyant]
+# only; static_rest: stress setup only; rl: needs a checkpoint). dispatch_greedy is the textbook
+# rule (exclusive tasks first, longest first, common tasks to whichever agent frees first).
+schedulers: [static, static_rest, static_saa, dispatch, dispatch_greedy, random, rl, clairvoyant]
 # Paired differences (this scheduler - ref, mean total time, bootstrap CI): one `vs_<ref>` entry in
 # results.json and one table column per ref that was run, e.g. paired_with=[static,dispatch].
 paired_with: [static]
@@ -39,7 +40,7 @@ static_saa:
   seed: 20000           # disjoint from eval_seed and training seeds
   max_candidates: 256   # with precedence: enumerate allocations up to this many, else local search
 dispatch:
-  rule: replan          # replan (re-solve on expected times at each decision) | greedy
+  rule: replan          # `dispatch`'s rule: replan (re-solve on expected times at each decision) | greedy
   expected_times: model # model: Monte Carlo mean of the scenario's model | nominal: assembly means
   samples: 20000        # Monte Carlo size for expected_times=model
   seed: 25000

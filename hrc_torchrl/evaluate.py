@@ -112,14 +112,15 @@ def _build(name: str, cfg: DictConfig, assembly, nominal, policy, policy_obs_mod
                         "samples": res.samples, "method": res.method,
                         "candidates": res.candidates}}
         return sched, info
-    if name == "dispatch":
+    if name in ("dispatch", "dispatch_greedy"):
         d = cfg.dispatch
+        rule = "greedy" if name == "dispatch_greedy" else d.rule
         means = None
-        if d.get("expected_times", "model") == "model":
+        if d.get("expected_times", "model") == "model":  # both rules rank by expected times
             means = expected_durations(scenario_model(cfg, assembly), samples=int(d.samples),
                                        seed=int(d.seed))
-        sched = sch.DispatchScheduler(rule=d.rule, operator_means=means)
-        return sched, {"rule": d.rule, "expected_times": d.get("expected_times", "model")}
+        sched = sch.DispatchScheduler(rule=rule, operator_means=means, name=name)
+        return sched, {"rule": rule, "expected_times": d.get("expected_times", "model")}
     if name == "random":
         return sch.RandomScheduler(seed=int(cfg.random.seed)), {}
     if name == "rl":

@@ -34,7 +34,9 @@ ABLATION_SCENARIOS = ("high_variance", "bimodal")
 ABLATIONS = {"obs_extended": ["env.obs_mode=extended"], "reward_task_duration":
              ["reward=task_duration"], "reward_shaping": ["reward.shaping=makespan"]}
 TUNED = ["+experiment=tuned"]
-TUNED_BASELINES = ("static", "static_saa", "dispatch")  # the quality target's opponents
+# the quality target's opponents; `dispatch` is our re-planning rule, `dispatch_greedy` the
+# textbook rule the evaluation issue gives as its example of a dispatching rule
+TUNED_BASELINES = ("static", "static_saa", "dispatch", "dispatch_greedy")
 SIMILAR_PCT = 1.0  # claim 1: "RL ≈ static" means |mean paired difference| < 1% of static's mean
 
 
@@ -184,7 +186,10 @@ def tuned_text(tuned: dict[str, list[dict]]) -> list[str]:
            "episodes with the learning rate decayed linearly to 1e-4, and best.pt chosen on 1000 "
            "validation folders. The search that led to it: `docs/tuning.md`. Target: RL beats each "
            "baseline on mean total time with a paired 95% CI below 0, and on p95, for every "
-           "seed.", ""]
+           "seed. Two dispatching rules: `dispatch` (ours: re-solves the expected-time split of "
+           "the remaining common tasks at every decision) and `dispatch_greedy` (the textbook "
+           "rule: exclusive tasks first, longest first, common tasks to whichever agent frees "
+           "first).", ""]
     for scen, rows in tuned.items():
         out += [f"### {scen}", "", rows[0]["table"], "",
                 f"Tuned RL across seeds — mean {_seed_summary(rows, 'rl', 'mean')}; p95 "
@@ -241,7 +246,9 @@ def write_report(out: Path, work: Path, evals: dict[str, list[dict]],
         lines += [f"RL across seeds — mean total time {_seed_summary(rows, 'rl', 'mean')}; "
                   f"p95 {_seed_summary(rows, 'rl', 'p95')}.", ""]
         if scen != "stress" and "dispatch" in first["stats"]:
-            for base in ("static_saa", "dispatch"):
+            for base in ("static_saa", "dispatch", "dispatch_greedy"):
+                if base not in first["stats"]:
+                    continue
                 ds = [paired_vs(r, "rl", base) for r in rows]
                 lines.append(f"- RL − {base}, paired over the same folders, mean [95% bootstrap "
                              "CI] per seed: " + "; ".join(

@@ -162,7 +162,8 @@ def test_evaluate_cli_end_to_end(tmp_path: Path) -> None:
         assert (tmp_path / name).is_file(), name
     res = json.loads((tmp_path / "results.json").read_text())
     assert res["meta"]["episodes"] == 60 and res["meta"]["eval_seed"] == 10000
-    assert set(res["stats"]) == {"static", "static_saa", "dispatch", "random", "clairvoyant"}
+    assert set(res["stats"]) == {"static", "static_saa", "dispatch", "dispatch_greedy", "random",
+                                 "clairvoyant"}
     assert res["meta"]["skipped"].keys() == {"static_rest", "rl"}
     st = res["stats"]
     assert st["static"]["total_time"]["n"] == 60
@@ -171,7 +172,7 @@ def test_evaluate_cli_end_to_end(tmp_path: Path) -> None:
     assert st["clairvoyant"]["not_optimal"] == 0
     with open(tmp_path / "episodes.csv") as f:
         rows = list(csv.DictReader(f))
-    assert len(rows) == 5 * 60
+    assert len(rows) == 6 * 60
     static_rows = [float(r["total_time"]) for r in rows if r["scheduler"] == "static"]
     assert np.mean(static_rows) == pytest.approx(st["static"]["total_time"]["mean"], abs=1e-5)
     # paired_with=[static,dispatch]: a vs_dispatch entry and table column, from the same folders
@@ -180,6 +181,7 @@ def test_evaluate_cli_end_to_end(tmp_path: Path) -> None:
     d = st["random"]["vs_dispatch"]
     assert d["mean"] == pytest.approx(float((by["random"] - by["dispatch"]).mean()), abs=1e-5)
     assert d["ci_low"] <= d["mean"] <= d["ci_high"] and "vs_dispatch" not in st["dispatch"]
+    assert st["dispatch_greedy"]["rule"] == "greedy" and st["dispatch"]["rule"] == "replan"
     assert "Δ vs static [95% CI] | Δ vs dispatch [95% CI]" in proc.stdout
     assert OmegaConf.load(tmp_path / "config.yaml").episodes == 60
     with open(tmp_path / "boxplot_total_time.png", "rb") as f:
@@ -201,7 +203,8 @@ def test_evaluate_stress_with_policy(tmp_path: Path) -> None:
     lines: list[str] = []
     out = evaluate(cfg, tmp_path, policy=policy, policy_obs_mode="extended", log=lines.append)
     st = out["stats"]
-    assert list(st) == ["static", "static_rest", "static_saa", "dispatch", "random", "rl"]
+    assert list(st) == ["static", "static_rest", "static_saa", "dispatch", "dispatch_greedy",
+                        "random", "rl"]
     assert out["meta"]["skipped"] == {"clairvoyant": "clairvoyant is defined for setup 1 (one "
                                                      "folder per episode) only"}
     for name in ("iteration_time.png", "iteration_stress.png", "gantt_rl.png",
@@ -255,3 +258,26 @@ def test_checkpoint_cli_missing_file(tmp_path: Path) -> None:
          f"hydra.run.dir={tmp_path}/run"], capture_output=True, text=True, cwd=REPO, timeout=120)
     assert proc.returncode == 2
     assert "error: checkpoint: file or run directory not found" in proc.stderr
+
+
+def test_dispatch_greedy_is_the_greedy_rule_beside_replanning(tmp_path: Path) -> None:
+    """``dispatch_greedy`` is DispatchScheduler(rule="greedy") on the scenario's expected times,
+    in the same table as ``dispatch``."""
+    from hrc_torchrl.baselines.schedulers import DispatchScheduler
+    from hrc_torchrl.evaluate import evaluate
+    from hrc_torchrl.evaluation.runner import run_scheduler, sample_folders, scenario_model
+    from hrc_torchrl.operator_models import expected_durations
+
+    # bimodal: the model's expected times differ from the nominal ones (task 14 by 0.1 min),
+    # which changes the greedy rule's "longest first" order
+    cfg = _eval_cfg("scenario=bimodal", "episodes=1000", "output.figures=false",
+                    "output.print_table=false", "schedulers=[dispatch,dispatch_greedy]")
+    stats = evaluate(cfg, tmp_path, log=lambda s: None)["stats"]
+    means = expected_durations(scenario_model(cfg), samples=int(cfg.dispatch.samples),
+                               seed=int(cfg.dispatch.seed))
+    times = sample_folders(cfg, 1000, int(cfg.eval_seed))
+    ref = run_scheduler(cfg, DispatchScheduler(rule="greedy", operator_means=means), times)
+    assert stats["dispatch_greedy"]["total_time"]["mean"] == pytest.approx(
+        float(ref.total_time.mean()), abs=1e-9)
+    assert stats["dispatch_greedy"]["rule"] == "greedy" and stats["dispatch"]["rule"] == "replan"
+    assert stats["dispatch"]["total_time"]["mean"] != stats["dispatch_greedy"]["total_time"]["mean"]

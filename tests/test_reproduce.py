@@ -19,7 +19,8 @@ def test_reproduce_tiny(tmp_path):
     assert "python -m hrc_torchrl.reproduce" in report
     for needle in ("## high_variance", "## stress", "(2) high_variance", "(4) Stress",
                    "## Ablations", "obs_extended", "reward_task_duration", "reward_shaping",
-                   "## Tuned RL", "### high_variance", "vs dispatch: paired RL − dispatch"):
+                   "## Tuned RL", "### high_variance", "vs dispatch: paired RL − dispatch",
+                   "vs dispatch_greedy: paired RL − dispatch_greedy"):
         assert needle in report, needle
     assert "Beats static: **" in report and "Less stress: **" in report
     assert "Beats on mean: **" in report and "on p95: **" in report

@@ -20,6 +20,7 @@ Schedulers (names as in :data:`SCHEDULER_NAMES`):
 - ``static_rest`` -- ``static`` plus rest at every iteration boundary while Λ ≥ Λ*;
 - ``static_saa`` :func:`saa_allocation` -- the best fixed allocation for the true distribution;
 - ``dispatch`` :class:`DispatchScheduler` -- online re-planning on expected times;
+- ``dispatch_greedy`` -- :class:`DispatchScheduler` with ``rule="greedy"`` (the textbook rule);
 - ``random`` :class:`RandomScheduler` -- uniform over valid actions;
 - ``rl`` :class:`PolicyScheduler` -- any TorchRL policy module, run deterministically;
 - ``clairvoyant`` :class:`Clairvoyant` -- not a policy: the per-folder optimum with the sampled
@@ -49,7 +50,8 @@ from hrc_torchrl.baselines.solver import (
 from hrc_torchrl.env.potential import MakespanPotential
 from hrc_torchrl.operator_models import OperatorTimeModel
 
-SCHEDULER_NAMES = ("static", "static_rest", "static_saa", "dispatch", "random", "clairvoyant",
+SCHEDULER_NAMES = ("static", "static_rest", "static_saa", "dispatch", "dispatch_greedy", "random",
+                   "clairvoyant",
                    "rl")
 
 
@@ -310,8 +312,9 @@ class DispatchScheduler(Scheduler):
     the cobot, and vice versa, which a fixed list cannot do. Precedence is respected through the
     action mask but ignored in ``est`` (a load-balance estimate).
 
-    ``rule="greedy"`` is the textbook alternative kept for comparison: exclusive tasks first,
-    longest first, then common tasks longest first, taken by whichever agent frees first.
+    ``rule="greedy"`` is the textbook alternative kept for comparison (the evaluation's
+    ``dispatch_greedy``): exclusive tasks first, longest first, then common tasks longest first,
+    taken by whichever agent frees first.
 
     In the stress setup both rules rest at an iteration boundary while Λ ≥ Λ* (like
     ``static_rest``). The rule reads env state a real controller has (done / in-progress tasks,
@@ -321,10 +324,11 @@ class DispatchScheduler(Scheduler):
     RULES = ("replan", "greedy")
 
     def __init__(self, rule: str = "replan", *, rest_at_threshold: bool = True,
-                 max_enum_common: int = 12, operator_means: Sequence[float] | None = None):
+                 max_enum_common: int = 12, operator_means: Sequence[float] | None = None,
+                 name: str = "dispatch"):
         if rule not in self.RULES:
             raise ValueError(f"dispatch rule: expected one of {list(self.RULES)}, got {rule!r}")
-        self.name = "dispatch"
+        self.name = name
         self.rule = rule
         self.operator_means = None if operator_means is None else list(operator_means)
         self.rest_at_threshold = rest_at_threshold
