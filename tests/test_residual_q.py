@@ -24,6 +24,23 @@ def _planning_env(scenario: str, shaping: str, num_envs: int = 1, seed: int = 0)
                     overrides=[f"reward.shaping={shaping}"])
 
 
+def _decisions_unlike_dispatch(env, actor) -> tuple[int, int]:
+    """Step ``env`` with the dispatch rule to the end; (decisions, those where ``actor``'s greedy
+    action differs from the rule's)."""
+    rule = DispatchScheduler(operator_means=env.estimate.mu.tolist())
+    td = env.reset()
+    rule.reset(env)
+    decisions = differ = 0
+    while not bool(td["done"].all()):
+        live = ~td["done"].squeeze(-1)
+        want = rule.act(td)
+        with torch.no_grad():
+            differ += int((actor(td.clone())["action"] != want)[live].sum())
+        decisions += int(live.sum())
+        td = env.step(td.set("action", want))["next"]
+    return decisions, differ
+
+
 @pytest.mark.parametrize(("scenario", "shaping", "dueling"), [
     ("high_variance", "makespan", False), ("high_variance", "none", False),
     ("bimodal", "makespan", False), ("bimodal", "none", False), ("high_variance", "makespan", True),
@@ -35,19 +52,8 @@ def test_untrained_residual_policy_takes_the_dispatch_actions(scenario, shaping,
     actor = make_qvalue_actor(env.obs_dim, env.action_spec_unbatched,
                               {**RESIDUAL, "dueling": dueling}, env=env)
     assert isinstance(actor.module[0].module, ResidualQNet)
-    rule = DispatchScheduler(operator_means=env.estimate.mu.tolist())
-    td = env.reset()
-    rule.reset(env)
-    decisions = 0
-    while not bool(td["done"].all()):
-        live = ~td["done"].squeeze(-1)
-        want = rule.act(td)
-        with torch.no_grad():
-            got = actor(td.clone())["action"]
-        assert torch.equal(got[live], want[live])
-        decisions += int(live.sum())
-        td = env.step(td.set("action", want))["next"]
-    assert decisions >= 128 * env.T
+    decisions, differ = _decisions_unlike_dispatch(env, actor)
+    assert differ == 0 and decisions >= 128 * env.T
 
 
 def test_without_the_tie_break_the_actions_are_not_dispatch():
@@ -55,17 +61,8 @@ def test_without_the_tie_break_the_actions_are_not_dispatch():
     env = _planning_env("high_variance", "makespan", num_envs=128, seed=5)
     actor = make_qvalue_actor(env.obs_dim, env.action_spec_unbatched,
                               {**RESIDUAL, "tie_break": 0.0}, env=env)
-    rule = DispatchScheduler(operator_means=env.estimate.mu.tolist())
-    td = env.reset()
-    rule.reset(env)
-    differ = 0
-    while not bool(td["done"].all()):
-        live = ~td["done"].squeeze(-1)
-        want = rule.act(td)
-        with torch.no_grad():
-            differ += int((actor(td.clone())["action"] != want)[live].sum())
-        td = env.step(td.set("action", want))["next"]
-    assert differ > 0
+    decisions, differ = _decisions_unlike_dispatch(env, actor)
+    assert 0 < differ < decisions
 
 
 def test_prior_is_minus_the_regret_plus_the_tie_break():
