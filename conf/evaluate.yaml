@@ -30,6 +30,8 @@ logger:
 # Which to run, in table order; inapplicable ones are skipped with a note (clairvoyant: setup 1
 # only; static_rest: stress setup only; rl: needs a checkpoint). dispatch_greedy is the textbook
 # rule (exclusive tasks first, longest first, common tasks to whichever agent frees first).
+# `rollout` (dispatch + a one-step Monte Carlo look-ahead, setup 1) is not in the default list:
+# 40-50 min per 1000 folders on 2 CPU cores; add it by name, e.g. "schedulers=[dispatch,rollout]".
 schedulers: [static, static_rest, static_saa, dispatch, dispatch_greedy, random, rl, clairvoyant]
 # Paired differences (this scheduler - ref, mean total time, bootstrap CI): one `vs_<ref>` entry in
 # results.json and one table column per ref that was run, e.g. paired_with=[static,dispatch].
@@ -44,6 +46,12 @@ dispatch:
   expected_times: model # model: Monte Carlo mean of the scenario's model | nominal: assembly means
   samples: 20000        # Monte Carlo size for expected_times=model
   seed: 25000
+rollout:                # look-ahead over the replan rule (hrc_torchrl/baselines/rollout.py)
+  samples: 64           # simulated futures per state, shared by its candidates (>= 2)
+  z: 2.0                # override the rule only where the paired gain exceeds z standard errors
+  seed: 50000           # the look-ahead's own generator (re-seeded for every chunk of max_envs)
+  max_envs: 16384       # simulated envs stepped at once (memory bound; >= samples)
+  max_tries: 128        # rejection draws for the operator's task in progress
 random:
   seed: 30000
 clairvoyant:

@@ -29,6 +29,7 @@ from omegaconf import DictConfig, OmegaConf
 
 from hrc_torchrl.assembly import AssemblyError, ConfigError
 from hrc_torchrl.baselines import schedulers as sch
+from hrc_torchrl.baselines.rollout import RolloutScheduler
 from hrc_torchrl.evaluation import figures, io, report
 from hrc_torchrl.evaluation.runner import (
     EpisodeResults,
@@ -94,7 +95,28 @@ def validate(cfg: DictConfig) -> list[str]:
     if rule not in sch.DispatchScheduler.RULES:
         raise ConfigError(f"dispatch.rule: expected one of {list(sch.DispatchScheduler.RULES)}, "
                           f"got {rule!r}")
+    if "rollout" in names:
+        try:
+            RolloutScheduler(None, **_rollout_kwargs(cfg))
+        except (ValueError, TypeError) as exc:
+            raise ConfigError(str(exc)) from None
     return list(dict.fromkeys(names))
+
+
+def _rollout_kwargs(cfg: DictConfig) -> dict:
+    r = cfg.get("rollout") or {}
+    return {k: r[k] for k in ("samples", "z", "seed", "max_envs", "max_tries") if k in r}
+
+
+def _dispatch_means(cfg: DictConfig, assembly) -> list[float] | None:
+    """The operator's expected durations both dispatching rules rank by (``dispatch.
+    expected_times``: ``model`` = Monte Carlo mean of the scenario's model; ``nominal`` = None,
+    the assembly's means)."""
+    d = cfg.dispatch
+    if d.get("expected_times", "model") != "model":
+        return None
+    return expected_durations(scenario_model(cfg, assembly), samples=int(d.samples),
+                              seed=int(d.seed))
 
 
 def _build(name: str, cfg: DictConfig, assembly, nominal, policy, policy_obs_mode):
@@ -115,12 +137,15 @@ def _build(name: str, cfg: DictConfig, assembly, nominal, policy, policy_obs_mod
     if name in ("dispatch", "dispatch_greedy"):
         d = cfg.dispatch
         rule = "greedy" if name == "dispatch_greedy" else d.rule
-        means = None
-        if d.get("expected_times", "model") == "model":  # both rules rank by expected times
-            means = expected_durations(scenario_model(cfg, assembly), samples=int(d.samples),
-                                       seed=int(d.seed))
-        sched = sch.DispatchScheduler(rule=rule, operator_means=means, name=name)
+        sched = sch.DispatchScheduler(rule=rule, operator_means=_dispatch_means(cfg, assembly),
+                                      name=name)
         return sched, {"rule": rule, "expected_times": d.get("expected_times", "model")}
+    if name == "rollout":  # the look-ahead's base is the replan rule, whatever dispatch.rule says
+        sched = RolloutScheduler(scenario_model(cfg, assembly),
+                                 operator_means=_dispatch_means(cfg, assembly),
+                                 **_rollout_kwargs(cfg))
+        return sched, {"base": "dispatch (replan)",
+                       "expected_times": cfg.dispatch.get("expected_times", "model")}
     if name == "random":
         return sch.RandomScheduler(seed=int(cfg.random.seed)), {}
     if name == "rl":
@@ -172,7 +197,8 @@ def evaluate(cfg: DictConfig, out_dir: str | Path, *, policy: Callable | None = 
         else:
             res = run_clairvoyant(cfg, obj, times)
         res.op_times = None
-        res.info = {**info, "setup_s": setup_s}
+        res.info = {**info, **(obj.run_info() if hasattr(obj, "run_info") else {}),
+                    "setup_s": setup_s}
         res.wall_s += setup_s
         results[n], objects[n] = res, obj
         log(f"{n}: {episodes} episodes in {res.wall_s:.2f} s")

@@ -21,6 +21,8 @@ Schedulers (names as in :data:`SCHEDULER_NAMES`):
 - ``static_saa`` :func:`saa_allocation` -- the best fixed allocation for the true distribution;
 - ``dispatch`` :class:`DispatchScheduler` -- online re-planning on expected times;
 - ``dispatch_greedy`` -- :class:`DispatchScheduler` with ``rule="greedy"`` (the textbook rule);
+- ``rollout`` :class:`~hrc_torchrl.baselines.rollout.RolloutScheduler` -- ``dispatch`` with a
+  one-step Monte Carlo look-ahead (the headroom above ``dispatch``; setup 1, costly);
 - ``random`` :class:`RandomScheduler` -- uniform over valid actions;
 - ``rl`` :class:`PolicyScheduler` -- any TorchRL policy module, run deterministically;
 - ``clairvoyant`` :class:`Clairvoyant` -- not a policy: the per-folder optimum with the sampled
@@ -50,9 +52,8 @@ from hrc_torchrl.baselines.solver import (
 from hrc_torchrl.env.potential import MakespanPotential
 from hrc_torchrl.operator_models import OperatorTimeModel
 
-SCHEDULER_NAMES = ("static", "static_rest", "static_saa", "dispatch", "dispatch_greedy", "random",
-                   "clairvoyant",
-                   "rl")
+SCHEDULER_NAMES = ("static", "static_rest", "static_saa", "dispatch", "dispatch_greedy", "rollout",
+                   "random", "clairvoyant", "rl")
 
 
 class Scheduler:

@@ -107,6 +107,15 @@ class HRCSchedulingEnv(EnvBase):
 
     batch_locked = True
 
+    #: per-env dynamic state a controller can observe (dim 0 = env), see :meth:`copy_state_from`
+    STATE_FIELDS = ("clock", "iter_index", "iter_start", "done_by", "done", "in_progress", "busy",
+                    "busy_start", "waiting", "agent", "at_boundary", "terminated", "stress",
+                    "consecutive_rests", "num_rests", "num_steps", "steps_above",
+                    "episode_return", "iteration_times", "iteration_stress", "mask")
+    #: per-env state a controller does not know: the sampled operator durations and, through
+    #: them, the end time of each task in progress
+    HIDDEN_FIELDS = ("op_times", "busy_end")
+
     def __init__(
         self,
         assembly: Assembly,
@@ -527,6 +536,31 @@ class HRCSchedulingEnv(EnvBase):
         if reward is not None:
             out["reward"] = reward
         return TensorDict(out, batch_size=[N], device=self.device)
+
+    def copy_state_from(self, src: HRCSchedulingEnv, index: torch.Tensor, *,
+                        hidden: bool = False) -> None:
+        """Make env ``i`` of this batch a copy of env ``index[i]`` of ``src`` (``index``: int64
+        ``[num_envs]``), for simulating continuations of ``src``'s episodes (look-ahead).
+
+        Copies :attr:`STATE_FIELDS`; with ``hidden=True`` also :attr:`HIDDEN_FIELDS` (an exact
+        replay). Without it the copy knows only what a controller knows: the caller must then
+        set ``op_times`` (durations of the tasks not started yet) and ``busy_end`` (end of each
+        task in progress) before stepping. Both envs need the same assembly and iteration count;
+        the schedule log and reward shaping are not copied (build the copy without them).
+        """
+        if src.T != self.T or src.iterations != self.iterations:
+            raise ValueError(f"copy_state_from: source has {src.T} tasks x {src.iterations} "
+                             f"iterations, this env {self.T} x {self.iterations}")
+        if self.log_schedule or self.shaping:
+            raise ValueError("copy_state_from: build the copy without log_schedule and shaping")
+        if index.shape != (self.num_envs,):
+            raise ValueError(f"copy_state_from: index of shape {tuple(index.shape)}, expected "
+                             f"({self.num_envs},)")
+        names = self.STATE_FIELDS + (self.HIDDEN_FIELDS if hidden else ())
+        for name in names:
+            getattr(self, name).copy_(torch.index_select(getattr(src, name), 0, index))
+        if self.estimate is not None:
+            self._left = self.estimate()
 
     def rand_action(self, tensordict: TensorDictBase | None = None) -> TensorDictBase:
         """Uniform over the *valid* actions of each env (the current ``action_mask``)."""

@@ -158,6 +158,8 @@ def applicable(name: str, cfg: DictConfig, has_policy: bool) -> tuple[bool, str]
         stress.get("max_consecutive_rests", 10)) > 0
     if name == "clairvoyant" and iterations != 1:
         return False, "clairvoyant is defined for setup 1 (one folder per episode) only"
+    if name == "rollout" and iterations != 1:
+        return False, "rollout simulates one folder per episode (setup 1) only"
     if name == "static_rest" and not rest:
         return False, "static_rest needs the stress setup (rest enabled)"
     if name == "rl" and not has_policy:

@@ -1,0 +1,226 @@
+"""The ``rollout`` scheduler (one-step Monte Carlo look-ahead over ``dispatch``) and the env's
+state copy it simulates from."""
+
+from __future__ import annotations
+
+import math
+from pathlib import Path
+
+import pytest
+import torch
+from tensordict import TensorDict
+
+from hrc_torchrl.assembly import OPERATOR, ConfigError
+from hrc_torchrl.baselines.rollout import RolloutScheduler
+from hrc_torchrl.baselines.schedulers import Clairvoyant, DispatchScheduler
+from hrc_torchrl.env import HRCSchedulingEnv
+from hrc_torchrl.evaluation.runner import (
+    make_eval_env,
+    run_clairvoyant,
+    run_scheduler,
+    sample_folders,
+    scenario_model,
+)
+from hrc_torchrl.factory import compose_config, make_env_from_cfg
+from hrc_torchrl.learners.rollout import run_to_termination
+from hrc_torchrl.operator_models import expected_durations
+
+
+def _setup(scenario: str = "high_variance", episodes: int = 24):
+    cfg = compose_config([f"scenario={scenario}", f"episodes={episodes}"],
+                         config_name="evaluate")
+    model = scenario_model(cfg)
+    means = expected_durations(model, samples=int(cfg.dispatch.samples),
+                               seed=int(cfg.dispatch.seed))
+    return cfg, model, means, sample_folders(cfg, episodes, int(cfg.eval_seed))
+
+
+def _dispatch_to_end(env: HRCSchedulingEnv, means, td) -> torch.Tensor:
+    rule = DispatchScheduler(operator_means=means)
+    rule.reset(env)
+    return run_to_termination(env, lambda t: t.set("action", rule.act(t)), td=td)["total_time"]
+
+
+def _action_td(action: torch.Tensor, env: HRCSchedulingEnv) -> TensorDict:
+    """``action [N]`` as a step input (terminated envs get the placeholder 0)."""
+    action = torch.where(env.terminated, torch.zeros_like(action), action)
+    return TensorDict({"action": action}, batch_size=[env.num_envs])
+
+
+def test_state_fields_cover_every_per_env_tensor() -> None:
+    """A state tensor added to the env without being listed would silently not be copied."""
+    env = make_env_from_cfg(compose_config(["scenario=high_variance"]), num_envs=7)
+    env.reset()
+    per_env = {k for k, v in vars(env).items()
+               if isinstance(v, torch.Tensor) and v.dim() > 0 and v.shape[0] == 7}
+    listed = set(HRCSchedulingEnv.STATE_FIELDS) | set(HRCSchedulingEnv.HIDDEN_FIELDS)
+    assert per_env - {"_arange"} == listed
+    assert not set(HRCSchedulingEnv.STATE_FIELDS) & set(HRCSchedulingEnv.HIDDEN_FIELDS)
+
+
+def test_copy_with_hidden_state_replays_dispatch_exactly() -> None:
+    """At every decision of a dispatch run, an exact copy (hidden state too) continued by the
+    rule ends every folder at the same minute as the run itself."""
+    cfg, model, means, times = _setup(episodes=16)
+    rule = DispatchScheduler(operator_means=means)
+    env = make_eval_env(cfg, rule, times)
+    td = env.reset()
+    rule.reset(env)
+    ref = _dispatch_to_end(make_eval_env(cfg, rule, times), means, None)
+    steps = 0
+    while not bool(env.terminated.all()):
+        sim = HRCSchedulingEnv(env.assembly, model, num_envs=env.num_envs, seed=0)
+        sim.copy_state_from(env, torch.arange(env.num_envs), hidden=True)
+        first = _action_td(rule.act(td), env)
+        out = sim.step(first.clone())["next"]
+        assert torch.equal(_dispatch_to_end(sim, means, out), ref)
+        td = env.step(first)["next"]
+        steps += 1
+    assert steps >= env.T
+
+
+def test_copy_state_from_checks_its_arguments(folder_assembly) -> None:
+    cfg, model, _, _ = _setup()
+    src = HRCSchedulingEnv(folder_assembly, model, num_envs=4, seed=0)
+    src.reset()
+    with pytest.raises(ValueError, match="iterations"):
+        HRCSchedulingEnv(folder_assembly, model, num_envs=4, iterations=2).copy_state_from(
+            src, torch.arange(4))
+    with pytest.raises(ValueError, match=r"index of shape \(3,\)"):
+        HRCSchedulingEnv(folder_assembly, model, num_envs=4).copy_state_from(
+            src, torch.arange(3))
+
+
+def _mid_episode(cfg, means, times, decisions: int):
+    """The eval env after ``decisions`` dispatch steps, and its current observation."""
+    rule = DispatchScheduler(operator_means=means)
+    env = make_eval_env(cfg, rule, times)
+    td = env.reset()
+    rule.reset(env)
+    for _ in range(decisions):
+        td = env.step(_action_td(rule.act(td), env))["next"]
+    return env, td
+
+
+def test_rollout_never_reads_the_sampled_durations() -> None:
+    """Scrambling the folder's hidden draws (unstarted durations, the end of the operator's task
+    in progress) changes none of the look-ahead's decisions."""
+    cfg, model, means, times = _setup(episodes=32)
+    env, td = _mid_episode(cfg, means, times, decisions=4)
+    r = RolloutScheduler(model, operator_means=means, samples=8, z=0.0)
+    r.reset(env)
+    first = r.act(td)
+    assert r.counts["looked_ahead"] > 0 and r.counts["switched"] > 0
+    env.op_times.uniform_(0.1, 3.0)
+    busy = env.busy[:, OPERATOR] >= 0
+    env.busy_end[busy, OPERATOR] += 5.0
+    r.reset(env)  # re-seeds the look-ahead's generator
+    assert torch.equal(r.act(td), first)
+
+
+def test_infinite_caution_is_dispatch_and_never_beats_clairvoyant() -> None:
+    """With a gate no gain passes, the look-ahead is exactly ``dispatch``; with the default gate
+    it overrides the rule, takes valid actions only, and no folder beats its clairvoyant optimum.
+    (Its gain over ``dispatch`` is measured on 1000 folders, docs/tuning.md: on a few dozen folders
+    one folder's luck outweighs it.)"""
+    cfg, model, means, times = _setup(episodes=24)
+    ref = run_scheduler(cfg, DispatchScheduler(operator_means=means), times).total_time
+    cautious = RolloutScheduler(model, operator_means=means, samples=8, z=1e9)
+    same = run_scheduler(cfg, cautious, times).total_time
+    assert (same == ref).all()
+    assert cautious.counts["looked_ahead"] > 0 and cautious.counts["switched"] == 0
+    r = RolloutScheduler(model, operator_means=means, samples=8)
+    ours = run_scheduler(cfg, r, times, check_actions=True).total_time
+    assert r.counts["switched"] > 0 and (ours != ref).any()
+    bound = run_clairvoyant(cfg, Clairvoyant(), times).total_time
+    assert (ours >= bound - 1e-4).all()
+
+
+def test_the_gate_takes_the_best_significant_gain(monkeypatch) -> None:
+    """Given look-ahead totals, the rule's action is replaced by the candidate of least mean
+    total among those whose paired gain exceeds z standard errors, and only then."""
+    cfg, model, means, times = _setup(episodes=4)
+    env, td = _mid_episode(cfg, means, times, decisions=2)
+    r = RolloutScheduler(model, operator_means=means, samples=4, z=2.0)
+    r.reset(env)
+    base = r.base.act(td)
+    rows_seen = []
+
+    def fake_q(rows, cand):
+        rows_seen.append(rows)
+        n, K = rows.numel(), r.samples
+        q = torch.full((n, env.T, K), 6.0, dtype=torch.float64)
+        other = [torch.nonzero(cand[i] & (torch.arange(env.T) != base[rows[i]] - 1))[:, 0]
+                 for i in range(n)]
+        for i in range(n):
+            sure, noisy = other[i][0], other[i][1]
+            q[i, sure] = 5.9  # gain 0.1 on every draw: se 0, passes
+            q[i, noisy] = torch.tensor([4.0, 8.0, 4.0, 7.0], dtype=torch.float64)  # mean 5.75
+        return q
+
+    monkeypatch.setattr(r, "_q_values", fake_q)
+    action = r.act(td)
+    rows = rows_seen[0].tolist()
+    assert rows
+
+    def others(e: int) -> list[int]:  # valid common tasks other than the rule's choice
+        c = torch.nonzero(r.env.mask[e, 1:] & r.base.common)[:, 0].tolist()
+        return [j for j in c if j != int(base[e]) - 1]
+
+    assert all(int(action[e]) - 1 == others(e)[0] for e in rows)  # the sure gain wins
+    r.z = 0.0  # plain argmin: the noisy candidate's larger mean gain wins
+    action = r.act(td)
+    assert all(int(action[e]) - 1 == others(e)[1] for e in rows)
+    untouched = torch.ones(env.num_envs, dtype=torch.bool)
+    untouched[rows] = False
+    assert torch.equal(action[untouched], base[untouched])
+
+
+def test_in_progress_draws_are_conditional(folder_assembly) -> None:
+    """D | D > e for the operator's task in progress: E[D | D > mu] = mu + sigma * phi(0) / 0.5
+    for N(mu, sigma) (the truncation at 10% of mu is far below); past every draw -> ends now."""
+    cfg, model, _, _ = _setup()
+    r = RolloutScheduler(model, samples=20000, max_envs=20000)
+    r.gen = torch.Generator().manual_seed(0)
+    task = folder_assembly.index_of(4)  # operator mean 1.029, sigma 0.2 (high_variance)
+    mu, sigma = 1.029, 0.2
+    d = r._in_progress_draws(torch.tensor([task]), torch.tensor([mu]))
+    assert (d > mu).all()
+    assert float(d.double().mean()) == pytest.approx(mu + sigma * 2 / math.sqrt(2 * math.pi),
+                                                     abs=0.005)
+    r.max_tries = 3
+    d = r._in_progress_draws(torch.tensor([task]), torch.tensor([mu + 10 * sigma]))
+    assert (d == torch.tensor(mu + 10 * sigma)).all()
+    assert r.counts["conditional_fallbacks"] == 20000
+
+
+def test_rollout_arguments_and_setup(folder_assembly) -> None:
+    _, model, _, _ = _setup()
+    for kw, match in (({"samples": 1}, "rollout.samples"), ({"z": -1.0}, "rollout.z"),
+                      ({"z": math.inf}, "rollout.z"), ({"max_envs": 8}, "rollout.max_envs"),
+                      ({"seed": "x"}, "rollout.seed")):
+        with pytest.raises(ValueError, match=match):
+            RolloutScheduler(model, **kw)
+    env = HRCSchedulingEnv(folder_assembly, model, num_envs=2, iterations=3)
+    with pytest.raises(ValueError, match="setup 1 only"):
+        RolloutScheduler(model).reset(env)
+
+
+def test_evaluate_runs_rollout_and_validates_its_config(tmp_path: Path) -> None:
+    from hrc_torchrl.evaluate import evaluate, validate
+
+    base = ["episodes=12", "output.figures=false", "output.print_table=false", "logger=none"]
+    with pytest.raises(ConfigError, match="rollout.samples"):
+        validate(compose_config([*base, "schedulers=[rollout]", "rollout.samples=1"],
+                                config_name="evaluate"))
+    cfg = compose_config([*base, "schedulers=[dispatch,rollout]", "paired_with=[dispatch]",
+                          "rollout.samples=8"], config_name="evaluate")
+    stats = evaluate(cfg, tmp_path, log=lambda s: None)["stats"]
+    info = stats["rollout"]
+    assert info["samples"] == 8 and info["looked_ahead"] > 0 and info["rollouts"] > 0
+    assert "vs_dispatch" in info
+    notes = []
+    cfg = compose_config([*base, "scenario=stress", "schedulers=[dispatch,rollout]"],
+                         config_name="evaluate")
+    evaluate(cfg, tmp_path / "stress", log=notes.append)
+    assert any("skipping rollout" in n and "setup 1" in n for n in notes)
