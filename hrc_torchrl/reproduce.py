@@ -189,7 +189,8 @@ def tuned_text(tuned: dict[str, list[dict]]) -> list[str]:
            "seed. Two dispatching rules: `dispatch` (ours: re-solves the expected-time split of "
            "the remaining common tasks at every decision) and `dispatch_greedy` (the textbook "
            "rule: exclusive tasks first, longest first, common tasks to whichever agent frees "
-           "first).", ""]
+           "first). How much any online scheduler can gain over `dispatch` is measured apart, "
+           "by a look-ahead over it (`rollout`, too slow for this report): `docs/tuning.md`.", ""]
     for scen, rows in tuned.items():
         out += [f"### {scen}", "", rows[0]["table"], "",
                 f"Tuned RL across seeds — mean {_seed_summary(rows, 'rl', 'mean')}; p95 "
