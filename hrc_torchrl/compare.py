@@ -47,8 +47,8 @@ RESULTS = "results.json"        # evaluation run (python -m hrc_torchrl.evaluate
 TRAIN_SUMMARY = "eval_summary.json"  # training run (python -m hrc_torchrl.train)
 _SKIP_DIRS = {"wandb", ".hydra", ".submitit", "checkpoints"}
 _SCENARIO_ORDER = ("low_variance", "high_variance", "bimodal", "stress", "measured")
-_SCHEDULER_ORDER = ("static", "static_rest", "static_saa", "dispatch", "dispatch_greedy", "random",
-                    "rl", "clairvoyant")
+_SCHEDULER_ORDER = ("static", "static_rest", "static_saa", "dispatch", "dispatch_greedy",
+                    "rollout", "random", "rl", "clairvoyant")
 
 
 class CompareError(ValueError):

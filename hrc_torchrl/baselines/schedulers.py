@@ -49,7 +49,7 @@ from hrc_torchrl.baselines.solver import (
     nominal_schedule,
     solve_fixed_allocation,
 )
-from hrc_torchrl.env.potential import MakespanPotential
+from hrc_torchrl.env.potential import MakespanPotential, tie_break_rank
 from hrc_torchrl.operator_models import OperatorTimeModel
 
 SCHEDULER_NAMES = ("static", "static_rest", "static_saa", "dispatch", "dispatch_greedy", "rollout",
@@ -348,6 +348,7 @@ class DispatchScheduler(Scheduler):
         feas = env.feasible  # [2, T]
         self.common = feas[COBOT] & feas[OPERATOR]
         self.dur = torch.stack([self.cob, self.mu])  # [2, T] expected durations by agent
+        self.rank = tie_break_rank(self.dur, (~self.common).double())  # [2, T]
         k = len(asm.common_tasks)
         self.enumerate = self.rule == "replan" and k <= self.max_enum_common
         if self.rule == "replan" and not self.enumerate:
@@ -369,17 +370,14 @@ class DispatchScheduler(Scheduler):
         mask, agent = td["action_mask"], td["agent"]
         N = mask.shape[0]
         task_ok = mask[:, 1:]
-        own = self.dur[agent]  # [N, T]
-        dur_rank = own / own.max().clamp(min=1e-9)  # in [0, 1]
-        common = self.common.double().view(1, -1)
+        rank = torch.index_select(self.rank, 0, agent)  # [N, T] exclusive first, then longest
         if self.rule == "replan":
             est = self._replan_scores(td)[:, 1:]
             best = est.min(-1, keepdim=True).values
             tied = task_ok & (est <= best + 1e-6)
         else:
             tied = task_ok
-        # lexicographic: tied > exclusive > longest
-        key = tied.double() * 4.0 + (1.0 - common) * 2.0 + dur_rank
+        key = tied.double() * 4.0 + rank  # lexicographic: tied > exclusive > longest
         key = torch.where(task_ok, key, torch.full_like(key, -math.inf))
         action = key.argmax(-1) + 1
         action = torch.where(task_ok.any(-1), action, torch.zeros(N, dtype=torch.long,

@@ -32,6 +32,14 @@ def split_masks(k: int, device: torch.device | str = "cpu") -> torch.Tensor:
     return ((m.unsqueeze(-1) >> torch.arange(k, device=device)) & 1).double()
 
 
+def tie_break_rank(durations: torch.Tensor, exclusive: torch.Tensor) -> torch.Tensor:
+    """The dispatching rules' tie-break ``[2, T]`` (per deciding agent, per task): 2 for a task
+    only one agent may do, plus the agent's (expected) duration ``durations [2, T]`` over the
+    longest of either agent (in [0, 1]). Larger first: exclusive tasks, then the longest.
+    ``exclusive [T]`` is 0/1; the result has ``durations``' dtype."""
+    return 2.0 * exclusive + durations / durations.max().clamp(min=1e-9)
+
+
 class MakespanPotential:
     """Estimated minutes left ``[N]`` (float64) of the episode of each env of ``env``.
 

@@ -31,6 +31,7 @@ from torchrl.objectives import DQNLoss, SoftUpdate
 from torchrl.objectives.utils import distance_loss
 
 from hrc_torchrl.assembly import ConfigError
+from hrc_torchrl.env.potential import tie_break_rank
 
 ACTIVATIONS = {"relu": nn.ReLU, "tanh": nn.Tanh, "elu": nn.ELU}
 PRIORS = ("none", "makespan")
@@ -108,7 +109,7 @@ def _residual_on_dispatch(mlp: nn.Module, env, tie_eps: float) -> ResidualQNet:
     est = env.estimate
     own = torch.stack([est.cob, est.mu]).float()  # [2, T] each agent's (expected) durations
     exclusive = (env.feasible.sum(0) == 1).float()  # [T]
-    tie = tie_eps * (2.0 * exclusive + own / own.max().clamp(min=1e-9))
+    tie = tie_eps * tie_break_rank(own, exclusive)  # the rule's own tie-break
     tie = torch.nn.functional.pad(tie, (1, 0))  # [2, A]; the rest action: 0
     with torch.no_grad():  # the output layer(s) at zero: the residual starts at 0
         for last in ((mlp.value, mlp.advantage) if isinstance(mlp, DuelingQNet) else (mlp[-1],)):
