@@ -14,6 +14,7 @@ seed: 0                 # env seed (unused by the replayed folders; kept for the
 episodes: 1000          # evaluation folders (episodes), the same for every scheduler
 eval_seed: 10000        # seeds the sampled folders; disjoint from training seeds (< 10000)
 checkpoint: null        # trained checkpoint (.pt or run dir) for `rl`; null = non-learning only
+                        # a list [run_a,run_b,...]: `rl` is greedy on the mean of their Q-values
 device: cpu             # device of the eval envs and of the loaded policy
 max_envs: 1000          # folders simulated at once per scheduler (memory bound)
 num_threads: 1          # torch intra-op threads: the batched ops are small, extra threads only

@@ -175,9 +175,12 @@ def _records_from_results(path: Path) -> list[RunRecord]:
     return out
 
 
-def _checkpoint_seed(checkpoint: str | None) -> str:
+def _checkpoint_seed(checkpoint: str | list[str] | None) -> str:
     """``s<seed>`` of the training run a checkpoint (file or run dir) comes from, read from that
-    run's config.yaml; the checkpoint path itself when there is none."""
+    run's config.yaml; the checkpoint path itself when there is none. A list (a seed ensemble)
+    gives ``ensemble s0+s1+...``."""
+    if isinstance(checkpoint, list) and checkpoint:
+        return "ensemble " + "+".join(_checkpoint_seed(c) for c in checkpoint)
     if not checkpoint:
         return "no checkpoint"
     ck = Path(checkpoint)

@@ -2,6 +2,7 @@
 
     python -m hrc_torchrl.evaluate scenario=high_variance checkpoint=PATH
     python -m hrc_torchrl.evaluate scenario=stress episodes=200
+    python -m hrc_torchrl.evaluate scenario=high_variance "checkpoint=[RUN_A,RUN_B]"   # seed ensemble
 
 Writes into the Hydra run dir: ``results.json`` (statistics per scheduler, paired differences
 vs ``static`` with bootstrap CIs, gaps to ``clairvoyant``), ``episodes.csv`` (one row per folder
@@ -16,6 +17,7 @@ the same pipeline callable without Hydra.
 
 from __future__ import annotations
 
+import importlib
 import platform
 import sys
 import time
@@ -25,7 +27,7 @@ from pathlib import Path
 
 import hydra
 import numpy as np
-from omegaconf import DictConfig, OmegaConf
+from omegaconf import DictConfig, ListConfig, OmegaConf
 
 from hrc_torchrl.assembly import AssemblyError, ConfigError
 from hrc_torchrl.baselines import schedulers as sch
@@ -83,8 +85,7 @@ def validate(cfg: DictConfig) -> list[str]:
     mode = OmegaConf.select(cfg, "logger.mode", default="offline")
     if backend == "wandb" and mode not in ("offline", "online", "disabled"):
         raise ConfigError(f"logger.mode: expected offline, online or disabled, got {mode!r}")
-    ckpt = cfg.get("checkpoint")
-    if ckpt is not None:
+    for ckpt in checkpoint_paths(cfg):
         if not isinstance(ckpt, str) or not Path(ckpt).exists():
             raise ConfigError(f"checkpoint: file or run directory not found: {ckpt!r}")
     expected = OmegaConf.select(cfg, "dispatch.expected_times", default="model")
@@ -101,6 +102,20 @@ def validate(cfg: DictConfig) -> list[str]:
         except (ValueError, TypeError) as exc:
             raise ConfigError(str(exc)) from None
     return list(dict.fromkeys(names))
+
+
+def checkpoint_paths(cfg: DictConfig) -> list:
+    """``checkpoint`` as a list: [] (none), [path], or the members of a seed ensemble
+    (``checkpoint=[run_a,run_b]``: ``rl`` acts greedily on the mean of their Q-values)."""
+    ckpt = cfg.get("checkpoint")
+    if ckpt is None:
+        return []
+    if isinstance(ckpt, ListConfig | list | tuple):
+        paths = list(ckpt)
+        if not paths:
+            raise ConfigError("checkpoint: expected a path or a non-empty list of paths, got []")
+        return paths
+    return [ckpt]
 
 
 def _rollout_kwargs(cfg: DictConfig) -> dict:
@@ -215,7 +230,7 @@ def evaluate(cfg: DictConfig, out_dir: str | Path, *, policy: Callable | None = 
             "reward": OmegaConf.to_container(cfg.reward, resolve=True),
             "episodes": episodes, "eval_seed": seed, "iterations": iterations,
             "threshold": threshold, "schedulers": run_names, "skipped": skipped,
-            "checkpoint": cfg.get("checkpoint"), "device": device,
+            "checkpoint": _plain(cfg.get("checkpoint")), "device": device,
             "nominal": {"makespan": nominal.makespan, "optimal": nominal.optimal,
                         "cobot_order_ids": [ids[i] for i in nominal.cobot_order],
                         "operator_order_ids": [ids[i] for i in nominal.operator_order]},
@@ -366,26 +381,40 @@ def _versions() -> dict:
             "numpy": np.__version__}
 
 
+def _plain(value):
+    return OmegaConf.to_container(value) if isinstance(value, ListConfig) else value
+
+
 def _load_policy(cfg: DictConfig, log=print):
+    """The ``rl`` actor of ``cfg.checkpoint`` (one path, or a list: their mean-Q ensemble) and
+    the observation mode to build its env with."""
     try:
-        from hrc_torchrl.learners.checkpoint import load_policy
+        ck = importlib.import_module("hrc_torchrl.learners.checkpoint")
     except ImportError as exc:
         raise ConfigError(f"checkpoint: cannot load policies: hrc_torchrl.learners.checkpoint is "
                           f"not available ({exc})") from None
+    paths = [str(p) for p in checkpoint_paths(cfg)]
+    device = str(cfg.get("device", "cpu"))
     try:
-        policy, train_cfg = load_policy(str(cfg.checkpoint), str(cfg.get("device", "cpu")))
+        if len(paths) == 1:
+            policy, train_cfg = ck.load_policy(paths[0], device)
+            train_cfgs = [train_cfg]
+        else:
+            policy, train_cfgs = ck.load_ensemble_policy(paths, device)
+            log(f"rl: greedy on the mean Q of {len(paths)} checkpoints")
     except ValueError as exc:  # CheckpointError: unreadable, wrong format, shape mismatch
-        raise ConfigError(f"checkpoint {cfg.checkpoint!r}: {exc}") from None
-    obs_mode = OmegaConf.select(train_cfg, "env.obs_mode", default="paper")
-    train_scen = OmegaConf.select(train_cfg, "scenario.name")
-    if train_scen is not None and train_scen != cfg.scenario.name:
-        log(f"note: the policy was trained on scenario {train_scen!r}, evaluated on "
-            f"{cfg.scenario.name!r}")
-    train_rew = OmegaConf.select(train_cfg, "reward.kind")
-    if train_rew is not None and train_rew != cfg.reward.get("kind"):
-        log(f"note: the policy was trained with reward {train_rew!r}; returns use "
-            f"{cfg.reward.get('kind')!r}")
-    return policy, obs_mode
+        where = paths[0] if len(paths) == 1 else paths
+        raise ConfigError(f"checkpoint {where!r}: {exc}") from None
+    for train_cfg in train_cfgs:
+        train_scen = OmegaConf.select(train_cfg, "scenario.name")
+        if train_scen is not None and train_scen != cfg.scenario.name:
+            log(f"note: the policy was trained on scenario {train_scen!r}, evaluated on "
+                f"{cfg.scenario.name!r}")
+        train_rew = OmegaConf.select(train_cfg, "reward.kind")
+        if train_rew is not None and train_rew != cfg.reward.get("kind"):
+            log(f"note: the policy was trained with reward {train_rew!r}; returns use "
+                f"{cfg.reward.get('kind')!r}")
+    return policy, OmegaConf.select(train_cfgs[0], "env.obs_mode", default="paper")
 
 
 @hydra.main(config_path="../conf", config_name="evaluate", version_base="1.3")
@@ -401,7 +430,7 @@ def main(cfg: DictConfig) -> None:
 
             torch.set_num_threads(int(threads))
         policy, obs_mode = (None, "paper")
-        if cfg.get("checkpoint") is not None:
+        if checkpoint_paths(cfg):
             policy, obs_mode = _load_policy(cfg)
         evaluate(cfg, hc.runtime.output_dir, policy=policy, policy_obs_mode=obs_mode)
     except (ConfigError, AssemblyError) as exc:

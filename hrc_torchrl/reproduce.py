@@ -11,7 +11,8 @@ Steps (each one a command whose outputs stay under ``--work``):
    observation + potential-based shaping + 8x the budget, ``conf/experiment/tuned.yaml``), which
    answers the quality target (RL vs static, static_saa and dispatch on mean and p95);
 4. ``hrc_torchrl.evaluate`` of every trained policy against every applicable baseline on the
-   same evaluation folders (common random numbers, ``eval_seed`` disjoint from training seeds);
+   same evaluation folders (common random numbers, ``eval_seed`` disjoint from training seeds),
+   and, with two or more seeds, of the tuned policies' seed ensemble (greedy on their mean Q);
 5. the report: tables, the paper's claims answered with these numbers (the criteria are stated
    next to each verdict), and figures copied to ``<out>/figures``.
 """
@@ -58,16 +59,23 @@ def train_multirun(work: Path, name: str, scenarios, seeds, extra: list[str], jo
     return _run(cmd, log)
 
 
-def evaluate_run(run_dir: Path, out_dir: Path, scenario: str, episodes: int,
+def _policy_checkpoint(run_dir: Path) -> Path:
+    """The policy with the best greedy return on the training run's validation folders
+    (train.eval_seed, disjoint from the evaluation folders); the last policy if none was kept."""
+    ckpt = run_dir / "checkpoints" / "best.pt"
+    return ckpt if ckpt.is_file() else run_dir / "checkpoints" / "final.pt"
+
+
+def evaluate_run(run_dir: Path | list[Path], out_dir: Path, scenario: str, episodes: int,
                  schedulers: list[str] | None, extra: list[str]) -> dict:
+    """Evaluate one training run's policy, or (a list of run dirs) their seed ensemble."""
     from hrc_torchrl.evaluate import _load_policy, evaluate
     from hrc_torchrl.factory import compose_config
 
-    # the policy with the best greedy return on the training run's validation folders
-    # (train.eval_seed, disjoint from the evaluation folders); the last policy if none was kept
-    ckpt = run_dir / "checkpoints" / "best.pt"
-    if not ckpt.is_file():
-        ckpt = run_dir / "checkpoints" / "final.pt"
+    if isinstance(run_dir, list):
+        ckpt = "[" + ",".join(str(_policy_checkpoint(r)) for r in run_dir) + "]"
+    else:
+        ckpt = str(_policy_checkpoint(run_dir))
     ovs = [f"scenario={scenario}", f"episodes={episodes}", f"checkpoint={ckpt}", "logger=none",
            *extra]
     if schedulers:
@@ -176,8 +184,22 @@ def claims_text(evals: dict[str, list[dict]]) -> list[str]:
     return out
 
 
-def tuned_text(tuned: dict[str, list[dict]]) -> list[str]:
-    """The quality target, answered by the ``+experiment=tuned`` policies (every seed)."""
+def _verdicts(result: dict, name: str, bases) -> list[str]:
+    """One line per base: paired ``name - base`` [CI] and p95, with the target's verdicts."""
+    out = []
+    for base in bases:
+        d = paired_vs(result, name, base)
+        a, b = _tt(result["stats"], name, "p95"), _tt(result["stats"], base, "p95")
+        out.append(f"  - vs {base}: {d['mean']:+.3f} [{d['ci_low']:+.3f}, {d['ci_high']:+.3f}]"
+                   f"; p95 {a:.3f}/{b:.3f}. Beats on mean: **{'yes' if d['ci_high'] < 0 else 'no'}"
+                   f"**; on p95: **{'yes' if a < b else 'no'}**.")
+    return out
+
+
+def tuned_text(tuned: dict[str, list[dict]], ensembles: dict[str, dict] | None = None,
+               seeds=()) -> list[str]:
+    """The quality target, answered by the ``+experiment=tuned`` policies (every seed), and by
+    their seed ensemble (``ensembles[scenario]``: greedy on the mean Q of all seeds)."""
     out = ["## Tuned RL (beyond the paper): the quality target", "",
            "`+experiment=tuned` (`conf/experiment/tuned.yaml`): the same Double DQN and network, "
            "with the extended observation, potential-based reward shaping "
@@ -210,6 +232,13 @@ def tuned_text(tuned: dict[str, list[dict]]) -> list[str]:
         if gaps:
             out.append("- gap to clairvoyant (per seed): " + ", ".join(
                 f"{g['mean']:.3f} ({g['pct']:.2f}%)" for g in gaps))
+        ens = (ensembles or {}).get(scen)
+        if ens is not None:
+            out += [f"- seed ensemble (not one of the per-seed policies above: `rl` greedy on "
+                    f"the mean Q-values of seeds {', '.join(map(str, seeds))}, evaluate "
+                    f"`checkpoint=[run_a,run_b,...]`): mean {_tt(ens['stats'], 'rl'):.3f}, p95 "
+                    f"{_tt(ens['stats'], 'rl', 'p95'):.3f}",
+                    *_verdicts(ens, "rl", TUNED_BASELINES)]
         out.append("")
     return out
 
@@ -218,7 +247,8 @@ def write_report(out: Path, work: Path, evals: dict[str, list[dict]],
                  ablations: dict[str, dict[str, list[dict]]], seeds, command: str,
                  wall: dict[str, float], eval_episodes: int,
                  train_overrides: list[str] = (),
-                 tuned: dict[str, list[dict]] | None = None) -> Path:
+                 tuned: dict[str, list[dict]] | None = None,
+                 ensembles: dict[str, dict] | None = None) -> Path:
     fig_dir = out / "figures"
     fig_dir.mkdir(parents=True, exist_ok=True)
     lines = ["# Reproduction report", "",
@@ -266,7 +296,7 @@ def write_report(out: Path, work: Path, evals: dict[str, list[dict]],
             shutil.copyfile(src / fig, dst)
             lines += [f"![{scen} {fig}](figures/{dst.name})", ""]
     if tuned:
-        lines += tuned_text(tuned)
+        lines += tuned_text(tuned, ensembles, seeds)
     if ablations:
         lines += ["## Ablations (beyond the paper)", "",
                   "Same training budget and seeds; each variant's greedy policy evaluated on the "
@@ -358,6 +388,7 @@ def main(argv: list[str] | None = None) -> int:
                                    ["output.figures=false"])
                 ablations.setdefault(name, {}).setdefault(scen, []).append(res)
     tuned: dict[str, list[dict]] = {}
+    ensembles: dict[str, dict] = {}
     for scen in tuned_scens:
         for seed in args.seeds:
             d = work / "eval" / f"tuned-{scen}-s{seed}"
@@ -366,10 +397,19 @@ def main(argv: list[str] | None = None) -> int:
             res["_dir"] = str(d)
             tuned.setdefault(scen, []).append(res)
             log(f"evaluated tuned {scen} seed {seed}: rl mean {_tt(res['stats'], 'rl'):.3f}")
+        if len(args.seeds) > 1:
+            d = work / "eval" / f"tuned-{scen}-ensemble"
+            res = evaluate_run([work / "tuned" / f"{scen}-s{seed}" for seed in args.seeds], d,
+                               scen, args.eval_episodes, [*TUNED_BASELINES, "rl"],
+                               ["output.figures=false"])
+            res["_dir"] = str(d)
+            ensembles[scen] = res
+            log(f"evaluated the tuned seed ensemble on {scen}: rl mean "
+                f"{_tt(res['stats'], 'rl'):.3f}")
     wall["evaluation"] = time.perf_counter() - t2
     wall["total"] = sum(wall.values()) if args.skip_train else time.perf_counter() - t0
     path = write_report(args.out, work, evals, ablations, args.seeds, command, wall,
-                        args.eval_episodes, args.train_override, tuned)
+                        args.eval_episodes, args.train_override, tuned, ensembles)
     if not args.skip_train:
         summary_path.write_text(json.dumps(
             {"wall_s": wall, "command": command, "report": str(path)}, indent=2))

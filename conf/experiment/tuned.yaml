@@ -1,6 +1,7 @@
 # @package _global_
 # Beyond the paper: the Double DQN recipe that ties the online `dispatch` baseline (does not beat it)
-# on the setup-1 scenarios (high_variance, bimodal), found by the search in docs/tuning.md.
+# on the setup-1 scenarios (high_variance, bimodal), found by the search in docs/tuning.md. A seed
+# ensemble of it (evaluate checkpoint=[run_s0,run_s1,...]) beats `dispatch` on high_variance.
 #   python -m hrc_torchrl.train +experiment=tuned scenario=high_variance
 # Same learner and network as SPEC Table II; what changes:
 # - observation `extended` (elapsed time of each task in progress, iteration clock, ...),

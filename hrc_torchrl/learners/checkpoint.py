@@ -7,6 +7,8 @@ counters, the RNG states and optionally the replay buffer. Writes go to a tempor
 same directory followed by ``os.replace``, so a kill mid-write never leaves a corrupt file.
 Reads unpickle with ``weights_only=True`` (tensors, containers, numpy RNG arrays only), so a
 hostile ``.pt`` file cannot run code; everything else about the file is validated before use.
+:func:`load_policy` rebuilds one greedy actor; :func:`load_ensemble_policy` the mean-Q actor of
+several (a seed ensemble).
 """
 
 from __future__ import annotations
@@ -131,6 +133,11 @@ def load_policy(path: str | Path, device: str | torch.device = "cpu"):
     Returns ``(actor, cfg)``: ``actor`` is a ``QValueActor`` (reads ``observation`` and
     ``action_mask``, writes ``action``); build the evaluation env with ``cfg.env.obs_mode``.
     """
+    actor, cfg, _ = _load_actor(path, device)
+    return actor, cfg
+
+
+def _load_actor(path: str | Path, device: str | torch.device):
     from hrc_torchrl.factory import make_env_from_cfg
     from hrc_torchrl.learners.dqn import make_qvalue_actor
 
@@ -146,7 +153,45 @@ def load_policy(path: str | Path, device: str | torch.device = "cpu"):
         raise CheckpointError(f"checkpoint {ckpt['path']!r}: network does not match config "
                               f"network={OmegaConf.to_container(cfg.network)} ({exc})") from None
     actor.eval()
-    return actor, cfg
+    return actor, cfg, probe
+
+
+# What members of an ensemble must share: one evaluation env (observation layout, actions) and
+# one scale of Q (the reward and discount; potential-based shaping only shifts Q(s, .) by a
+# constant per state, so members with and without it still rank actions on one scale).
+ENSEMBLE_MUST_MATCH = ("env.obs_mode", "reward.kind", "loss.gamma")
+
+
+def load_ensemble_policy(paths: list[str | Path], device: str | torch.device = "cpu"):
+    """The greedy actor over the mean Q-values of several trained checkpoints (a seed
+    ensemble: :class:`~hrc_torchrl.learners.dqn.MeanQNet`), and the members' training configs.
+
+    Each path is resolved as in :func:`load_policy`. All members must agree on
+    ``ENSEMBLE_MUST_MATCH`` and on the observation size and action count; otherwise a
+    :class:`CheckpointError` names the first member that differs and the value. Returns
+    ``(actor, cfgs)`` (one config per member, in order).
+    """
+    from hrc_torchrl.learners.dqn import make_ensemble_actor
+
+    paths = list(paths)
+    if not paths:
+        raise CheckpointError("an ensemble needs at least one checkpoint, got an empty list")
+    loaded = [_load_actor(p, device) for p in paths]
+    _, cfg0, probe0 = loaded[0]
+    for path, (_, cfg, probe) in zip(paths[1:], loaded[1:], strict=True):
+        for key in ENSEMBLE_MUST_MATCH:
+            a, b = OmegaConf.select(cfg0, key), OmegaConf.select(cfg, key)
+            if a != b:
+                raise CheckpointError(f"ensemble member {str(path)!r} has {key}={b!r}, the first "
+                                      f"member ({str(paths[0])!r}) has {a!r}; members must agree "
+                                      f"on {list(ENSEMBLE_MUST_MATCH)}")
+        if (probe.obs_dim, probe.A) != (probe0.obs_dim, probe0.A):
+            raise CheckpointError(f"ensemble member {str(path)!r} has observation size "
+                                  f"{probe.obs_dim} and {probe.A} actions, the first member has "
+                                  f"{probe0.obs_dim} and {probe0.A}")
+    actor = make_ensemble_actor([a for a, _, _ in loaded], probe0.action_spec_unbatched)
+    actor.eval()
+    return actor, [cfg for _, cfg, _ in loaded]
 
 
 def config_of(ckpt: dict[str, Any]) -> DictConfig:

@@ -6,6 +6,8 @@
   ``network.prior=makespan`` (beyond the paper) makes the network a :class:`ResidualQNet`:
   Q = the certainty-equivalent estimate of the ``dispatch`` rule + a learned MLP residual.
   ``network.dueling=true``: a :class:`DuelingQNet` (value and advantage heads) instead.
+- :func:`make_ensemble_actor`: the greedy actor of several trained Q-networks (a seed
+  ensemble, :class:`MeanQNet`: the mean of their Q-values), masked the same way; evaluation only.
 - :func:`make_exploration`: ``EGreedyModule`` on the same mask; its ε is *set* from the training
   progress by :func:`epsilon_at` (linear in frames) rather than stepped frame by frame.
 - :func:`make_loss`: ``DQNLoss(double_dqn=True, delay_value=True)`` with γ from config, and a
@@ -116,6 +118,34 @@ def _residual_on_dispatch(mlp: nn.Module, env, tie_eps: float) -> ResidualQNet:
             last.weight.zero_()
             last.bias.zero_()
     return ResidualQNet(mlp, env.obs_layout["candidate_regret"], env.obs_layout["agent"], tie)
+
+
+class MeanQNet(nn.Module):
+    """Ensemble of trained Q-networks: ``obs [*, D] -> mean_k Q_k(obs) [*, A]``.
+
+    Averaging K independently trained estimates of the same Q reduces the part of their errors
+    that differs from seed to seed (the greedy action is the argmax of the mean). Members must
+    read the same observation layout and rank on one scale; :func:`~hrc_torchrl.learners.
+    checkpoint.load_ensemble_policy` checks that before building one.
+    """
+
+    def __init__(self, nets: list[nn.Module]):
+        super().__init__()
+        if not nets:
+            raise ValueError("MeanQNet needs at least one network")
+        self.nets = nn.ModuleList(nets)
+
+    def forward(self, obs: torch.Tensor) -> torch.Tensor:
+        return torch.stack([net(obs) for net in self.nets]).mean(0)
+
+
+def make_ensemble_actor(actors: list[QValueActor], action_spec_unbatched) -> QValueActor:
+    """Masked greedy actor over the mean Q of trained ``actors`` (built by
+    :func:`make_qvalue_actor`); same keys as theirs (``action_value`` is the mean)."""
+    net = MeanQNet([actor.module[0].module for actor in actors])
+    module = TensorDictModule(net, in_keys=["observation"], out_keys=["action_value"])
+    return QValueActor(module, in_keys=["observation"], spec=action_spec_unbatched,
+                       action_mask_key="action_mask")
 
 
 def make_qvalue_actor(obs_dim: int, action_spec_unbatched, network_cfg: Mapping[str, Any],

@@ -1,0 +1,132 @@
+"""Seed ensembles of trained Q-networks: ``checkpoint=[run_a,run_b]`` in evaluation."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import pytest
+import torch
+from torch import nn
+
+from hrc_torchrl.assembly import ConfigError
+from hrc_torchrl.compare import _records_from_results
+from hrc_torchrl.evaluate import _load_policy, checkpoint_paths, evaluate, validate
+from hrc_torchrl.factory import compose_config, make_env
+from hrc_torchrl.learners.checkpoint import (
+    CheckpointError,
+    atomic_torch_save,
+    load_ensemble_policy,
+    load_policy,
+    read_checkpoint,
+)
+from hrc_torchrl.learners.dqn import MeanQNet, make_ensemble_actor
+from hrc_torchrl.train import train
+from tests.test_schedulers import tiny_policy
+from tests.test_train import tiny_cfg
+
+
+@pytest.fixture(scope="module")
+def runs(tmp_path_factory) -> dict[str, Path]:
+    """Two tiny trained runs that differ only in the seed, and a copy of the first whose config
+    says another reward (so its Q is on another scale)."""
+    out = {}
+    for seed in (0, 1):
+        run = tmp_path_factory.mktemp(f"run{seed}")
+        train(tiny_cfg(f"seed={seed}"), run)
+        out[f"s{seed}"] = run
+    ckpt = read_checkpoint(out["s0"], prefer=("best.pt",))
+    ckpt["config"]["reward"]["kind"] = "task_duration"
+    other = tmp_path_factory.mktemp("other") / "best.pt"
+    atomic_torch_save(ckpt, other)
+    out["other_reward"] = other
+    return out
+
+
+def _obs(num_envs: int = 64, seed: int = 5):
+    env = make_env("high_variance", num_envs=num_envs, seed=seed)
+    return env, env.reset()
+
+
+def test_ensemble_acts_on_the_masked_argmax_of_the_mean_q() -> None:
+    env, td = _obs()
+    members = [tiny_policy(env.obs_dim, env.A, seed=s) for s in (0, 1, 2)]
+    actor = make_ensemble_actor(members, env.action_spec_unbatched)
+    mask = torch.rand(td["action_mask"].shape, generator=torch.Generator().manual_seed(0)) < 0.5
+    mask[:, 0] = True
+    td["action_mask"] = mask
+    with torch.no_grad():
+        qs = torch.stack([m.module[0](td.clone())["action_value"] for m in members])
+        out = actor(td.clone())
+    mean = qs.mean(0)
+    # QValueModule writes the masked values: the mean where valid, the dtype's minimum elsewhere
+    torch.testing.assert_close(out["action_value"][mask], mean[mask])
+    assert (out["action_value"][~mask] < -1e30).all()
+    expected = mean.masked_fill(~mask, float("-inf")).argmax(-1)
+    assert torch.equal(out["action"], expected)
+    # the ensemble is not just one of its members on these states
+    single = [q.masked_fill(~mask, float("-inf")).argmax(-1) for q in qs]
+    assert any(not torch.equal(expected, s) for s in single)
+
+
+def test_mean_q_net_needs_a_member() -> None:
+    with pytest.raises(ValueError, match="at least one"):
+        MeanQNet([])
+    net = MeanQNet([nn.Linear(3, 2)])
+    x = torch.randn(4, 3)
+    torch.testing.assert_close(net(x), net.nets[0](x))
+
+
+def test_ensemble_of_trained_checkpoints(runs) -> None:
+    single, _ = load_policy(runs["s0"])
+    twice, cfgs = load_ensemble_policy([runs["s0"], runs["s0"]])
+    pair, _ = load_ensemble_policy([runs["s0"], runs["s1"]])
+    other, _ = load_policy(runs["s1"])
+    assert [c.seed for c in cfgs] == [0, 0]
+    _, td = _obs()
+    with torch.no_grad():
+        q0 = single(td.clone())["action_value"]
+        q1 = other(td.clone())["action_value"]
+        torch.testing.assert_close(twice(td.clone())["action_value"], q0)
+        assert torch.equal(twice(td.clone())["action"], single(td.clone())["action"])
+        valid = td["action_mask"]
+        torch.testing.assert_close(pair(td.clone())["action_value"][valid], ((q0 + q1) / 2)[valid])
+
+
+def test_ensemble_members_must_share_the_q_scale(runs) -> None:
+    with pytest.raises(CheckpointError, match=r"reward\.kind='task_duration'.*'elapsed'"):
+        load_ensemble_policy([runs["s0"], runs["other_reward"]])
+    with pytest.raises(CheckpointError, match="at least one checkpoint"):
+        load_ensemble_policy([])
+
+
+def test_evaluate_with_an_ensemble_checkpoint_list(runs, tmp_path) -> None:
+    cfg = compose_config(["episodes=16", "logger=none", "schedulers=[dispatch,rl]",
+                          "paired_with=[dispatch]",
+                          f"checkpoint=[{runs['s0']},{runs['s1']}]"], config_name="evaluate")
+    assert checkpoint_paths(cfg) == [str(runs["s0"]), str(runs["s1"])]
+    validate(cfg)
+    lines: list[str] = []
+    policy, obs_mode = _load_policy(cfg, log=lines.append)
+    assert isinstance(policy.module[0].module, MeanQNet) and len(policy.module[0].module.nets) == 2
+    assert any("mean Q of 2 checkpoints" in line for line in lines)
+    evaluate(cfg, tmp_path, policy=policy, policy_obs_mode=obs_mode, log=lambda s: None)
+    res = json.loads((tmp_path / "results.json").read_text())
+    assert res["meta"]["checkpoint"] == [str(runs["s0"]), str(runs["s1"])]
+    assert res["meta"]["schedulers"] == ["dispatch", "rl"]
+    assert set(res["stats"]["rl"]["vs_dispatch"]) >= {"mean", "ci_low", "ci_high"}
+    # compare labels the ensemble by its members' training seeds
+    rl = [r for r in _records_from_results(tmp_path / "results.json") if r.scheduler == "rl"]
+    assert [r.seed for r in rl] == ["e10000,ensemble s0+s1"]
+
+
+def test_checkpoint_list_errors(runs, tmp_path) -> None:
+    def cfg(value: str):
+        return compose_config(["episodes=4", f"checkpoint={value}"], config_name="evaluate")
+
+    with pytest.raises(ConfigError, match="non-empty list"):
+        validate(cfg("[]"))
+    with pytest.raises(ConfigError, match="not found: '/nonexistent/b.pt'"):
+        validate(cfg(f"[{runs['s0']},/nonexistent/b.pt]"))
+    with pytest.raises(ConfigError, match=r"reward\.kind"):
+        _load_policy(cfg(f"[{runs['s0']},{runs['other_reward']}]"), log=lambda s: None)
