@@ -177,10 +177,13 @@ def _records_from_results(path: Path) -> list[RunRecord]:
 
 def _checkpoint_seed(checkpoint: str | list[str] | None) -> str:
     """``s<seed>`` of the training run a checkpoint (file or run dir) comes from, read from that
-    run's config.yaml; the checkpoint path itself when there is none. A list (a seed ensemble)
-    gives ``ensemble s0+s1+...``."""
-    if isinstance(checkpoint, list) and checkpoint:
-        return "ensemble " + "+".join(_checkpoint_seed(c) for c in checkpoint)
+    run's config.yaml; the checkpoint path itself when there is none. A list of several (a seed
+    ensemble) gives ``ensemble s0+s1+...``."""
+    if isinstance(checkpoint, list):
+        if len(checkpoint) == 1:
+            return _checkpoint_seed(checkpoint[0])
+        if checkpoint:
+            return "ensemble " + "+".join(_checkpoint_seed(c) for c in checkpoint)
     if not checkpoint:
         return "no checkpoint"
     ck = Path(checkpoint)

@@ -10,7 +10,7 @@ import torch
 from torch import nn
 
 from hrc_torchrl.assembly import ConfigError
-from hrc_torchrl.compare import _records_from_results
+from hrc_torchrl.compare import _checkpoint_seed, _records_from_results
 from hrc_torchrl.evaluate import _load_policy, checkpoint_paths, evaluate, validate
 from hrc_torchrl.factory import compose_config, make_env
 from hrc_torchrl.learners.checkpoint import (
@@ -118,6 +118,7 @@ def test_evaluate_with_an_ensemble_checkpoint_list(runs, tmp_path) -> None:
     # compare labels the ensemble by its members' training seeds
     rl = [r for r in _records_from_results(tmp_path / "results.json") if r.scheduler == "rl"]
     assert [r.seed for r in rl] == ["e10000,ensemble s0+s1"]
+    assert _checkpoint_seed([str(runs["s1"])]) == _checkpoint_seed(str(runs["s1"])) == "s1"
 
 
 def test_checkpoint_list_errors(runs, tmp_path) -> None:
