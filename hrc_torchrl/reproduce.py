@@ -184,16 +184,18 @@ def claims_text(evals: dict[str, list[dict]]) -> list[str]:
     return out
 
 
-def _verdicts(result: dict, name: str, bases) -> list[str]:
-    """One line per base: paired ``name - base`` [CI] and p95, with the target's verdicts."""
-    out = []
-    for base in bases:
-        d = paired_vs(result, name, base)
-        a, b = _tt(result["stats"], name, "p95"), _tt(result["stats"], base, "p95")
-        out.append(f"  - vs {base}: {d['mean']:+.3f} [{d['ci_low']:+.3f}, {d['ci_high']:+.3f}]"
-                   f"; p95 {a:.3f}/{b:.3f}. Beats on mean: **{'yes' if d['ci_high'] < 0 else 'no'}"
-                   f"**; on p95: **{'yes' if a < b else 'no'}**.")
-    return out
+def _target_line(rows: list[dict], base: str, head: str = "- ", per: str = "per seed ") -> str:
+    """The quality target against ``base`` over ``rows`` (evaluations of one policy each):
+    paired RL − base [CI] and p95 per row, and whether RL wins on every row."""
+    ds = [paired_vs(r, "rl", base) for r in rows]
+    p95 = [(_tt(r["stats"], "rl", "p95"), _tt(r["stats"], base, "p95")) for r in rows]
+    mean_ok = all(d["ci_high"] < 0 for d in ds)
+    p95_ok = all(a < b for a, b in p95)
+    return (f"{head}vs {base}: paired RL − {base} {per}" + "; ".join(
+                f"{d['mean']:+.3f} [{d['ci_low']:+.3f}, {d['ci_high']:+.3f}]" for d in ds)
+            + f"; p95 RL/{base} " + ", ".join(f"{a:.3f}/{b:.3f}" for a, b in p95)
+            + f". Beats on mean: **{'yes' if mean_ok else 'no'}**; on p95: "
+            f"**{'yes' if p95_ok else 'no'}**.")
 
 
 def tuned_text(tuned: dict[str, list[dict]], ensembles: dict[str, dict] | None = None,
@@ -217,16 +219,7 @@ def tuned_text(tuned: dict[str, list[dict]], ensembles: dict[str, dict] | None =
         out += [f"### {scen}", "", rows[0]["table"], "",
                 f"Tuned RL across seeds — mean {_seed_summary(rows, 'rl', 'mean')}; p95 "
                 f"{_seed_summary(rows, 'rl', 'p95')}.", ""]
-        for base in TUNED_BASELINES:
-            ds = [paired_vs(r, "rl", base) for r in rows]
-            p95 = [(_tt(r["stats"], "rl", "p95"), _tt(r["stats"], base, "p95")) for r in rows]
-            mean_ok = all(d["ci_high"] < 0 for d in ds)
-            p95_ok = all(a < b for a, b in p95)
-            out.append(f"- vs {base}: paired RL − {base} per seed " + "; ".join(
-                f"{d['mean']:+.3f} [{d['ci_low']:+.3f}, {d['ci_high']:+.3f}]" for d in ds)
-                + "; p95 RL/" + base + " " + ", ".join(f"{a:.3f}/{b:.3f}" for a, b in p95)
-                + f". Beats on mean: **{'yes' if mean_ok else 'no'}**; on p95: "
-                f"**{'yes' if p95_ok else 'no'}**.")
+        out += [_target_line(rows, base) for base in TUNED_BASELINES]
         gaps = [r["stats"]["rl"]["vs_clairvoyant"] for r in rows if "vs_clairvoyant" in
                 r["stats"]["rl"]]
         if gaps:
@@ -238,7 +231,7 @@ def tuned_text(tuned: dict[str, list[dict]], ensembles: dict[str, dict] | None =
                     f"the mean Q-values of seeds {', '.join(map(str, seeds))}, evaluate "
                     f"`checkpoint=[run_a,run_b,...]`): mean {_tt(ens['stats'], 'rl'):.3f}, p95 "
                     f"{_tt(ens['stats'], 'rl', 'p95'):.3f}",
-                    *_verdicts(ens, "rl", TUNED_BASELINES)]
+                    *(_target_line([ens], base, "  - ", per="") for base in TUNED_BASELINES)]
         out.append("")
     return out
 

@@ -142,7 +142,13 @@ class MeanQNet(nn.Module):
 def make_ensemble_actor(actors: list[QValueActor], action_spec_unbatched) -> QValueActor:
     """Masked greedy actor over the mean Q of trained ``actors`` (built by
     :func:`make_qvalue_actor`); same keys as theirs (``action_value`` is the mean)."""
-    net = MeanQNet([actor.module[0].module for actor in actors])
+    return _masked_actor(MeanQNet([actor.module[0].module for actor in actors]),
+                         action_spec_unbatched)
+
+
+def _masked_actor(net: nn.Module, action_spec_unbatched) -> QValueActor:
+    """``net`` (``observation -> action_value``) as the greedy actor whose argmax ranges over
+    the valid actions only (``action_mask``)."""
     module = TensorDictModule(net, in_keys=["observation"], out_keys=["action_value"])
     return QValueActor(module, in_keys=["observation"], spec=action_spec_unbatched,
                        action_mask_key="action_mask")
@@ -175,9 +181,7 @@ def make_qvalue_actor(obs_dim: int, action_spec_unbatched, network_cfg: Mapping[
                   activation_class=ACTIVATIONS[act], device=device)
     if prior == "makespan":
         net = _residual_on_dispatch(net, env, float(network_cfg.get("tie_break", 1e-5))).to(device)
-    module = TensorDictModule(net, in_keys=["observation"], out_keys=["action_value"])
-    return QValueActor(module, in_keys=["observation"], spec=action_spec_unbatched,
-                       action_mask_key="action_mask")
+    return _masked_actor(net, action_spec_unbatched)
 
 
 def make_exploration(actor: QValueActor, action_spec_unbatched, eps_init: float,
