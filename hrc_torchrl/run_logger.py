@@ -21,6 +21,8 @@ METRIC_COLUMNS = (
     "train_total_time_mean", "train_return_mean", "train_stress_above_share",
     "eval_total_time_mean", "eval_total_time_p95", "eval_return_mean", "eval_final_stress_mean",
     "eval_steps_above_share", "eval_rests_mean",
+    # the weight average (train.weight_average_from), validated on the same folders
+    "eval_avg_total_time_mean", "eval_avg_total_time_p95", "eval_avg_return_mean",
 )
 
 
@@ -34,7 +36,10 @@ class RunLogger:
             raise ValueError(f"logger.backend: expected wandb, csv or none, got {self.backend!r}")
         new_file = not (resume and self.csv_path.exists())
         self._f = open(self.csv_path, "w" if new_file else "a", newline="")
-        self._w = csv.DictWriter(self._f, fieldnames=METRIC_COLUMNS, extrasaction="ignore")
+        # a resumed run keeps the header its file was started with (written by an older version,
+        # it may lack newer columns): rows must match the header they are appended under
+        fieldnames = METRIC_COLUMNS if new_file else _header(self.csv_path) or METRIC_COLUMNS
+        self._w = csv.DictWriter(self._f, fieldnames=fieldnames, extrasaction="ignore")
         if new_file:
             self._w.writeheader()
             self._f.flush()
@@ -43,7 +48,7 @@ class RunLogger:
             self.wandb_run = _init_wandb(self.run_dir, logger_cfg, run_cfg, run_name)
 
     def log(self, row: Mapping[str, Any]) -> None:
-        clean = {k: _fmt(v) for k, v in row.items() if k in METRIC_COLUMNS}
+        clean = {k: _fmt(v) for k, v in row.items() if k in self._w.fieldnames}
         self._w.writerow(clean)
         self._f.flush()
         if self.wandb_run is not None:
@@ -95,6 +100,11 @@ class RunLogger:
             os.fsync(f.fileno())
         os.replace(tmp, csv_path)
         return len(rows)
+
+
+def _header(csv_path: Path) -> list[str]:
+    with open(csv_path, newline="") as f:
+        return next(csv.reader(f), [])
 
 
 def _fmt(v: Any) -> Any:

@@ -4,11 +4,18 @@ Leaves in the run directory: ``config.yaml`` (resolved config), ``metrics.csv`` 
 for a seed on CPU), ``timings.csv`` (steps/s, wall time), ``checkpoints/last.pt`` (every
 ``checkpointing.every_frames``), ``checkpoints/final.pt`` (the last policy) and
 ``checkpoints/best.pt`` (highest greedy validation return, frame 0 included),
+``checkpoints/averaged.pt`` (with ``train.weight_average_from``: the weight average, see below),
 ``eval_summary.json`` (final greedy policy on ``train.final_eval_episodes`` evaluation folders),
 and ``wandb/`` (offline run).
 
 The loop (one screen, top to bottom): set ε -> collect a batch -> store -> k gradient updates
 (sample, loss, backward, clip, step, soft target update) -> log -> evaluate -> checkpoint.
+
+Weight averaging (``train.weight_average_from``, stochastic weight averaging, Izmailov et al.
+2018): from that fraction of ``train.episodes`` on, the online network's weights at every
+validation are folded into a uniform running mean (a separate network of the same shape, never
+trained). The mean is validated on the same folders right after the online network, logged as
+``eval_avg_*`` and is a candidate for ``best.pt`` like any other snapshot.
 """
 
 from __future__ import annotations
@@ -109,6 +116,15 @@ def validate_train_cfg(cfg: DictConfig) -> None:
     for key in ("train.episodes", "train.eval_episodes", "train.final_eval_episodes"):
         integer(key, 1, 10**7)
     integer("train.eval_every_frames", 0)
+    if get("train.weight_average_from") is not None:
+        check_number("train.weight_average_from", get("train.weight_average_from"), nonneg=True)
+        if not get("train.weight_average_from") < 1:
+            raise ConfigError(f"train.weight_average_from: expected a fraction of train.episodes "
+                              f"in [0, 1), got {get('train.weight_average_from')!r}")
+        if not get("train.eval_every_frames"):
+            raise ConfigError("train.weight_average_from averages the weights at each validation: "
+                              "it needs train.eval_every_frames > 0, got "
+                              f"{get('train.eval_every_frames')!r}")
     integer("train.eps_anneal_iterations", 0)
     integer("train.eval_seed", 0, 2**63 - 1)
     for key in ("train.eps_init", "train.eps_end"):
@@ -221,6 +237,13 @@ def train(cfg: DictConfig, run_dir: str | Path) -> dict[str, Any]:
         (run_dir / "config.yaml").write_text(OmegaConf.to_yaml(cfg, resolve=True))
     spec = env.action_spec_unbatched
     actor = make_qvalue_actor(env.obs_dim, spec, cfg.network, device, env=env)
+    avg_from = OmegaConf.select(cfg, "train.weight_average_from")
+    avg_actor = None  # the running mean of the online weights (never trained; set at 1st fold)
+    if avg_from is not None:
+        # under a forked RNG: its initial weights are overwritten anyway, and building it must
+        # not change the training run (the same seed trains the same online network either way)
+        with torch.random.fork_rng(devices=[device] if device.type == "cuda" else []):
+            avg_actor = make_qvalue_actor(env.obs_dim, spec, cfg.network, device, env=env)
     policy, egreedy = make_exploration(actor, spec, cfg.train.eps_init, device)
     loss_module, target_updater = make_loss(actor, cfg.loss)
     params = list(loss_module.parameters())
@@ -236,9 +259,12 @@ def train(cfg: DictConfig, run_dir: str | Path) -> dict[str, Any]:
 
     counters = {"frames": 0, "episodes": 0, "updates": 0, "batches": 0, "wall_s": 0.0,
                 "update_credit": 0.0, "last_eval_frames": 0, "last_ckpt_frames": 0,
-                "last_log_frames": 0, "best_return": -math.inf, "best_frames": None}
+                "last_log_frames": 0, "best_return": -math.inf, "best_frames": None,
+                "best_is_average": False, "avg_count": 0}
     if ckpt is not None:
         actor.load_state_dict(ckpt["actor"])
+        if avg_actor is not None and ckpt.get("weight_average") is not None:
+            avg_actor.load_state_dict(ckpt["weight_average"])
         loss_module.load_state_dict(ckpt["loss"])
         optim.load_state_dict(ckpt["optim"])
         counters.update(ckpt["counters"])
@@ -260,11 +286,14 @@ def train(cfg: DictConfig, run_dir: str | Path) -> dict[str, Any]:
     if timings_new:
         timings.writerow(["frames", "collect_sps", "update_sps", "wall_s"])
 
-    def save(name: str, with_buffer: bool) -> Path:
+    def save(name: str, with_buffer: bool, policy_net=None) -> Path:
+        """A checkpoint whose ``actor`` is ``policy_net`` (default: the online network)."""
+        averaged = avg_actor is not None and counters["avg_count"] > 0
         state = {
             "format": FORMAT, "obs_dim": env.obs_dim, "num_actions": env.A,
             "obs_mode": env.obs_mode, "num_tasks": env.T, "config": resolved,
-            "actor": actor.state_dict(), "loss": loss_module.state_dict(),
+            "actor": (policy_net or actor).state_dict(), "loss": loss_module.state_dict(),
+            "weight_average": avg_actor.state_dict() if averaged else None,
             "optim": optim.state_dict(), "counters": dict(counters), "rng": rng_state(env),
             "buffer": buffer_contents(buffer) if with_buffer and len(buffer) else None,
         }
@@ -297,11 +326,34 @@ def train(cfg: DictConfig, run_dir: str | Path) -> dict[str, Any]:
         selection uses these folders (train.eval_seed), never hrc_torchrl.evaluate's test folders."""
         result = greedy_eval(actor, eval_env, eval_times, threshold)
         counters["last_eval_frames"] = counters["frames"]
+        keep_if_best(result, None)
+        if avg_actor is not None and counters["frames"] > 0 and \
+                counters["episodes"] >= float(avg_from) * target_episodes:
+            fold_into_average()
+            avg_result = greedy_eval(avg_actor, eval_env, eval_times, threshold)
+            keep_if_best(avg_result, avg_actor)
+            result.update({f"eval_avg_{k[len('eval_'):]}": v for k, v in avg_result.items()})
+        return result
+
+    def keep_if_best(result: dict[str, float], policy_net) -> None:
         if cfg.checkpointing.keep_best and result["eval_return_mean"] > counters["best_return"]:
             counters["best_return"] = result["eval_return_mean"]
             counters["best_frames"] = counters["frames"]
-            save("best.pt", with_buffer=False)
-        return result
+            counters["best_is_average"] = policy_net is not None
+            save("best.pt", with_buffer=False, policy_net=policy_net)
+
+    @torch.no_grad()
+    def fold_into_average() -> None:
+        """avg <- avg + (w - avg) / (n + 1): the uniform mean of the n + 1 folded snapshots."""
+        n = counters["avg_count"]
+        online = actor.state_dict()
+        for key, a in avg_actor.state_dict().items():  # tensors sharing the network's storage
+            w = online[key]
+            if n == 0 or not a.is_floating_point():
+                a.copy_(w)
+            else:
+                a.add_(w - a, alpha=1.0 / (n + 1))
+        counters["avg_count"] = n + 1
 
     if ckpt is None and cfg.train.eval_every_frames:
         # the initial policy is a candidate too (with network.prior it is the dispatch rule)
@@ -426,6 +478,8 @@ def train(cfg: DictConfig, run_dir: str | Path) -> dict[str, Any]:
 
     save("last.pt", with_buffer=bool(cfg.checkpointing.save_buffer))
     final_path = save("final.pt", with_buffer=False)
+    if avg_actor is not None and counters["avg_count"]:
+        save("averaged.pt", with_buffer=False, policy_net=avg_actor)
     summary = final_summary(actor, cfg, counters, final_path)
     write_json(run_dir / "eval_summary.json", summary)
     logger.log_summary({k: v for k, v in summary.items() if isinstance(v, (int, float))})
@@ -444,6 +498,8 @@ def final_summary(actor, cfg: DictConfig, counters: dict, final_path: Path) -> d
             "frames": counters["frames"], "train_episodes": counters["episodes"],
             "updates": counters["updates"], "wall_s": round(counters["wall_s"], 2),
             "best_checkpoint_frames": counters["best_frames"],
+            "best_is_weight_average": counters["best_is_average"],
+            "weight_average_snapshots": counters["avg_count"],
             "best_validation_return": counters["best_return"]
             if math.isfinite(counters["best_return"]) else None, **stats}
 

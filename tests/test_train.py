@@ -259,6 +259,124 @@ def test_interrupted_run_resumes_and_ends_where_uninterrupted_would(tmp_path, mo
     assert frames[-1] == resumed["frames"]
 
 
+# ----------------------------------------------------------------------------- weight averaging
+def _record_greedy_evals(monkeypatch) -> list[tuple[int, dict]]:
+    """Every greedy evaluation during training: (id of the network, a copy of its weights)."""
+    import hrc_torchrl.train as train_mod
+
+    real_eval, calls = train_mod.greedy_eval, []
+
+    def recording(actor, *a, **kw):
+        calls.append((id(actor), {k: v.clone() for k, v in actor.state_dict().items()}))
+        return real_eval(actor, *a, **kw)
+
+    monkeypatch.setattr(train_mod, "greedy_eval", recording)
+    return calls
+
+
+def test_weight_average_is_the_mean_of_the_online_weights_at_each_validation(tmp_path,
+                                                                            monkeypatch):
+    calls = _record_greedy_evals(monkeypatch)
+    s = train(tiny_cfg("train.episodes=96", "train.weight_average_from=0.5"), tmp_path)
+    online_id = calls[0][0]
+    # one online evaluation per validation row, then final_summary's (the final online policy)
+    online = [w for i, w in calls if i == online_id][:-1]
+    rows = [r for r in read_rows(tmp_path / "metrics.csv") if r["eval_total_time_mean"]]
+    assert len(online) == len(rows)
+    folded = [k for k, r in enumerate(rows) if r["eval_avg_total_time_mean"]]
+    # folding starts at the first validation at or after half the training episodes
+    assert folded == [k for k, r in enumerate(rows) if int(r["episodes"]) >= 48]
+    assert len(folded) >= 2 and s["weight_average_snapshots"] == len(folded)
+    averaged = read_checkpoint(tmp_path / "checkpoints/averaged.pt")["actor"]
+    final = read_checkpoint(tmp_path / "checkpoints/final.pt")["actor"]
+    for key, value in averaged.items():
+        if value.is_floating_point():
+            expected = torch.stack([online[k][key] for k in folded]).mean(0)
+            torch.testing.assert_close(value, expected, rtol=1e-5, atol=1e-6)
+    assert any(not torch.equal(averaged[k], final[k]) for k in averaged)
+    # the average is evaluated as a policy of its own (a second network, never trained)
+    assert sum(i != online_id for i, _ in calls) == len(folded)
+    # and averaging does not change the training run: the same online network without it
+    train(tiny_cfg("train.episodes=96"), tmp_path / "plain")
+    plain = read_checkpoint(tmp_path / "plain/checkpoints/final.pt")["actor"]
+    assert all(torch.equal(plain[k], final[k]) for k in final)
+
+
+def test_weight_average_becomes_best_pt_when_it_validates_best(tmp_path, monkeypatch):
+    import hrc_torchrl.train as train_mod
+    from hrc_torchrl.learners.checkpoint import load_policy
+
+    real_eval, online, averages = train_mod.greedy_eval, {}, []
+    onlines = []  # the online weights at each validation, up to best.pt's
+
+    def average_always_wins(actor, *a, **kw):
+        online.setdefault("id", id(actor))  # the first evaluation (frame 0) is the online network
+        out = real_eval(actor, *a, **kw)
+        weights = {k: v.clone() for k, v in actor.state_dict().items()}
+        if id(actor) == online["id"]:
+            if len(averages) < 2:
+                onlines.append(weights)
+            return out
+        averages.append(weights)
+        # from the second fold on, when the mean of two snapshots differs from the online weights
+        return {**out, "eval_return_mean": 1e9} if len(averages) >= 2 else out
+
+    monkeypatch.setattr(train_mod, "greedy_eval", average_always_wins)
+    s = train(tiny_cfg("train.episodes=96", "train.weight_average_from=0.5"), tmp_path)
+    assert s["best_is_weight_average"] is True
+    best = read_checkpoint(tmp_path / "checkpoints/best.pt")
+    averaged = read_checkpoint(tmp_path / "checkpoints/averaged.pt")
+    # ties go to the earlier snapshot, so best.pt is the average at its second fold...
+    assert best["counters"]["avg_count"] == 2
+    assert best["counters"]["best_frames"] == s["best_checkpoint_frames"]
+    # ... holds that average's weights as its policy (not the online ones of that moment), and
+    # loads like any greedy checkpoint
+    assert all(torch.equal(best["actor"][k], averages[1][k]) for k in averages[1])
+    assert any(not torch.equal(best["actor"][k], onlines[-1][k]) for k in averages[1])
+    loaded, _ = load_policy(tmp_path / "checkpoints/best.pt")
+    assert all(torch.equal(v, averages[1][k]) for k, v in loaded.state_dict().items())
+    assert averaged["counters"]["avg_count"] == s["weight_average_snapshots"] >= 2
+    assert all(torch.equal(averaged["actor"][k], averages[-1][k]) for k in averages[-1])
+
+
+def test_interrupted_weight_average_resumes_with_its_snapshots(tmp_path, monkeypatch):
+    import hrc_torchrl.train as train_mod
+
+    cfg = ("train.episodes=96", "train.weight_average_from=0.5")
+    real_eval, calls = train_mod.greedy_eval, {"n": 0}
+
+    def interrupt_late(*a, **kw):
+        calls["n"] += 1
+        if calls["n"] == 9:  # after two folds: 0, 256, 512, 768, 1024 (+avg), 1280 (+avg), ...
+            raise KeyboardInterrupt
+        return real_eval(*a, **kw)
+
+    monkeypatch.setattr(train_mod, "greedy_eval", interrupt_late)
+    with pytest.raises(SystemExit):
+        train(tiny_cfg(*cfg), tmp_path / "cut")
+    monkeypatch.setattr(train_mod, "greedy_eval", real_eval)
+    cut = read_checkpoint(tmp_path / "cut")
+    assert cut["counters"]["avg_count"] >= 1 and cut["weight_average"] is not None
+    resumed = train(tiny_cfg(*cfg, f"resume={tmp_path / 'cut'}"), tmp_path / "elsewhere")
+    rows = [r for r in read_rows(tmp_path / "cut/metrics.csv") if r["eval_avg_total_time_mean"]]
+    # the resumed run went on with the saved average: every fold of both parts counts
+    assert resumed["weight_average_snapshots"] == len(rows) > cut["counters"]["avg_count"]
+
+
+def test_resumed_run_appends_under_its_files_header(tmp_path):
+    from hrc_torchrl.run_logger import METRIC_COLUMNS, RunLogger
+
+    old_columns = [c for c in METRIC_COLUMNS if not c.startswith("eval_avg_")]
+    (tmp_path / "metrics.csv").write_text(",".join(old_columns) + "\n" + "1" + "," * (
+        len(old_columns) - 1) + "\n")
+    log = RunLogger(tmp_path, {"backend": "none"}, {}, "r", resume=True)
+    log.log({"frames": 2, "eval_total_time_mean": 6.1, "eval_avg_total_time_mean": 6.0})
+    log.close()
+    rows = read_rows(tmp_path / "metrics.csv")
+    assert list(rows[0]) == old_columns and [r["frames"] for r in rows] == ["1", "2"]
+    assert rows[1]["eval_total_time_mean"] == "6.1"
+
+
 # ----------------------------------------------------------------------------- bad input
 @pytest.mark.parametrize("override, match", [
     ("optim.lr=0", "optim.lr"),
@@ -274,6 +392,10 @@ def test_interrupted_run_resumes_and_ends_where_uninterrupted_would(tmp_path, mo
     ("network.prior=learned", "network.prior"),
     ("network.dueling=maybe", "network.dueling"),
     ("env.obs_mode=planning network.prior=makespan network.tie_break=-1", "network.tie_break"),
+    ("train.weight_average_from=1.0", "train.weight_average_from"),
+    ("train.weight_average_from=-0.1", "train.weight_average_from"),
+    ("train.weight_average_from=half", "train.weight_average_from"),
+    ("train.weight_average_from=0.5 train.eval_every_frames=0", "train.eval_every_frames > 0"),
 ])
 def test_bad_config_fails_before_training(tmp_path, override, match):
     with pytest.raises(ConfigError, match=match):
@@ -302,6 +424,8 @@ def test_resume_errors(tmp_path):
         train(tiny_cfg("env.obs_mode=extended", f"resume={run}"), tmp_path / "x")
     with pytest.raises(ConfigError, match="scenario.name"):
         train(tiny_cfg("scenario=bimodal", f"resume={run}"), tmp_path / "y")
+    with pytest.raises(ConfigError, match="weight_average_from"):
+        train(tiny_cfg("train.weight_average_from=0.5", f"resume={run}"), tmp_path / "z")
     assert (run / "checkpoints/last.pt").read_bytes() == before, "a refused resume wrote files"
 
 

@@ -1,7 +1,8 @@
 # @package _global_
 # Beyond the paper: the Double DQN recipe that ties the online `dispatch` baseline (does not beat it)
 # on the setup-1 scenarios (high_variance, bimodal), found by the search in docs/tuning.md. A seed
-# ensemble of it (evaluate checkpoint=[run_s0,run_s1,...]) beats `dispatch` on high_variance.
+# ensemble of it (evaluate checkpoint=[run_s0,run_s1,...]) beats `dispatch` on high_variance; so
+# does one run's weight average (train.weight_average_from=0.5, averaged.pt) on 10000 test folders.
 #   python -m hrc_torchrl.train +experiment=tuned scenario=high_variance
 # Same learner and network as SPEC Table II; what changes:
 # - observation `extended` (elapsed time of each task in progress, iteration clock, ...),

@@ -3,7 +3,9 @@
 A checkpoint is one ``torch.save`` file (``last.pt`` during training, ``final.pt`` at the end) with
 ``format``, the shape signature (``obs_dim``, ``num_actions``, ``obs_mode``, ``num_tasks``), the
 resolved training config, the actor and loss (online + target) parameters, the optimizer, the
-counters, the RNG states and optionally the replay buffer. Writes go to a temporary file in the
+counters, the RNG states, the weight average (``train.weight_average_from``; ``None`` when off)
+and optionally the replay buffer. ``actor`` is the greedy policy of the file: in ``best.pt`` and
+``averaged.pt`` it may be the weight average. Writes go to a temporary file in the
 same directory followed by ``os.replace``, so a kill mid-write never leaves a corrupt file.
 Reads unpickle with ``weights_only=True`` (tensors, containers, numpy RNG arrays only), so a
 hostile ``.pt`` file cannot run code; everything else about the file is validated before use.
@@ -199,19 +201,21 @@ def config_of(ckpt: dict[str, Any]) -> DictConfig:
 
 
 # keys added to the config after checkpoints were written: their value in an older checkpoint
-_ADDED_KEYS = {"network.prior": "none", "network.dueling": False}
+_ADDED_KEYS = {"network.prior": "none", "network.dueling": False,
+               "train.weight_average_from": None}
 
 
 def validate_resume(ckpt: dict[str, Any], cfg: DictConfig) -> None:
     """A resumed run must be the same problem (scenario, assembly, obs layout, reward) and the
-    same network (its weights are loaded as they are)."""
+    same network (its weights are loaded as they are), averaged from the same point."""
     try:
         old = config_of(ckpt)
     except Exception as exc:
         raise CheckpointError(f"checkpoint {ckpt['path']!r}: its config is unusable "
                               f"({type(exc).__name__}: {exc})") from None
     for key in ("scenario.name", "env.obs_mode", "reward.kind", "env.assembly_file", "assembly",
-                "network.num_cells", "network.activation", "network.prior", "network.dueling"):
+                "network.num_cells", "network.activation", "network.prior", "network.dueling",
+                "train.weight_average_from"):
         a = OmegaConf.select(old, key, default=_ADDED_KEYS.get(key))
         b = OmegaConf.select(cfg, key)
         if isinstance(a, DictConfig | ListConfig):
