@@ -34,6 +34,7 @@ import hydra
 import numpy as np
 import torch
 from omegaconf import DictConfig, OmegaConf
+from torch.optim.swa_utils import AveragedModel
 from torchrl.collectors import Collector
 from torchrl.data import LazyTensorStorage, TensorDictReplayBuffer
 
@@ -238,12 +239,9 @@ def train(cfg: DictConfig, run_dir: str | Path) -> dict[str, Any]:
     spec = env.action_spec_unbatched
     actor = make_qvalue_actor(env.obs_dim, spec, cfg.network, device, env=env)
     avg_from = OmegaConf.select(cfg, "train.weight_average_from")
-    avg_actor = None  # the running mean of the online weights (never trained; set at 1st fold)
-    if avg_from is not None:
-        # under a forked RNG: its initial weights are overwritten anyway, and building it must
-        # not change the training run (the same seed trains the same online network either way)
-        with torch.random.fork_rng(devices=[device] if device.type == "cuda" else []):
-            avg_actor = make_qvalue_actor(env.obs_dim, spec, cfg.network, device, env=env)
+    # the running mean of the online weights, never trained (torch's SWA container: a deep copy
+    # of the actor, so building it draws no random numbers and does not change the training run)
+    avg_model = None if avg_from is None else AveragedModel(actor)
     policy, egreedy = make_exploration(actor, spec, cfg.train.eps_init, device)
     loss_module, target_updater = make_loss(actor, cfg.loss)
     params = list(loss_module.parameters())
@@ -260,11 +258,11 @@ def train(cfg: DictConfig, run_dir: str | Path) -> dict[str, Any]:
     counters = {"frames": 0, "episodes": 0, "updates": 0, "batches": 0, "wall_s": 0.0,
                 "update_credit": 0.0, "last_eval_frames": 0, "last_ckpt_frames": 0,
                 "last_log_frames": 0, "best_return": -math.inf, "best_frames": None,
-                "best_is_average": False, "avg_count": 0}
+                "best_is_average": False}
     if ckpt is not None:
         actor.load_state_dict(ckpt["actor"])
-        if avg_actor is not None and ckpt.get("weight_average") is not None:
-            avg_actor.load_state_dict(ckpt["weight_average"])
+        if avg_model is not None and ckpt.get("weight_average") is not None:
+            avg_model.load_state_dict(ckpt["weight_average"])
         loss_module.load_state_dict(ckpt["loss"])
         optim.load_state_dict(ckpt["optim"])
         counters.update(ckpt["counters"])
@@ -288,12 +286,11 @@ def train(cfg: DictConfig, run_dir: str | Path) -> dict[str, Any]:
 
     def save(name: str, with_buffer: bool, policy_net=None) -> Path:
         """A checkpoint whose ``actor`` is ``policy_net`` (default: the online network)."""
-        averaged = avg_actor is not None and counters["avg_count"] > 0
         state = {
             "format": FORMAT, "obs_dim": env.obs_dim, "num_actions": env.A,
             "obs_mode": env.obs_mode, "num_tasks": env.T, "config": resolved,
             "actor": (policy_net or actor).state_dict(), "loss": loss_module.state_dict(),
-            "weight_average": avg_actor.state_dict() if averaged else None,
+            "weight_average": avg_model.state_dict() if averaged_snapshots() else None,
             "optim": optim.state_dict(), "counters": dict(counters), "rng": rng_state(env),
             "buffer": buffer_contents(buffer) if with_buffer and len(buffer) else None,
         }
@@ -327,11 +324,11 @@ def train(cfg: DictConfig, run_dir: str | Path) -> dict[str, Any]:
         result = greedy_eval(actor, eval_env, eval_times, threshold)
         counters["last_eval_frames"] = counters["frames"]
         keep_if_best(result, None)
-        if avg_actor is not None and counters["frames"] > 0 and \
+        if avg_model is not None and counters["frames"] > 0 and \
                 counters["episodes"] >= float(avg_from) * target_episodes:
-            fold_into_average()
-            avg_result = greedy_eval(avg_actor, eval_env, eval_times, threshold)
-            keep_if_best(avg_result, avg_actor)
+            avg_model.update_parameters(actor)  # avg <- avg + (w - avg) / (n + 1)
+            avg_result = greedy_eval(avg_model.module, eval_env, eval_times, threshold)
+            keep_if_best(avg_result, avg_model.module)
             result.update({f"eval_avg_{k[len('eval_'):]}": v for k, v in avg_result.items()})
         return result
 
@@ -342,18 +339,8 @@ def train(cfg: DictConfig, run_dir: str | Path) -> dict[str, Any]:
             counters["best_is_average"] = policy_net is not None
             save("best.pt", with_buffer=False, policy_net=policy_net)
 
-    @torch.no_grad()
-    def fold_into_average() -> None:
-        """avg <- avg + (w - avg) / (n + 1): the uniform mean of the n + 1 folded snapshots."""
-        n = counters["avg_count"]
-        online = actor.state_dict()
-        for key, a in avg_actor.state_dict().items():  # tensors sharing the network's storage
-            w = online[key]
-            if n == 0 or not a.is_floating_point():
-                a.copy_(w)
-            else:
-                a.add_(w - a, alpha=1.0 / (n + 1))
-        counters["avg_count"] = n + 1
+    def averaged_snapshots() -> int:
+        return 0 if avg_model is None else int(avg_model.n_averaged)
 
     if ckpt is None and cfg.train.eval_every_frames:
         # the initial policy is a candidate too (with network.prior it is the dispatch rule)
@@ -478,16 +465,17 @@ def train(cfg: DictConfig, run_dir: str | Path) -> dict[str, Any]:
 
     save("last.pt", with_buffer=bool(cfg.checkpointing.save_buffer))
     final_path = save("final.pt", with_buffer=False)
-    if avg_actor is not None and counters["avg_count"]:
-        save("averaged.pt", with_buffer=False, policy_net=avg_actor)
-    summary = final_summary(actor, cfg, counters, final_path)
+    if averaged_snapshots():
+        save("averaged.pt", with_buffer=False, policy_net=avg_model.module)
+    summary = final_summary(actor, cfg, counters, final_path, averaged_snapshots())
     write_json(run_dir / "eval_summary.json", summary)
     logger.log_summary({k: v for k, v in summary.items() if isinstance(v, (int, float))})
     logger.close()
     return summary
 
 
-def final_summary(actor, cfg: DictConfig, counters: dict, final_path: Path) -> dict[str, Any]:
+def final_summary(actor, cfg: DictConfig, counters: dict, final_path: Path,
+                  averaged_snapshots: int = 0) -> dict[str, Any]:
     """Greedy final policy on ``train.final_eval_episodes`` evaluation folders."""
     n = int(cfg.train.final_eval_episodes)
     env = make_env_from_cfg(cfg, num_envs=n, seed=int(cfg.seed))
@@ -499,7 +487,7 @@ def final_summary(actor, cfg: DictConfig, counters: dict, final_path: Path) -> d
             "updates": counters["updates"], "wall_s": round(counters["wall_s"], 2),
             "best_checkpoint_frames": counters["best_frames"],
             "best_is_weight_average": counters["best_is_average"],
-            "weight_average_snapshots": counters["avg_count"],
+            "weight_average_snapshots": averaged_snapshots,
             "best_validation_return": counters["best_return"]
             if math.isfinite(counters["best_return"]) else None, **stats}
 

@@ -327,7 +327,7 @@ def test_weight_average_becomes_best_pt_when_it_validates_best(tmp_path, monkeyp
     best = read_checkpoint(tmp_path / "checkpoints/best.pt")
     averaged = read_checkpoint(tmp_path / "checkpoints/averaged.pt")
     # ties go to the earlier snapshot, so best.pt is the average at its second fold...
-    assert best["counters"]["avg_count"] == 2
+    assert best["weight_average"]["n_averaged"] == 2
     assert best["counters"]["best_frames"] == s["best_checkpoint_frames"]
     # ... holds that average's weights as its policy (not the online ones of that moment), and
     # loads like any greedy checkpoint
@@ -335,7 +335,7 @@ def test_weight_average_becomes_best_pt_when_it_validates_best(tmp_path, monkeyp
     assert any(not torch.equal(best["actor"][k], onlines[-1][k]) for k in averages[1])
     loaded, _ = load_policy(tmp_path / "checkpoints/best.pt")
     assert all(torch.equal(v, averages[1][k]) for k, v in loaded.state_dict().items())
-    assert averaged["counters"]["avg_count"] == s["weight_average_snapshots"] >= 2
+    assert averaged["weight_average"]["n_averaged"] == s["weight_average_snapshots"] >= 2
     assert all(torch.equal(averaged["actor"][k], averages[-1][k]) for k in averages[-1])
 
 
@@ -356,11 +356,11 @@ def test_interrupted_weight_average_resumes_with_its_snapshots(tmp_path, monkeyp
         train(tiny_cfg(*cfg), tmp_path / "cut")
     monkeypatch.setattr(train_mod, "greedy_eval", real_eval)
     cut = read_checkpoint(tmp_path / "cut")
-    assert cut["counters"]["avg_count"] >= 1 and cut["weight_average"] is not None
+    assert cut["weight_average"] is not None and cut["weight_average"]["n_averaged"] >= 1
     resumed = train(tiny_cfg(*cfg, f"resume={tmp_path / 'cut'}"), tmp_path / "elsewhere")
     rows = [r for r in read_rows(tmp_path / "cut/metrics.csv") if r["eval_avg_total_time_mean"]]
     # the resumed run went on with the saved average: every fold of both parts counts
-    assert resumed["weight_average_snapshots"] == len(rows) > cut["counters"]["avg_count"]
+    assert resumed["weight_average_snapshots"] == len(rows) > cut["weight_average"]["n_averaged"]
 
 
 def test_resumed_run_appends_under_its_files_header(tmp_path):
