@@ -18,9 +18,9 @@ import time
 
 import torch
 
-from hrc_torchrl.assembly import Assembly
-from hrc_torchrl.env import HRCSchedulingEnv
-from hrc_torchrl.operator_models import GaussianTimeModel
+from hrc_torchrl.problem.assembly import Assembly
+from hrc_torchrl.problem.operator_models import GaussianTimeModel
+from hrc_torchrl.sim import HRCSchedulingEnv
 
 
 def generated_assembly(num_tasks: int, precedence: float, seed: int) -> Assembly:

@@ -19,7 +19,7 @@ import time
 
 import torch
 
-from hrc_torchrl.factory import SCENARIOS, make_env
+from hrc_torchrl.config import SCENARIOS, make_env
 
 DEFAULT_NUM_ENVS = (1, 256, 4096, 16384)
 

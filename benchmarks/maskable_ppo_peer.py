@@ -38,10 +38,10 @@ class SB3Policy:
 
 
 def evaluate_policies(scenario: str, episodes: int, policies: dict) -> dict:
-    from hrc_torchrl.baselines.schedulers import PolicyScheduler
+    from hrc_torchrl.config import compose_config
     from hrc_torchrl.evaluation.metrics import summary
     from hrc_torchrl.evaluation.runner import run_scheduler, sample_folders
-    from hrc_torchrl.factory import compose_config
+    from hrc_torchrl.schedulers import PolicyScheduler
 
     cfg = compose_config([f"scenario={scenario}", f"episodes={episodes}"],
                          config_name="evaluate")
@@ -65,12 +65,12 @@ def main() -> None:
     from sb3_contrib import MaskablePPO
     from stable_baselines3.common.env_util import make_vec_env
 
-    from hrc_torchrl.gym_env import FolderAssemblyEnv
-    from hrc_torchrl.learners.checkpoint import load_policy
+    from hrc_torchrl.learn.checkpoint import load_policy
+    from hrc_torchrl.sim.gym_env import FolderAssemblyEnv
 
     run = args.ddqn_run
     if run is None:
-        from hrc_torchrl.factory import compose_config
+        from hrc_torchrl.config import compose_config
         from hrc_torchrl.train import train
 
         run = Path(tempfile.mkdtemp(prefix="ddqn-peer-"))

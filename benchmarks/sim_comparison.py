@@ -38,9 +38,9 @@ from torchrl.data import Binary
 from torchrl.envs import EnvBase, GymWrapper, ParallelEnv, SerialEnv
 from torchrl.envs.gym_like import default_info_dict_reader
 
-from hrc_torchrl.env.scheduling_env import uniform_valid
-from hrc_torchrl.factory import make_env
-from hrc_torchrl.gym_env import FolderAssemblyEnv
+from hrc_torchrl.config import make_env
+from hrc_torchrl.sim.batched_env import uniform_valid
+from hrc_torchrl.sim.gym_env import FolderAssemblyEnv
 
 
 class Budget:

@@ -25,7 +25,7 @@ import time
 
 import torch
 
-from hrc_torchrl.factory import SCENARIOS, make_env
+from hrc_torchrl.config import SCENARIOS, make_env
 
 EPISODE_KEYS = ("total_time", "iteration_times", "iteration_stress", "num_rests", "num_steps",
                 "steps_above_threshold", "episode_return")

@@ -21,15 +21,15 @@ STAGES = {
     "collection (env + policy)": [("collectors/_single.py", "iterator")],
     "replay sampling": [("replay_buffers/replay_buffers/tensordict.py", "sample")],
     "loss forward (DQNLoss / fused)": [("objectives/dqn.py", "forward"),
-                                       ("hrc_torchrl/learners/dqn.py", "forward")],
+                                       ("hrc_torchrl/learn/dqn.py", "forward")],
     "backward": [("torch/_tensor.py", "backward")],
     "optimizer step (+ grad clip)": [("torch/optim/optimizer.py", "wrapper"),
                                      ("torch/nn/utils/clip_grad.py", "clip_grad_norm_")],
     "target update (SoftUpdate)": [("objectives/utils.py", "step"),
-                                   ("hrc_torchrl/learners/dqn.py", "step")],
+                                   ("hrc_torchrl/learn/dqn.py", "step")],
     "replay extend": [("replay_buffers/replay_buffers/tensordict.py", "extend")],
     "validation evaluation": [("hrc_torchrl/train.py", "greedy_eval")],
-    "checkpoint writes": [("hrc_torchrl/learners/checkpoint.py", "atomic_torch_save")],
+    "checkpoint writes": [("hrc_torchrl/learn/checkpoint.py", "atomic_torch_save")],
     "logging (CSV, W&B)": [("hrc_torchrl/run_logger.py", "log")],
     "final evaluation": [("hrc_torchrl/train.py", "final_summary")],
 }
@@ -44,7 +44,7 @@ def _cumulative(stats: pstats.Stats, file_part: str, func: str) -> float:
 
 
 def main(argv: list[str]) -> None:
-    from hrc_torchrl.factory import compose_config
+    from hrc_torchrl.config import compose_config
     from hrc_torchrl.train import train
 
     overrides = ["logger=none", "train.progress_bar=false", *argv]

@@ -1,6 +1,6 @@
 # Entry config of `python -m hrc_torchrl.train`. Groups mirror the pipeline stages:
 # problem (assembly, scenario, reward) -> env -> collector -> buffer -> network -> loss -> optim
-# -> logger / checkpoint. Table II (SPEC §6) values are the defaults.
+# -> logger / checkpoint. Table II (docs/model.md §6) values are the defaults.
 defaults:
   - assembly: folder
   - scenario: high_variance

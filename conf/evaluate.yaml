@@ -1,4 +1,4 @@
-# Entry config of `python -m hrc_torchrl.evaluate` (SPEC §6): every scheduler on the same folders.
+# Entry config of `python -m hrc_torchrl.evaluate` (docs/model.md §6): every scheduler on the same folders.
 #   python -m hrc_torchrl.evaluate scenario=high_variance checkpoint=PATH
 # Same groups as config.yaml; reward=auto is the scenario's own reward (eq. 3 for `stress`), so
 # `return` is the paper's. The config.yaml written next to the results is the one actually used.
@@ -47,7 +47,7 @@ dispatch:
   expected_times: model # model: Monte Carlo mean of the scenario's model | nominal: assembly means
   samples: 20000        # Monte Carlo size for expected_times=model
   seed: 25000
-rollout:                # look-ahead over the replan rule (hrc_torchrl/baselines/rollout.py)
+rollout:                # look-ahead over the replan rule (hrc_torchrl/schedulers/lookahead.py)
   samples: 64           # simulated futures per state, shared by its candidates (>= 2)
   z: 2.0                # override the rule only where the paired gain exceeds z standard errors
   seed: 50000           # the look-ahead's own generator (re-seeded for every chunk of max_envs)

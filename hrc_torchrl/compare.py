@@ -40,7 +40,8 @@ from pathlib import Path
 
 import numpy as np
 
-from hrc_torchrl.evaluation import io, metrics
+from hrc_torchrl import files
+from hrc_torchrl.evaluation import metrics
 from hrc_torchrl.evaluation.figures import save_figure
 
 RESULTS = "results.json"        # evaluation run (python -m hrc_torchrl.evaluate)
@@ -400,9 +401,9 @@ def write_outputs(rows: Sequence[GroupRow], records: Sequence[RunRecord], out: s
             for r in sorted(records, key=lambda r: (*_sort_key(r.scenario, r.scheduler,
                                                                 r.source), str(r.path)))]
     return {
-        "markdown": io.write_text(out / "compare.md", markdown_table(rows) + "\n"),
-        "csv": io.write_csv(out / "compare.csv", CSV_COLUMNS, table_rows(rows)),
-        "runs_csv": io.write_csv(out / "compare_runs.csv", RUNS_COLUMNS, runs),
+        "markdown": files.write_text(out / "compare.md", markdown_table(rows) + "\n"),
+        "csv": files.write_csv(out / "compare.csv", CSV_COLUMNS, table_rows(rows)),
+        "runs_csv": files.write_csv(out / "compare_runs.csv", RUNS_COLUMNS, runs),
         "figure": comparison_figure(rows, out / "compare.png"),
     }
 

@@ -1,4 +1,4 @@
-"""Evaluation entry point (SPEC §6): every applicable scheduler on the same sampled folders.
+"""Evaluation entry point (docs/model.md §6): every applicable scheduler on the same sampled folders.
 
     python -m hrc_torchrl.evaluate scenario=high_variance checkpoint=PATH
     python -m hrc_torchrl.evaluate scenario=stress episodes=200
@@ -29,10 +29,11 @@ import hydra
 import numpy as np
 from omegaconf import DictConfig, ListConfig, OmegaConf
 
-from hrc_torchrl.assembly import AssemblyError, ConfigError
-from hrc_torchrl.baselines import schedulers as sch
-from hrc_torchrl.baselines.rollout import RolloutScheduler
-from hrc_torchrl.evaluation import figures, io, report
+from hrc_torchrl import files
+from hrc_torchrl import schedulers as sch
+from hrc_torchrl.config import assembly_from_cfg
+from hrc_torchrl.errors import AssemblyError, ConfigError
+from hrc_torchrl.evaluation import figures, report
 from hrc_torchrl.evaluation.runner import (
     EpisodeResults,
     applicable,
@@ -42,8 +43,8 @@ from hrc_torchrl.evaluation.runner import (
     sample_folders,
     scenario_model,
 )
-from hrc_torchrl.factory import assembly_from_cfg
-from hrc_torchrl.operator_models import expected_durations
+from hrc_torchrl.problem.operator_models import expected_durations
+from hrc_torchrl.schedulers.lookahead import RolloutScheduler
 
 LOGGER_BACKENDS = ("wandb", "csv", "none")  # csv = none here: the result files are always written
 
@@ -240,15 +241,15 @@ def evaluate(cfg: DictConfig, out_dir: str | Path, *, policy: Callable | None = 
         },
         "stats": stats,
     }
-    io.write_text(out / "config.yaml", OmegaConf.to_yaml(cfg, resolve=True))
+    files.write_text(out / "config.yaml", OmegaConf.to_yaml(cfg, resolve=True))
     if cfg.output.get("csv", True):
         header, rows = report.episode_rows(results, iterations)
-        io.write_csv(out / "episodes.csv", header, rows)
+        files.write_csv(out / "episodes.csv", header, rows)
     if cfg.output.get("figures", True):
         payload["figures"] = _figures(cfg, out, results, objects, times, nominal, assembly,
                                       iterations, threshold, device)
     payload["meta"]["wall_s"] = time.perf_counter() - t_start
-    io.write_json(out / "results.json", payload)
+    files.write_json(out / "results.json", payload)
     table = report.markdown_table(stats, iterations, paired_with)
     payload["table"] = table
     wandb_dir = log_to_wandb(cfg, out, payload)
@@ -389,9 +390,9 @@ def _load_policy(cfg: DictConfig, log=print):
     """The ``rl`` actor of ``cfg.checkpoint`` (one path, or a list: their mean-Q ensemble) and
     the observation mode to build its env with."""
     try:
-        ck = importlib.import_module("hrc_torchrl.learners.checkpoint")
+        ck = importlib.import_module("hrc_torchrl.learn.checkpoint")
     except ImportError as exc:
-        raise ConfigError(f"checkpoint: cannot load policies: hrc_torchrl.learners.checkpoint is "
+        raise ConfigError(f"checkpoint: cannot load policies: hrc_torchrl.learn.checkpoint is "
                           f"not available ({exc})") from None
     paths = [str(p) for p in checkpoint_paths(cfg)]
     device = str(cfg.get("device", "cpu"))

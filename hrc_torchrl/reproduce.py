@@ -69,8 +69,8 @@ def _policy_checkpoint(run_dir: Path) -> Path:
 def evaluate_run(run_dir: Path | list[Path], out_dir: Path, scenario: str, episodes: int,
                  schedulers: list[str] | None, extra: list[str]) -> dict:
     """Evaluate one training run's policy, or (a list of run dirs) their seed ensemble."""
+    from hrc_torchrl.config import compose_config
     from hrc_torchrl.evaluate import _load_policy, evaluate
-    from hrc_torchrl.factory import compose_config
 
     if isinstance(run_dir, list):
         ckpt = "[" + ",".join(str(_policy_checkpoint(r)) for r in run_dir) + "]"
@@ -253,7 +253,7 @@ def write_report(out: Path, work: Path, evals: dict[str, list[dict]],
              "- wall time: " + ", ".join(f"{k} {v / 60:.1f} min" for k, v in wall.items()),
              f"- raw outputs: `{work}` (training run dirs with metrics.csv / checkpoints, "
              "evaluation dirs with results.json / episodes.csv)", "",
-             "- training: the defaults of `conf/config.yaml` (SPEC Table II: 2×[32, ReLU], lr "
+             "- training: the defaults of `conf/config.yaml` (docs/model.md Table II: 2×[32, ReLU], lr "
              "1e-3, batch 128, replay 1e5, γ = 1, τ = 1e-3; 6000 episodes in setup 1, 500 in "
              "setup 2; `optim.updates_per_frame=0.25`, `env.num_envs=32`, paper observation)"
              + (f" with `{' '.join(train_overrides)}`" if train_overrides else ""),

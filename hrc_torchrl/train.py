@@ -38,10 +38,11 @@ from torch.optim.swa_utils import AveragedModel
 from torchrl.collectors import Collector
 from torchrl.data import LazyTensorStorage, TensorDictReplayBuffer
 
-from hrc_torchrl.assembly import AssemblyError, ConfigError, check_number, default_conf_dir
-from hrc_torchrl.evaluation.io import write_json
-from hrc_torchrl.factory import make_env_from_cfg
-from hrc_torchrl.learners.checkpoint import (
+from hrc_torchrl.config import make_env_from_cfg
+from hrc_torchrl.errors import AssemblyError, ConfigError, check_number
+from hrc_torchrl.evaluation.runner import run_to_termination
+from hrc_torchrl.files import write_json
+from hrc_torchrl.learn.checkpoint import (
     FORMAT,
     CheckpointError,
     atomic_torch_save,
@@ -49,9 +50,9 @@ from hrc_torchrl.learners.checkpoint import (
     read_checkpoint,
     validate_resume,
 )
-from hrc_torchrl.learners.dqn import epsilon_at, make_exploration, make_loss, make_qvalue_actor
-from hrc_torchrl.learners.rollout import run_to_termination, sample_eval_times
-from hrc_torchrl.operator_models import OperatorTimeBank
+from hrc_torchrl.learn.dqn import epsilon_at, make_exploration, make_loss, make_qvalue_actor
+from hrc_torchrl.problem.assembly import default_conf_dir
+from hrc_torchrl.problem.operator_models import OperatorTimeBank, sample_folders
 from hrc_torchrl.run_logger import RunLogger
 
 BUFFER_KEYS = ("observation", "action_mask", "action", ("next", "observation"),
@@ -64,7 +65,7 @@ MAX_FRAMES_PER_ITEM = 10**8  # caps on sizes that would otherwise allocate witho
 
 def validate_train_cfg(cfg: DictConfig) -> None:
     """Fail before anything is written or allocated, naming the bad key and value."""
-    from hrc_torchrl.learners.dqn import ACTIVATIONS, LOSS_FUNCTIONS, LOSS_IMPLS, PRIORS
+    from hrc_torchrl.learn.dqn import ACTIVATIONS, LOSS_FUNCTIONS, LOSS_IMPLS, PRIORS
 
     def get(key: str) -> Any:
         return OmegaConf.select(cfg, key)
@@ -252,7 +253,8 @@ def train(cfg: DictConfig, run_dir: str | Path) -> dict[str, Any]:
     # no batch_size here: every draw names its own (n_updates batches at once, see below)
     buffer = TensorDictReplayBuffer(storage=LazyTensorStorage(int(cfg.buffer.size), device=device))
     eval_env = make_env_from_cfg(cfg, num_envs=cfg.train.eval_episodes, seed=seed)
-    eval_times = sample_eval_times(eval_env, cfg.train.eval_episodes, cfg.train.eval_seed)
+    eval_times = sample_folders(eval_env.operator_model, int(cfg.train.eval_episodes),
+                                eval_env.iterations, int(cfg.train.eval_seed))
     threshold = env.stress_cfg.threshold
 
     counters = {"frames": 0, "episodes": 0, "updates": 0, "batches": 0, "wall_s": 0.0,
@@ -479,7 +481,7 @@ def final_summary(actor, cfg: DictConfig, counters: dict, final_path: Path,
     """Greedy final policy on ``train.final_eval_episodes`` evaluation folders."""
     n = int(cfg.train.final_eval_episodes)
     env = make_env_from_cfg(cfg, num_envs=n, seed=int(cfg.seed))
-    times = sample_eval_times(env, n, cfg.train.eval_seed)
+    times = sample_folders(env.operator_model, n, env.iterations, int(cfg.train.eval_seed))
     stats = greedy_eval(actor, env, times, env.stress_cfg.threshold)
     return {"scenario": cfg.scenario.name, "seed": int(cfg.seed), "episodes_evaluated": n,
             "eval_seed": int(cfg.train.eval_seed), "checkpoint": str(final_path),

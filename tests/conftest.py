@@ -5,12 +5,12 @@ from __future__ import annotations
 import pytest
 import torch
 
-from hrc_torchrl.assembly import Assembly, load_assembly
+from hrc_torchrl.problem.assembly import Assembly, load_assembly
 
 
 @pytest.fixture(scope="session")
 def folder_assembly() -> Assembly:
-    """The default folder (``conf/assembly/folder.yaml``, SPEC §1)."""
+    """The default folder (``conf/assembly/folder.yaml``, docs/model.md §1)."""
     return load_assembly("folder")
 
 

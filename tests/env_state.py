@@ -6,7 +6,7 @@ from typing import Any
 
 import torch
 
-from hrc_torchrl.env import HRCSchedulingEnv
+from hrc_torchrl.sim import HRCSchedulingEnv
 
 
 def snapshot(env: HRCSchedulingEnv) -> dict[str, Any]:

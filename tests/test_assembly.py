@@ -1,4 +1,4 @@
-"""The problem definition (SPEC §1, §7) and config validation: what loads, and what is refused."""
+"""The problem definition (docs/model.md §1, §7) and config validation: what loads, and what is refused."""
 
 from __future__ import annotations
 
@@ -8,17 +8,18 @@ from typing import Any
 
 import pytest
 
-from hrc_torchrl.assembly import Assembly, AssemblyError, ConfigError, load_assembly
-from hrc_torchrl.env import RewardConfig, StressConfig
-from hrc_torchrl.factory import make_env
-from hrc_torchrl.operator_models import (
+from hrc_torchrl.config import make_env
+from hrc_torchrl.errors import AssemblyError, ConfigError
+from hrc_torchrl.problem.assembly import Assembly, load_assembly
+from hrc_torchrl.problem.operator_models import (
     BimodalTimeModel,
     GaussianTimeModel,
     LognormalTimeModel,
     make_operator_model,
 )
+from hrc_torchrl.sim import RewardConfig, StressConfig
 
-# ---- SPEC §1 tables ---------------------------------------------------------------------------
+# ---- docs/model.md §1 tables ---------------------------------------------------------------------------
 OPERATOR_ONLY = {1, 2, 3, 4, 5, 6, 10}
 COBOT_ONLY = {11, 15, 16, 17, 18, 19, 20}
 COMMON = {7, 8, 9, 12, 13, 14}
@@ -62,7 +63,7 @@ def test_default_folder_loads(folder_assembly: Assembly) -> None:
 
 
 def test_load_assembly_by_name_and_path(folder_assembly: Assembly, tmp_path) -> None:
-    from hrc_torchrl.assembly import default_conf_dir
+    from hrc_torchrl.problem.assembly import default_conf_dir
 
     by_path = load_assembly(default_conf_dir() / "assembly" / "folder.yaml")
     assert by_path == folder_assembly
@@ -322,15 +323,15 @@ def test_make_env_invalid_override_raises(override: str, key: str, value: str) -
 @pytest.mark.parametrize("kw,key", [({"num_envs": 0}, "num_envs"), ({"iterations": 0}, "iterations"),
                                     ({"obs_mode": "full"}, "obs_mode")])
 def test_env_constructor_validation(folder_assembly: Assembly, kw: dict, key: str) -> None:
-    from hrc_torchrl.env import HRCSchedulingEnv
+    from hrc_torchrl.sim import HRCSchedulingEnv
 
     with pytest.raises(ConfigError, match=key):
         HRCSchedulingEnv(folder_assembly, GaussianTimeModel(folder_assembly, 0.0), **kw)
 
 
-# ---- the shipped configs are the SPEC's defaults ---------------------------------------------------
+# ---- the shipped configs are the model's defaults (docs/model.md) ---------------------------------------------------
 def test_scenario_configs_match_spec() -> None:
-    from hrc_torchrl.factory import SCENARIOS
+    from hrc_torchrl.config import SCENARIOS
 
     assert set(SCENARIOS) == {"low_variance", "high_variance", "bimodal", "stress", "measured"}
     envs = {s: make_env(s, num_envs=1) for s in SCENARIOS}

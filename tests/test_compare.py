@@ -12,8 +12,8 @@ import numpy as np
 import pytest
 
 from hrc_torchrl import compare as cmp
+from hrc_torchrl.config import compose_config
 from hrc_torchrl.evaluate import evaluate
-from hrc_torchrl.factory import compose_config
 
 SCHEDULERS = ("static", "dispatch", "random")
 EVAL_SEEDS = (10000, 10001)
@@ -191,7 +191,7 @@ def test_evaluation_logs_table_and_figures_to_offline_wandb(eval_runs: list[Path
 
 
 def test_evaluation_logger_config_is_validated() -> None:
-    from hrc_torchrl.assembly import ConfigError
+    from hrc_torchrl.errors import ConfigError
     from hrc_torchrl.evaluate import validate
 
     with pytest.raises(ConfigError, match="logger.backend: expected one of"):

@@ -9,18 +9,18 @@ import pytest
 import torch
 from torch import nn
 
-from hrc_torchrl.assembly import ConfigError
 from hrc_torchrl.compare import _checkpoint_seed, _records_from_results
+from hrc_torchrl.config import compose_config, make_env
+from hrc_torchrl.errors import ConfigError
 from hrc_torchrl.evaluate import _load_policy, checkpoint_paths, evaluate, validate
-from hrc_torchrl.factory import compose_config, make_env
-from hrc_torchrl.learners.checkpoint import (
+from hrc_torchrl.learn.checkpoint import (
     CheckpointError,
     atomic_torch_save,
     load_ensemble_policy,
     load_policy,
     read_checkpoint,
 )
-from hrc_torchrl.learners.dqn import MeanQNet, make_ensemble_actor
+from hrc_torchrl.learn.dqn import MeanQNet, make_ensemble_actor
 from hrc_torchrl.train import train
 from tests.test_schedulers import tiny_policy
 from tests.test_train import tiny_cfg

@@ -1,4 +1,4 @@
-"""The simulator (SPEC §3–§5): hand-computed trajectories, invariants under random policies,
+"""The simulator (docs/model.md §3–§5): hand-computed trajectories, invariants under random policies,
 the nominal optimum, errors, partial resets, TorchRL compliance, reproducibility."""
 
 from __future__ import annotations
@@ -13,11 +13,11 @@ from tensordict import TensorDictBase
 from torchrl.envs import check_env_specs
 from torchrl.envs.utils import step_mdp
 
-from hrc_torchrl.assembly import COBOT, OPERATOR, Assembly
-from hrc_torchrl.baselines.solver import execute_orders, nominal_schedule
-from hrc_torchrl.env import HRCSchedulingEnv, RewardConfig, StressConfig
-from hrc_torchrl.factory import SCENARIOS, make_env
-from hrc_torchrl.operator_models import GaussianTimeModel, OperatorTimeBank
+from hrc_torchrl.config import SCENARIOS, make_env
+from hrc_torchrl.problem.assembly import COBOT, OPERATOR, Assembly
+from hrc_torchrl.problem.operator_models import GaussianTimeModel, OperatorTimeBank
+from hrc_torchrl.schedulers.solver import execute_orders, nominal_schedule
+from hrc_torchrl.sim import HRCSchedulingEnv, RewardConfig, StressConfig
 
 TOL = 1e-5
 
@@ -80,7 +80,7 @@ def expect(env: HRCSchedulingEnv, td: TensorDictBase, *, clock: float,
         assert float(td["reward"][i, 0]) == pytest.approx(reward, abs=1e-5)
     assert bool(td["done"][i, 0]) == done and bool(td["terminated"][i, 0]) == done
     assert not bool(td["truncated"][i, 0])
-    # observation, field by field (SPEC Table I)
+    # observation, field by field (docs/model.md Table I)
     o = td["observation"][i].cpu()
     lay = env.obs_layout
     c_ids = [t.id for t in asm.tasks if t.cobot_ok]
@@ -669,7 +669,7 @@ def run_random(env: HRCSchedulingEnv, min_episodes: int, max_steps: int = 4000) 
 
 
 def check_episode(env: HRCSchedulingEnv, ep: dict) -> None:
-    """Replay one logged episode against SPEC §3–§5, independently of the env's internals."""
+    """Replay one logged episode against docs/model.md §3–§5, independently of the env's internals."""
     asm, T, n_iter = env.assembly, env.assembly.num_tasks, env.iterations
     scfg, rcfg = env.stress_cfg, env.reward_cfg
     rows, opt, st = ep["rows"], ep["op_times"].double(), ep["stats"]
@@ -885,7 +885,7 @@ def test_rand_action_only_valid_and_roughly_uniform() -> None:
 
 
 def test_uniform_valid_edges() -> None:
-    from hrc_torchrl.env.scheduling_env import uniform_valid
+    from hrc_torchrl.sim.batched_env import uniform_valid
 
     mask = torch.tensor([[False, True, False, True, True]] * 4 + [[True] + [False] * 4])
     below_one = 1.0 - 2.0 ** -24  # the largest float32 below 1: u * 3 rounds up to 3.0

@@ -1,4 +1,4 @@
-"""Evaluation statistics (SPEC §6), atomic result files and the evaluate entry point."""
+"""Evaluation statistics (docs/model.md §6), atomic result files and the evaluate entry point."""
 
 from __future__ import annotations
 
@@ -17,10 +17,10 @@ import torch
 from matplotlib import cbook
 from omegaconf import OmegaConf
 
-from hrc_torchrl.assembly import ConfigError
-from hrc_torchrl.evaluation import io as eio
+from hrc_torchrl import files as eio
+from hrc_torchrl.config import compose_config
+from hrc_torchrl.errors import ConfigError
 from hrc_torchrl.evaluation import metrics
-from hrc_torchrl.factory import compose_config
 
 REPO = Path(__file__).resolve().parents[1]
 
@@ -115,7 +115,7 @@ def test_killed_write_never_leaves_half_file(tmp_path: Path) -> None:
     target.write_text('{"complete": true}\n')
     script = textwrap.dedent(f"""
         import importlib.util, os, signal
-        spec = importlib.util.spec_from_file_location("eio", {str(REPO / 'hrc_torchrl/evaluation/io.py')!r})
+        spec = importlib.util.spec_from_file_location("eio", {str(REPO / 'hrc_torchrl/files.py')!r})
         eio = importlib.util.module_from_spec(spec); spec.loader.exec_module(eio)
         def writer(f):
             f.write('{{"complete": fal')
@@ -126,7 +126,7 @@ def test_killed_write_never_leaves_half_file(tmp_path: Path) -> None:
     proc = subprocess.run([sys.executable, "-c", script], capture_output=True, timeout=60)
     assert proc.returncode == -9
     assert json.loads(target.read_text()) == {"complete": True}
-    assert importlib.util.find_spec("hrc_torchrl.evaluation.io") is not None
+    assert importlib.util.find_spec("hrc_torchrl.files") is not None
 
 
 # ---- evaluate entry point ---------------------------------------------------------------------
@@ -229,7 +229,7 @@ def test_checkpoint_loader_is_used_lazily(monkeypatch, tmp_path: Path) -> None:
 
     ckpt = tmp_path / "policy.pt"
     ckpt.write_bytes(b"")
-    fake = types.ModuleType("hrc_torchrl.learners.checkpoint")
+    fake = types.ModuleType("hrc_torchrl.learn.checkpoint")
     calls = []
 
     def load_policy(path, device):
@@ -238,8 +238,8 @@ def test_checkpoint_loader_is_used_lazily(monkeypatch, tmp_path: Path) -> None:
                                            "scenario": {"name": "high_variance"}})
 
     fake.load_policy = load_policy
-    monkeypatch.setitem(sys.modules, "hrc_torchrl.learners.checkpoint", fake)
-    monkeypatch.setitem(sys.modules, "hrc_torchrl.learners", types.ModuleType("learners"))
+    monkeypatch.setitem(sys.modules, "hrc_torchrl.learn.checkpoint", fake)
+    monkeypatch.setitem(sys.modules, "hrc_torchrl.learn", types.ModuleType("learners"))
     policy, obs_mode = _load_policy(_eval_cfg(f"checkpoint={ckpt}"), log=lambda s: None)
     assert (policy, obs_mode) == ("module", "extended")
     assert calls == [(str(ckpt), "cpu")]
@@ -263,10 +263,10 @@ def test_checkpoint_cli_missing_file(tmp_path: Path) -> None:
 def test_dispatch_greedy_is_the_greedy_rule_beside_replanning(tmp_path: Path) -> None:
     """``dispatch_greedy`` is DispatchScheduler(rule="greedy") on the scenario's expected times,
     in the same table as ``dispatch``."""
-    from hrc_torchrl.baselines.schedulers import DispatchScheduler
     from hrc_torchrl.evaluate import evaluate
     from hrc_torchrl.evaluation.runner import run_scheduler, sample_folders, scenario_model
-    from hrc_torchrl.operator_models import expected_durations
+    from hrc_torchrl.problem.operator_models import expected_durations
+    from hrc_torchrl.schedulers import DispatchScheduler
 
     # bimodal: the model's expected times differ from the nominal ones (task 14 by 0.1 min),
     # which changes the greedy rule's "longest first" order

@@ -29,8 +29,8 @@ from pathlib import Path
 
 import pytest
 
-from hrc_torchrl.factory import compose_config
-from hrc_torchrl.learners.checkpoint import CheckpointError, read_checkpoint
+from hrc_torchrl.config import compose_config
+from hrc_torchrl.learn.checkpoint import CheckpointError, read_checkpoint
 from hrc_torchrl.train import train
 
 # tiny training (tests/test_train.py's TINY, longer, with a small replay buffer so that the
@@ -269,7 +269,7 @@ def test_evaluate_killed_in_the_middle_of_writing_results(tmp_path: Path) -> Non
     """Deterministic: the real pipeline, SIGKILLed after half of results.json has been written."""
     script = textwrap.dedent("""
         import os, signal, sys
-        from hrc_torchrl.evaluation import io
+        from hrc_torchrl import files as io
         real = io.atomic_write
         def dying(path, write, **kw):
             if os.path.basename(str(path)) != "results.json":

@@ -1,4 +1,4 @@
-"""The Gymnasium env (:mod:`hrc_torchrl.gym_env`): Gymnasium and TorchRL API compliance, and
+"""The Gymnasium env (:mod:`hrc_torchrl.sim.gym_env`): Gymnasium and TorchRL API compliance, and
 step-by-step equivalence with the batched ``HRCSchedulingEnv`` (same seed, same actions -> the same
 observations, masks, rewards and episode statistics, bit for bit)."""
 
@@ -16,11 +16,11 @@ from torchrl.data import Binary
 from torchrl.envs import ActionMask, GymWrapper, TransformedEnv, check_env_specs
 from torchrl.envs.gym_like import default_info_dict_reader
 
-from hrc_torchrl.assembly import Assembly
-from hrc_torchrl.env import HRCSchedulingEnv, StressConfig
-from hrc_torchrl.factory import SCENARIOS, compose_config, make_env
-from hrc_torchrl.gym_env import ENV_ID, FolderAssemblyEnv, register_envs
-from hrc_torchrl.operator_models import GaussianTimeModel
+from hrc_torchrl.config import SCENARIOS, compose_config, make_env
+from hrc_torchrl.problem.assembly import Assembly
+from hrc_torchrl.problem.operator_models import GaussianTimeModel
+from hrc_torchrl.sim import HRCSchedulingEnv, StressConfig
+from hrc_torchrl.sim.gym_env import ENV_ID, FolderAssemblyEnv, register_envs
 
 STATS = ("total_time", "iteration_times", "iteration_stress", "num_rests", "num_steps",
          "steps_above_threshold", "episode_return")
@@ -253,7 +253,7 @@ def test_resample_mode_replaces_forbidden_actions_deterministically() -> None:
 
 
 def test_bad_constructor_arguments() -> None:
-    from hrc_torchrl.assembly import ConfigError
+    from hrc_torchrl.errors import ConfigError
 
     with pytest.raises(ConfigError, match="invalid_action"):
         FolderAssemblyEnv(invalid_action="ignore")

@@ -38,16 +38,17 @@ from hypothesis import HealthCheck, event, given, settings
 from hypothesis import strategies as st
 from tensordict import TensorDict
 
-from hrc_torchrl.assembly import Assembly, AssemblyError, ConfigError, default_conf_dir
-from hrc_torchrl.env import HRCSchedulingEnv, StressConfig
-from hrc_torchrl.factory import compose_config, make_env, make_env_from_cfg
-from hrc_torchrl.learners.checkpoint import (
+from hrc_torchrl.config import compose_config, make_env, make_env_from_cfg
+from hrc_torchrl.errors import AssemblyError, ConfigError
+from hrc_torchrl.learn.checkpoint import (
     CheckpointError,
     check_compatible,
     load_policy,
     read_checkpoint,
 )
-from hrc_torchrl.operator_models import make_operator_model
+from hrc_torchrl.problem.assembly import Assembly, default_conf_dir
+from hrc_torchrl.problem.operator_models import make_operator_model
+from hrc_torchrl.sim import HRCSchedulingEnv, StressConfig
 from hrc_torchrl.train import train, validate_train_cfg
 
 REPO = Path(__file__).resolve().parents[1]

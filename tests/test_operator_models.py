@@ -1,4 +1,4 @@
-"""Operator time models (SPEC §2) against closed-form theory, on large seeded samples."""
+"""Operator time models (docs/model.md §2) against closed-form theory, on large seeded samples."""
 
 from __future__ import annotations
 
@@ -7,8 +7,8 @@ import math
 import pytest
 import torch
 
-from hrc_torchrl.assembly import Assembly
-from hrc_torchrl.operator_models import (
+from hrc_torchrl.problem.assembly import Assembly
+from hrc_torchrl.problem.operator_models import (
     BimodalTimeModel,
     GaussianTimeModel,
     LognormalTimeModel,
@@ -263,7 +263,7 @@ def test_time_bank_rejects_wrong_shape(folder: Assembly) -> None:
 
 @pytest.mark.parametrize("bad", [math.nan, -0.5])
 def test_time_bank_rejects_invalid_times(folder: Assembly, bad: float) -> None:
-    from hrc_torchrl.env import HRCSchedulingEnv
+    from hrc_torchrl.sim import HRCSchedulingEnv
 
     times = GaussianTimeModel(folder, 0.05).sample((2, 1), _gen(8))
     times[1, 0, folder.index_of(4)] = bad  # task 4: operator only

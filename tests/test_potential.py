@@ -9,12 +9,13 @@ import pytest
 import torch
 from test_env import TINY4, act, tiny_env
 
-from hrc_torchrl.assembly import Assembly, ConfigError
-from hrc_torchrl.env import HRCSchedulingEnv, RewardConfig
-from hrc_torchrl.env.potential import MakespanPotential
-from hrc_torchrl.factory import compose_config, make_env, make_env_from_cfg
-from hrc_torchrl.gym_env import FolderAssemblyEnv
-from hrc_torchrl.operator_models import GaussianTimeModel
+from hrc_torchrl.config import compose_config, make_env, make_env_from_cfg
+from hrc_torchrl.errors import ConfigError
+from hrc_torchrl.problem.assembly import Assembly
+from hrc_torchrl.problem.operator_models import GaussianTimeModel
+from hrc_torchrl.sim import HRCSchedulingEnv, RewardConfig
+from hrc_torchrl.sim.gym_env import FolderAssemblyEnv
+from hrc_torchrl.sim.makespan_estimate import MakespanPotential
 
 
 def brute_force_left(cob, mu, excl_c, excl_o, common, free_c, free_o, now):

@@ -17,10 +17,10 @@ import torch
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
-from hrc_torchrl.assembly import Assembly
-from hrc_torchrl.baselines.solver import clairvoyant_makespans
-from hrc_torchrl.env import HRCSchedulingEnv, RewardConfig, StressConfig
-from hrc_torchrl.operator_models import GaussianTimeModel
+from hrc_torchrl.problem.assembly import Assembly
+from hrc_torchrl.problem.operator_models import GaussianTimeModel
+from hrc_torchrl.schedulers.solver import clairvoyant_makespans
+from hrc_torchrl.sim import HRCSchedulingEnv, RewardConfig, StressConfig
 
 SETTINGS = settings(max_examples=25, deadline=None, derandomize=True,
                     suppress_health_check=[HealthCheck.too_slow])

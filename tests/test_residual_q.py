@@ -8,11 +8,11 @@ import pytest
 import torch
 from tensordict import TensorDict
 
-from hrc_torchrl.assembly import ConfigError
-from hrc_torchrl.baselines.schedulers import DispatchScheduler
-from hrc_torchrl.factory import make_env
-from hrc_torchrl.learners.checkpoint import load_policy, read_checkpoint
-from hrc_torchrl.learners.dqn import ResidualQNet, make_loss, make_qvalue_actor
+from hrc_torchrl.config import make_env
+from hrc_torchrl.errors import ConfigError
+from hrc_torchrl.learn.checkpoint import load_policy, read_checkpoint
+from hrc_torchrl.learn.dqn import ResidualQNet, make_loss, make_qvalue_actor
+from hrc_torchrl.schedulers import DispatchScheduler
 from hrc_torchrl.train import train
 from tests.test_train import tiny_cfg
 
@@ -153,7 +153,7 @@ def test_resume_of_a_checkpoint_from_before_network_prior():
     """A checkpoint config without ``network.prior`` is a ``prior=none`` run."""
     from omegaconf import OmegaConf
 
-    from hrc_torchrl.learners.checkpoint import validate_resume
+    from hrc_torchrl.learn.checkpoint import validate_resume
 
     cfg = tiny_cfg()
     old = OmegaConf.to_container(cfg, resolve=True)

@@ -10,20 +10,21 @@ import pytest
 import torch
 from tensordict import TensorDict
 
-from hrc_torchrl.assembly import OPERATOR, ConfigError
-from hrc_torchrl.baselines.rollout import RolloutScheduler
-from hrc_torchrl.baselines.schedulers import Clairvoyant, DispatchScheduler
-from hrc_torchrl.env import HRCSchedulingEnv
+from hrc_torchrl.config import compose_config, make_env_from_cfg
+from hrc_torchrl.errors import ConfigError
 from hrc_torchrl.evaluation.runner import (
     make_eval_env,
     run_clairvoyant,
     run_scheduler,
+    run_to_termination,
     sample_folders,
     scenario_model,
 )
-from hrc_torchrl.factory import compose_config, make_env_from_cfg
-from hrc_torchrl.learners.rollout import run_to_termination
-from hrc_torchrl.operator_models import expected_durations
+from hrc_torchrl.problem.assembly import OPERATOR
+from hrc_torchrl.problem.operator_models import expected_durations
+from hrc_torchrl.schedulers import Clairvoyant, DispatchScheduler
+from hrc_torchrl.schedulers.lookahead import RolloutScheduler
+from hrc_torchrl.sim import HRCSchedulingEnv
 
 
 def _setup(scenario: str = "high_variance", episodes: int = 24):

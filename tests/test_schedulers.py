@@ -1,4 +1,4 @@
-"""Schedulers of SPEC §6 on common random numbers: static, static_rest, static_saa, dispatch,
+"""Schedulers of docs/model.md §6 on common random numbers: static, static_rest, static_saa, dispatch,
 random, rl wrapper, clairvoyant bound."""
 
 from __future__ import annotations
@@ -10,14 +10,8 @@ from omegaconf import DictConfig, OmegaConf
 from torchrl.data import Categorical
 from torchrl.modules import MLP, QValueActor
 
-from hrc_torchrl.assembly import Assembly, load_assembly
-from hrc_torchrl.baselines import schedulers as sch
-from hrc_torchrl.baselines.solver import (
-    clairvoyant_makespans,
-    execute_orders,
-    execute_orders_batch,
-    nominal_schedule,
-)
+from hrc_torchrl import schedulers as sch
+from hrc_torchrl.config import assembly_from_cfg, compose_config
 from hrc_torchrl.evaluation.runner import (
     make_eval_env,
     run_clairvoyant,
@@ -25,8 +19,14 @@ from hrc_torchrl.evaluation.runner import (
     sample_folders,
     scenario_model,
 )
-from hrc_torchrl.factory import assembly_from_cfg, compose_config
-from hrc_torchrl.operator_models import OperatorTimeBank, expected_durations
+from hrc_torchrl.problem.assembly import Assembly, load_assembly
+from hrc_torchrl.problem.operator_models import OperatorTimeBank, expected_durations
+from hrc_torchrl.schedulers.solver import (
+    clairvoyant_makespans,
+    execute_orders,
+    execute_orders_batch,
+    nominal_schedule,
+)
 
 SETUP1 = ("low_variance", "high_variance", "bimodal", "measured")
 E = 120
@@ -132,7 +132,7 @@ def test_list_scheduler_requires_idle_env(folder, nominal) -> None:
     cfg = _cfg("high_variance")
     times = sample_folders(cfg, 2, seed=0)
     static = sch.static_scheduler(folder, schedule=nominal)
-    from hrc_torchrl.factory import make_env_from_cfg
+    from hrc_torchrl.config import make_env_from_cfg
 
     env = make_env_from_cfg(cfg, num_envs=2, operator_model=OperatorTimeBank(folder, times))
     env.reset()
@@ -259,7 +259,7 @@ def test_no_scheduler_beats_clairvoyant(folder, nominal, scenario) -> None:
         gap = res.total_time - bound.total_time
         assert gap.min() >= -1e-4, (s.name, gap.min())
     # the bound is the true per-folder optimum: CP-SAT agrees on a few folders
-    from hrc_torchrl.baselines.solver import solve_schedule
+    from hrc_torchrl.schedulers.solver import solve_schedule
 
     for e in range(2):
         ms = solve_schedule(folder, times[e, 0].double().numpy()).makespan

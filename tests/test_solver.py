@@ -9,9 +9,9 @@ import pytest
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
-from hrc_torchrl.assembly import COBOT, OPERATOR, Assembly, load_assembly
-from hrc_torchrl.baselines import solver
-from hrc_torchrl.baselines.solver import (
+from hrc_torchrl.problem.assembly import COBOT, OPERATOR, Assembly, load_assembly
+from hrc_torchrl.schedulers import solver
+from hrc_torchrl.schedulers.solver import (
     Schedule,
     brute_force_makespan,
     clairvoyant_makespans,

@@ -10,10 +10,10 @@ import pytest
 import torch
 from tensordict import TensorDict
 
-from hrc_torchrl.assembly import ConfigError
-from hrc_torchrl.factory import compose_config, make_env
-from hrc_torchrl.learners.checkpoint import CheckpointError, read_checkpoint
-from hrc_torchrl.learners.dqn import epsilon_at, make_loss, make_qvalue_actor
+from hrc_torchrl.config import compose_config, make_env
+from hrc_torchrl.errors import ConfigError
+from hrc_torchrl.learn.checkpoint import CheckpointError, read_checkpoint
+from hrc_torchrl.learn.dqn import epsilon_at, make_loss, make_qvalue_actor
 from hrc_torchrl.train import train
 
 TINY = [
@@ -145,7 +145,7 @@ def test_fused_loss_and_target_update_equal_torchrl(loss_function, dueling):
 
 
 def test_dueling_q_is_value_plus_centred_advantage():
-    from hrc_torchrl.learners.dqn import DuelingQNet
+    from hrc_torchrl.learn.dqn import DuelingQNet
 
     env = make_env("high_variance", num_envs=1)
     torch.manual_seed(0)
@@ -304,7 +304,7 @@ def test_weight_average_is_the_mean_of_the_online_weights_at_each_validation(tmp
 
 def test_weight_average_becomes_best_pt_when_it_validates_best(tmp_path, monkeypatch):
     import hrc_torchrl.train as train_mod
-    from hrc_torchrl.learners.checkpoint import load_policy
+    from hrc_torchrl.learn.checkpoint import load_policy
 
     real_eval, online, averages = train_mod.greedy_eval, {}, []
     onlines = []  # the online weights at each validation, up to best.pt's
@@ -430,7 +430,7 @@ def test_resume_errors(tmp_path):
 
 
 def test_non_finite_loss_stops_with_frame_and_saves(tmp_path, monkeypatch):
-    from hrc_torchrl.learners.dqn import FusedDoubleDQNLoss
+    from hrc_torchrl.learn.dqn import FusedDoubleDQNLoss
 
     real_forward = FusedDoubleDQNLoss.forward
 

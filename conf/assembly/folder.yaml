@@ -1,4 +1,4 @@
-# Default colour-sample folder (SPEC §1). Times in minutes.
+# Default colour-sample folder (docs/model.md §1). Times in minutes.
 # agents: which agent may do the task (cobot, operator, or both = "common").
 # cobot_time: deterministic cobot duration (required iff the cobot may do the task).
 # operator_mean / operator_sd: operator nominal mean and measured sd (required iff the operator may

@@ -4,7 +4,7 @@
 # ensemble of it (evaluate checkpoint=[run_s0,run_s1,...]) beats `dispatch` on high_variance; so
 # does one run's weight average (train.weight_average_from=0.5, averaged.pt) on 10000 test folders.
 #   python -m hrc_torchrl.train +experiment=tuned scenario=high_variance
-# Same learner and network as SPEC Table II; what changes:
+# Same learner and network as docs/model.md Table II; what changes:
 # - observation `extended` (elapsed time of each task in progress, iteration clock, ...),
 # - potential-based reward shaping (reward.shaping=makespan; leaves the optimal policy unchanged),
 # - 8x the training budget, the learning rate decayed linearly to 1e-4, and best.pt chosen on

@@ -10,5 +10,5 @@ operator_model:
 stress:
   enabled: false
 train:
-  episodes: 6000            # training length (episodes), SPEC §6
+  episodes: 6000            # training length (episodes), docs/model.md §6
   eps_anneal_iterations: 2600   # epsilon 1 -> 0.05 over this many folders

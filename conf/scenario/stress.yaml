@@ -1,4 +1,4 @@
-# Paper 4: N(mean_i, 0.05) with the stress model of SPEC §4, 15 folders per episode.
+# Paper 4: N(mean_i, 0.05) with the stress model of docs/model.md §4, 15 folders per episode.
 # Its default reward (reward=auto) is eq. 3 (`stress`): python -m hrc_torchrl.train scenario=stress
 name: stress
 iterations: 15

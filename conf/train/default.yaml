@@ -1,4 +1,4 @@
-# Training length and exploration (SPEC §6), taken from the scenario by default.
+# Training length and exploration (docs/model.md §6), taken from the scenario by default.
 episodes: ${scenario.train.episodes}
 eps_init: 1.0
 eps_end: 0.05

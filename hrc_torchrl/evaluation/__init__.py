@@ -1,8 +1,7 @@
-"""Evaluation on common random numbers (SPEC §6): running schedulers (:mod:`.runner`),
+"""Evaluation on common random numbers (docs/model.md §6): running schedulers (:mod:`.runner`),
 statistics (:mod:`.metrics`), the report (:mod:`.report`), figures (:mod:`.figures`) and atomic
 result files (:mod:`.io`)."""
 
-from hrc_torchrl.evaluation.io import atomic_write, write_csv, write_json, write_text
 from hrc_torchrl.evaluation.metrics import (
     boxplot_outliers,
     clairvoyant_gap,
@@ -18,6 +17,7 @@ from hrc_torchrl.evaluation.runner import (
     run_scheduler,
     sample_folders,
 )
+from hrc_torchrl.files import atomic_write, write_csv, write_json, write_text
 
 __all__ = [
     "EpisodeResults", "atomic_write", "boxplot_outliers", "clairvoyant_gap", "cvar",

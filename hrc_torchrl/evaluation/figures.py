@@ -1,4 +1,4 @@
-"""Figures of SPEC §6 as PNG files (matplotlib's object API on the Agg canvas: no pyplot state,
+"""Figures of docs/model.md §6 as PNG files (matplotlib's object API on the Agg canvas: no pyplot state,
 no display needed), each written atomically.
 
 - :func:`boxplot_total_time`: total time per scheduler (paper Figs 3-5);
@@ -17,7 +17,7 @@ import numpy as np
 from matplotlib.backends.backend_agg import FigureCanvasAgg
 from matplotlib.figure import Figure
 
-from hrc_torchrl.evaluation.io import write_bytes
+from hrc_torchrl.files import write_bytes
 
 _COLOURS = {"cobot": "#4C72B0", "operator": "#DD8452", "rest": "#8C8C8C"}
 

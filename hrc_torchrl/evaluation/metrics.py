@@ -1,4 +1,4 @@
-"""Statistics of SPEC §6 on per-folder results (numpy in, plain floats / lists out).
+"""Statistics of docs/model.md §6 on per-folder results (numpy in, plain floats / lists out).
 
 - :func:`summary`: mean, sd, median, p90, p95, p99, max, CVaR90, box-plot outlier count;
 - :func:`cvar`: mean of the worst ``1 - alpha`` share (exact, with a fractional boundary atom);

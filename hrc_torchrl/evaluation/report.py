@@ -17,7 +17,7 @@ BOUND = "clairvoyant"
 def scheduler_stats(res: EpisodeResults, all_results: Mapping[str, EpisodeResults], *,
                     threshold: float, bootstrap: Mapping, iterations: int,
                     paired_with: Sequence[str] = (BASELINE,)) -> dict:
-    """Statistics of one scheduler (SPEC §6); paired comparisons use the same folders.
+    """Statistics of one scheduler (docs/model.md §6); paired comparisons use the same folders.
 
     ``vs_<ref>`` for each ``ref`` of ``paired_with`` that was run (other than this scheduler):
     the paired mean difference of total time, this scheduler minus ``ref``, with its bootstrap CI.

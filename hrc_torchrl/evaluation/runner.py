@@ -1,10 +1,10 @@
-"""Running schedulers on common random numbers (SPEC §6).
+"""Running schedulers on common random numbers (docs/model.md §6).
 
 The evaluation folders are sampled once (:func:`sample_folders`: ``[E, I, T]`` operator times
 from the scenario's model with a ``torch.Generator`` seeded by the evaluation seed). Every
 scheduler then gets its own env (``allow_idle`` for open-loop lists, the ``obs_mode`` a learned
 policy was trained on) with ``num_envs = E`` whose operator model replays those times
-(:class:`~hrc_torchrl.operator_models.OperatorTimeBank`), is reset once and runs every episode to termination
+(:class:`~hrc_torchrl.problem.operator_models.OperatorTimeBank`), is reset once and runs every episode to termination
 (:func:`run_scheduler`), so all schedulers see identical folders and every comparison is paired.
 
 Episodes end at different steps; a terminated env takes the placeholder action 0 as a no-op
@@ -15,17 +15,24 @@ final ``td["episode"]`` holds every episode's statistics.
 from __future__ import annotations
 
 import time
+from collections.abc import Callable
 from dataclasses import dataclass, field
 
 import numpy as np
 import torch
 from omegaconf import DictConfig, OmegaConf
+from tensordict import TensorDictBase
+from torchrl.envs.utils import ExplorationType, set_exploration_type
 
-from hrc_torchrl.assembly import Assembly
-from hrc_torchrl.baselines.schedulers import Clairvoyant, Scheduler
-from hrc_torchrl.factory import assembly_from_cfg, make_env_from_cfg
-from hrc_torchrl.learners.rollout import run_to_termination
-from hrc_torchrl.operator_models import OperatorTimeBank, OperatorTimeModel, make_operator_model
+from hrc_torchrl.config import assembly_from_cfg, make_env_from_cfg
+from hrc_torchrl.problem.assembly import Assembly
+from hrc_torchrl.problem.operator_models import (
+    OperatorTimeBank,
+    OperatorTimeModel,
+    make_operator_model,
+)
+from hrc_torchrl.problem.operator_models import sample_folders as draw_folders
+from hrc_torchrl.schedulers import Clairvoyant, Scheduler
 
 
 @dataclass
@@ -58,11 +65,8 @@ def scenario_model(cfg: DictConfig, assembly: Assembly | None = None) -> Operato
 
 def sample_folders(cfg: DictConfig, episodes: int, seed: int) -> torch.Tensor:
     """Operator times ``[E, I, T]`` float32 for the evaluation, from the scenario's model."""
-    if not (isinstance(episodes, int) and episodes >= 1):
-        raise ValueError(f"episodes: expected a positive integer, got {episodes!r}")
-    model = scenario_model(cfg)
-    gen = torch.Generator(device=model.device).manual_seed(int(seed))
-    return model.sample((episodes, int(cfg.scenario.get("iterations", 1))), gen).cpu()
+    return draw_folders(scenario_model(cfg), episodes, int(cfg.scenario.get("iterations", 1)),
+                        seed).cpu()
 
 
 def _env_cfg(cfg: DictConfig, obs_mode: str | None) -> DictConfig:
@@ -165,3 +169,29 @@ def applicable(name: str, cfg: DictConfig, has_policy: bool) -> tuple[bool, str]
     if name == "rl" and not has_policy:
         return False, "no checkpoint given"
     return True, ""
+
+
+def run_to_termination(env,
+                       policy: Callable[[TensorDictBase], TensorDictBase],
+                       max_steps: int | None = None,
+                       td: TensorDictBase | None = None) -> TensorDictBase:
+    """Step ``policy`` greedily until every episode of ``env`` has terminated.
+
+    ``policy`` reads the observation tensordict and writes ``"action"`` ``[N]``. ``td`` is the
+    output of an ``env.reset()`` the caller already did (else the env is reset here). Returns the
+    final ``episode`` statistics ``[N]`` (see :class:`~hrc_torchrl.sim.HRCSchedulingEnv`).
+    """
+    # an iteration needs at most T assignments, T idles and the rests at its boundary
+    limit = max_steps or env.iterations * (2 * env.T + env.stress_cfg.max_consecutive_rests + 2) + 10
+    td = env.reset() if td is None else td
+    with set_exploration_type(ExplorationType.DETERMINISTIC), torch.no_grad():
+        for _ in range(limit + 1):
+            done = td["done"].squeeze(-1)
+            if bool(done.all()):
+                return td["episode"]
+            td = policy(td)
+            # terminated episodes take the placeholder action 0 (a no-op) until the batch ends
+            td.set("action", torch.where(done, torch.zeros_like(td["action"]), td["action"]))
+            td = env.step(td)["next"]
+    raise RuntimeError(f"run_to_termination: {int((~done).sum())} episodes did not terminate "
+                       f"within {limit} steps")

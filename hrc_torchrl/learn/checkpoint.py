@@ -22,7 +22,7 @@ import numpy as np
 import torch
 from omegaconf import DictConfig, ListConfig, OmegaConf
 
-from hrc_torchrl.assembly import ConfigError
+from hrc_torchrl.errors import ConfigError
 
 FORMAT = "hrc_torchrl/ddqn-v1"
 REQUIRED_KEYS = ("format", "obs_dim", "num_actions", "obs_mode", "config", "actor", "loss",
@@ -41,7 +41,7 @@ _SAFE_GLOBALS = [np._core.multiarray._reconstruct, np.ndarray, np.dtype,
 
 def atomic_torch_save(obj: Any, path: str | Path) -> None:
     """``torch.save`` to ``path`` through a temp file + ``os.replace`` (atomic on POSIX)."""
-    from hrc_torchrl.evaluation.io import atomic_write
+    from hrc_torchrl.files import atomic_write
 
     atomic_write(path, lambda f: torch.save(obj, f), binary=True)
 
@@ -140,8 +140,8 @@ def load_policy(path: str | Path, device: str | torch.device = "cpu"):
 
 
 def _load_actor(path: str | Path, device: str | torch.device):
-    from hrc_torchrl.factory import make_env_from_cfg
-    from hrc_torchrl.learners.dqn import make_qvalue_actor
+    from hrc_torchrl.config import make_env_from_cfg
+    from hrc_torchrl.learn.dqn import make_qvalue_actor
 
     ckpt = read_checkpoint(path, map_location=device, prefer=("best.pt", "final.pt", "last.pt"))
     cfg = OmegaConf.create(ckpt["config"])
@@ -166,14 +166,14 @@ ENSEMBLE_MUST_MATCH = ("env.obs_mode", "reward.kind", "loss.gamma")
 
 def load_ensemble_policy(paths: list[str | Path], device: str | torch.device = "cpu"):
     """The greedy actor over the mean Q-values of several trained checkpoints (a seed
-    ensemble: :class:`~hrc_torchrl.learners.dqn.MeanQNet`), and the members' training configs.
+    ensemble: :class:`~hrc_torchrl.learn.dqn.MeanQNet`), and the members' training configs.
 
     Each path is resolved as in :func:`load_policy`. All members must agree on
     ``ENSEMBLE_MUST_MATCH`` and on the observation size and action count; otherwise a
     :class:`CheckpointError` names the first member that differs and the value. Returns
     ``(actor, cfgs)`` (one config per member, in order).
     """
-    from hrc_torchrl.learners.dqn import make_ensemble_actor
+    from hrc_torchrl.learn.dqn import make_ensemble_actor
 
     paths = list(paths)
     if not paths:

@@ -1,7 +1,7 @@
-"""Validated settings of the simulator: stress model (SPEC §4) and reward (SPEC §5).
+"""Validated settings of the simulator: stress model (docs/model.md §4) and reward (docs/model.md §5).
 
 Built from the Hydra config blocks ``scenario.stress`` and ``reward``; every invalid value raises
-:class:`~hrc_torchrl.assembly.ConfigError` naming the key and the value, at construction time.
+:class:`~hrc_torchrl.problem.assembly.ConfigError` naming the key and the value, at construction time.
 """
 
 from __future__ import annotations
@@ -10,7 +10,7 @@ from collections.abc import Mapping
 from dataclasses import dataclass
 from typing import Any
 
-from hrc_torchrl.assembly import ConfigError, check_minutes, check_number, short_repr
+from hrc_torchrl.errors import ConfigError, check_minutes, check_number, short_repr
 
 REWARD_KINDS = ("elapsed", "task_duration", "stress")
 SHAPING_KINDS = ("none", "makespan")
@@ -41,7 +41,7 @@ def _mapping(where: str, cfg: Any) -> dict:
 
 @dataclass(frozen=True)
 class StressConfig:
-    """Stress Λ ∈ [0, 1] (SPEC §4). ``rate`` λ per minute of assigned work; rest lasts
+    """Stress Λ ∈ [0, 1] (docs/model.md §4). ``rate`` λ per minute of assigned work; rest lasts
     ``rest_minutes`` and maps Λ to (1-η)Λ (``scale``) or max(0, Λ-η) (``subtract``)."""
 
     enabled: bool = False
@@ -102,7 +102,7 @@ class RewardConfig:
     (rest: -rest length); ``stress``: ``base`` reward - β (Λ' - Λ*) 1{Λ' >= Λ*}.
 
     ``shaping="makespan"`` (beyond the paper) adds the potential-based term Φ(s') - Φ(s) with
-    Φ = -(certainty-equivalent minutes left, :class:`~hrc_torchrl.env.potential.MakespanPotential`):
+    Φ = -(certainty-equivalent minutes left, :class:`~hrc_torchrl.sim.makespan_estimate.MakespanPotential`):
     every policy's return shifts by the same constant, so the optimal policy is unchanged."""
 
     kind: str = "elapsed"

@@ -23,7 +23,7 @@ from collections.abc import Sequence
 
 import torch
 
-from hrc_torchrl.assembly import COBOT, OPERATOR
+from hrc_torchrl.problem.assembly import COBOT, OPERATOR
 
 
 def split_masks(k: int, device: torch.device | str = "cpu") -> torch.Tensor:

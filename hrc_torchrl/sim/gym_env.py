@@ -1,11 +1,11 @@
 """The Gymnasium face of the simulator: :class:`FolderAssemblyEnv`, one episode at a time.
 
 It owns a plain Python/NumPy re-implementation of the dynamics of
-:class:`~hrc_torchrl.env.HRCSchedulingEnv` (SPEC §3–§5) for Gymnasium users (sb3 / sb3-contrib
+:class:`~hrc_torchrl.sim.HRCSchedulingEnv` (docs/model.md §3–§5) for Gymnasium users (sb3 / sb3-contrib
 ``MaskablePPO``, ``SyncVectorEnv``, any ``gymnasium.make`` consumer), and its registration under
 ``"hrc_torchrl/FolderAssembly-v0"``. It does not parse configs: the problem (assembly, operator
 time model, stress and reward settings, observation layout) is taken from a batched env built by
-:func:`hrc_torchrl.factory.make_env` / :func:`~hrc_torchrl.factory.make_env_from_cfg`, so both envs
+:func:`hrc_torchrl.config.make_env` / :func:`~hrc_torchrl.config.make_env_from_cfg`, so both envs
 read the same Hydra configs in one place.
 
 The step path uses no torch: state lives in Python scalars and small preallocated NumPy arrays,
@@ -13,7 +13,7 @@ updated in place, event by event. Clocks, stress and rewards are ``numpy.float32
 every rounding is the batched env's float32 rounding: with the same operator times and the same
 actions, both envs give bit-identical observations, masks and rewards (ties between events
 included). Operator times are sampled at reset with the scenario's
-:class:`~hrc_torchrl.operator_models.OperatorTimeModel` and a ``torch.Generator``, exactly as the
+:class:`~hrc_torchrl.problem.operator_models.OperatorTimeModel` and a ``torch.Generator``, exactly as the
 batched env samples them for ``num_envs=1``.
 """
 
@@ -29,9 +29,10 @@ import numpy as np
 import torch
 from gymnasium import spaces
 
-from hrc_torchrl.assembly import COBOT, OPERATOR, Assembly, ConfigError
-from hrc_torchrl.env import HRCSchedulingEnv, RewardConfig, StressConfig
-from hrc_torchrl.operator_models import OperatorTimeModel
+from hrc_torchrl.errors import ConfigError
+from hrc_torchrl.problem.assembly import COBOT, OPERATOR, Assembly
+from hrc_torchrl.problem.operator_models import OperatorTimeModel
+from hrc_torchrl.sim import HRCSchedulingEnv, RewardConfig, StressConfig
 
 ENV_ID = "hrc_torchrl/FolderAssembly-v0"
 INVALID_ACTION_MODES = ("raise", "resample")
@@ -75,7 +76,7 @@ def _problem_for(scenario: str, reward: str | None, obs_mode: str,
                  overrides: tuple[str, ...]) -> _Problem:
     # Composing Hydra configs takes tens of ms; a vector of thousands of envs shares one result.
     # Every part is immutable or stateless (operator models keep no state between samples).
-    from hrc_torchrl.factory import make_env
+    from hrc_torchrl.config import make_env
 
     env = make_env(scenario, num_envs=1, seed=0, device="cpu", reward=reward,
                    overrides=list(overrides), obs_mode=obs_mode)
@@ -85,7 +86,7 @@ def _problem_for(scenario: str, reward: str | None, obs_mode: str,
 class FolderAssemblyEnv(gym.Env):
     """Two agents (cobot, operator) assemble ``I`` folders; each step assigns one task.
 
-    The same process as :class:`~hrc_torchrl.env.HRCSchedulingEnv` with ``num_envs=1`` (SPEC
+    The same process as :class:`~hrc_torchrl.sim.HRCSchedulingEnv` with ``num_envs=1`` (docs/model.md
     §3–§5), as a single-episode ``gymnasium.Env``. Let ``T`` = number of tasks (20 for the
     default folder), ``Tc``/``To`` = tasks the cobot/operator may do (13/13), ``I`` = folders per
     episode (1; 15 in the ``stress`` scenario). All times are in **minutes**.
@@ -97,7 +98,7 @@ class FolderAssemblyEnv(gym.Env):
     rest (action 0) before assigning the first task of the next folder.
 
     Observation: ``np.ndarray`` float32 ``(D,)``; ``D = 3*Tc + 2*To + 5`` (70 for the folder) with
-    ``obs_mode="paper"`` (SPEC Table I), ``D + 5`` (75) with ``"extended"``. Fields, in order
+    ``obs_mode="paper"`` (docs/model.md Table I), ``D + 5`` (75) with ``"extended"``. Fields, in order
     (slices in :attr:`obs_layout`, identical to the batched env's):
 
     ================ ======== ======= =======================================================
@@ -164,7 +165,7 @@ class FolderAssemblyEnv(gym.Env):
         obs_mode: ``"paper"`` or ``"extended"``.
         overrides: raw Hydra overrides, e.g. ``["scenario.stress.eta=0.2"]``.
         operator_model: replaces the scenario's operator time model (e.g. an
-            :class:`~hrc_torchrl.operator_models.OperatorTimeBank` for common random numbers).
+            :class:`~hrc_torchrl.problem.operator_models.OperatorTimeBank` for common random numbers).
         invalid_action: ``"raise"`` or ``"resample"`` (see Action).
         render_mode: only ``None`` (no rendering).
     """
@@ -200,7 +201,7 @@ class FolderAssemblyEnv(gym.Env):
     def from_cfg(cls, cfg: Any, *, invalid_action: str = "raise",
                  render_mode: str | None = None) -> FolderAssemblyEnv:
         """From a composed Hydra config (``compose_config([...])``), like ``make_env_from_cfg``."""
-        from hrc_torchrl.factory import make_env_from_cfg
+        from hrc_torchrl.config import make_env_from_cfg
 
         return cls.from_env(make_env_from_cfg(cfg, num_envs=1, seed=0, device="cpu"),
                             invalid_action=invalid_action, render_mode=render_mode)
@@ -541,4 +542,4 @@ class FolderAssemblyEnv(gym.Env):
 def register_envs() -> None:
     """Register ``"hrc_torchrl/FolderAssembly-v0"`` with Gymnasium (idempotent)."""
     if ENV_ID not in gym.registry:
-        gym.register(ENV_ID, entry_point="hrc_torchrl.gym_env:FolderAssemblyEnv")
+        gym.register(ENV_ID, entry_point="hrc_torchrl.sim.gym_env:FolderAssemblyEnv")

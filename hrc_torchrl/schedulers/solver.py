@@ -27,7 +27,7 @@ from dataclasses import dataclass
 import numpy as np
 from ortools.sat.python import cp_model
 
-from hrc_torchrl.assembly import AGENT_NAMES, COBOT, OPERATOR, Assembly
+from hrc_torchrl.problem.assembly import AGENT_NAMES, COBOT, OPERATOR, Assembly
 
 MAX_ENUM_COMMON = 20  # clairvoyant fast path: enumerate 2^k allocations up to this many common tasks
 MAX_BRUTE_TASKS = 7

@@ -1,4 +1,4 @@
-"""Operator time models (SPEC §2): batched samplers of the operator's task durations.
+"""Operator time models (docs/model.md §2): batched samplers of the operator's task durations.
 
 A model is an object the environment is *given* (not code inside ``reset``). Every model returns
 durations in **minutes** for all tasks of the assembly, shape ``[*batch, T]`` float32, on the
@@ -25,7 +25,8 @@ from typing import Any
 
 import torch
 
-from hrc_torchrl.assembly import MAX_MINUTES, Assembly, ConfigError, check_number, short_repr
+from hrc_torchrl.errors import MAX_MINUTES, ConfigError, check_number, short_repr
+from hrc_torchrl.problem.assembly import Assembly
 
 
 class OperatorTimeModel:
@@ -64,6 +65,18 @@ def expected_durations(model: OperatorTimeModel, *, samples: int = 20_000,
     truncated normals. Uses its own generator (``seed``): no caller's random stream moves."""
     gen = torch.Generator(device=model.device).manual_seed(int(seed))
     return model.sample((samples,), gen).double().mean(0).cpu().tolist()
+
+
+def sample_folders(model: OperatorTimeModel, episodes: int, iterations: int, seed: int
+                   ) -> torch.Tensor:
+    """The one folder sampler: operator times ``[episodes, iterations, T]`` (minutes, NaN where
+    the operator cannot do a task) drawn from ``model`` on its device with a ``torch.Generator``
+    seeded by ``seed``. Evaluation, training's validation and the baselines' sample averages all
+    draw their folders here, so the same seed gives the same folders everywhere."""
+    if not (isinstance(episodes, int) and not isinstance(episodes, bool) and episodes >= 1):
+        raise ValueError(f"episodes: expected a positive integer, got {episodes!r}")
+    gen = torch.Generator(device=model.device).manual_seed(int(seed))
+    return model.sample((episodes, int(iterations)), gen)
 
 
 def truncated_normal(mean: torch.Tensor, sd: torch.Tensor, low: torch.Tensor, shape, generator,

@@ -1,4 +1,4 @@
-"""Double DQN components (SPEC §6), built from TorchRL modules.
+"""Double DQN components (docs/model.md §6), built from TorchRL modules.
 
 - :func:`make_qvalue_actor`: MLP ``observation [*, D] -> action_value [*, A]`` wrapped in a
   ``QValueActor`` built with ``action_mask_key="action_mask"``: the greedy argmax (and therefore
@@ -32,8 +32,8 @@ from torchrl.modules import MLP, EGreedyModule, QValueActor
 from torchrl.objectives import DQNLoss, SoftUpdate
 from torchrl.objectives.utils import distance_loss
 
-from hrc_torchrl.assembly import ConfigError
-from hrc_torchrl.env.potential import tie_break_rank
+from hrc_torchrl.errors import ConfigError
+from hrc_torchrl.sim.makespan_estimate import tie_break_rank
 
 ACTIVATIONS = {"relu": nn.ReLU, "tanh": nn.Tanh, "elu": nn.ELU}
 PRIORS = ("none", "makespan")
@@ -125,7 +125,7 @@ class MeanQNet(nn.Module):
 
     Averaging K independently trained estimates of the same Q reduces the part of their errors
     that differs from seed to seed (the greedy action is the argmax of the mean). Members must
-    read the same observation layout and rank on one scale; :func:`~hrc_torchrl.learners.
+    read the same observation layout and rank on one scale; :func:`~hrc_torchrl.learn.
     checkpoint.load_ensemble_policy` checks that before building one.
     """
 

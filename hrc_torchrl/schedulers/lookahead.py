@@ -2,7 +2,7 @@
 
 At a decision where the agent being decided for may start a common task, every candidate action
 ``a`` (each valid common task, plus the rule's own choice) is scored by simulating the rest of the
-folder ``K`` times with :class:`~hrc_torchrl.baselines.schedulers.DispatchScheduler` (``replan``)
+folder ``K`` times with :class:`~hrc_torchrl.schedulers.DispatchScheduler` (``replan``)
 as the base policy::
 
     Q(s, a) ~ (1/K) sum_k  total time of [start a now, then dispatch]  under future draw k
@@ -38,11 +38,11 @@ from collections.abc import Sequence
 import torch
 from tensordict import TensorDict, TensorDictBase
 
-from hrc_torchrl.assembly import COBOT, OPERATOR
-from hrc_torchrl.baselines.schedulers import DispatchScheduler, Scheduler
-from hrc_torchrl.env import HRCSchedulingEnv
-from hrc_torchrl.learners.rollout import run_to_termination
-from hrc_torchrl.operator_models import OperatorTimeModel
+from hrc_torchrl.evaluation.runner import run_to_termination
+from hrc_torchrl.problem.assembly import COBOT, OPERATOR
+from hrc_torchrl.problem.operator_models import OperatorTimeModel
+from hrc_torchrl.schedulers import DispatchScheduler, Scheduler
+from hrc_torchrl.sim import HRCSchedulingEnv
 
 
 class RolloutScheduler(Scheduler):

@@ -1,9 +1,9 @@
 """The simulator: :class:`HRCSchedulingEnv`, a batched, event-driven TorchRL ``EnvBase``.
 
-It owns the dynamics of SPEC §3–§5 and nothing else: the assembly is data
-(:mod:`hrc_torchrl.assembly`), the operator's durations come from a sampler it is given
-(:mod:`hrc_torchrl.operator_models`), the reward and stress settings are validated config objects
-(:mod:`hrc_torchrl.env.config`). All ``num_envs`` episodes step at once in torch; the only Python
+It owns the dynamics of docs/model.md §3–§5 and nothing else: the assembly is data
+(:mod:`hrc_torchrl.problem.assembly`), the operator's durations come from a sampler it is given
+(:mod:`hrc_torchrl.problem.operator_models`), the reward and stress settings are validated config objects
+(:mod:`hrc_torchrl.sim.settings`). All ``num_envs`` episodes step at once in torch; the only Python
 loop on the hot path is over simulation *events* (at most a few per step), never over episodes.
 """
 
@@ -16,10 +16,11 @@ from tensordict import TensorDict, TensorDictBase
 from torchrl.data import Binary, Categorical, Composite, Unbounded
 from torchrl.envs import EnvBase
 
-from hrc_torchrl.assembly import AGENT_NAMES, COBOT, OPERATOR, Assembly, ConfigError
-from hrc_torchrl.env.config import OBS_MODES, RewardConfig, StressConfig
-from hrc_torchrl.env.potential import MakespanPotential
-from hrc_torchrl.operator_models import OperatorTimeModel
+from hrc_torchrl.errors import ConfigError
+from hrc_torchrl.problem.assembly import AGENT_NAMES, COBOT, OPERATOR, Assembly
+from hrc_torchrl.problem.operator_models import OperatorTimeModel
+from hrc_torchrl.sim.makespan_estimate import MakespanPotential
+from hrc_torchrl.sim.settings import OBS_MODES, RewardConfig, StressConfig
 
 _INF = math.inf
 
@@ -52,7 +53,7 @@ class HRCSchedulingEnv(EnvBase):
     both are idle, the cobot is decided for first. An iteration ends when its last task completes
     (barrier); in the stress setup the policy may then rest (action 0) before the next iteration.
 
-    Observation (``"observation"``, float32, ``[N, D]``), ``obs_mode="paper"`` (SPEC Table I),
+    Observation (``"observation"``, float32, ``[N, D]``), ``obs_mode="paper"`` (docs/model.md Table I),
     concatenated in this order (slices in :attr:`obs_layout`):
 
     ============== ======== ============================================================
@@ -73,10 +74,10 @@ class HRCSchedulingEnv(EnvBase):
     ``obs_mode="planning"`` (beyond the paper) appends to ``extended``: ``candidate_regret`` (T):
     for each valid task j, the certainty-equivalent minutes left after assigning j to the agent
     being decided for, minus those left now (0 where j is not valid), and ``minutes_left`` (1):
-    the estimate now (:class:`~hrc_torchrl.env.potential.MakespanPotential`). They are computed from
+    the estimate now (:class:`~hrc_torchrl.sim.makespan_estimate.MakespanPotential`). They are computed from
     state a controller has plus the operator's *expected* durations, never the sampled ones.
     The operator's sampled durations are not part of the observation. Note that with stress
-    enabled Λ jumps by λΔ when an operator task is assigned (SPEC §4, eq. 1), so Δ can be read
+    enabled Λ jumps by λΔ when an operator task is assigned (docs/model.md §4, eq. 1), so Δ can be read
     off the stress field, and ``reward=task_duration`` reveals Δ in the reward.
 
     Other outputs: ``"action_mask"`` bool ``[N, T+1]`` (valid actions; at a terminal state only
@@ -94,7 +95,7 @@ class HRCSchedulingEnv(EnvBase):
     action 0 elsewhere means "stay idle until the next task completes". A forbidden action raises
     ``ValueError`` and leaves the state unchanged.
 
-    Reward ``[N, 1]`` (γ = 1): see :class:`~hrc_torchrl.env.config.RewardConfig`. With ``elapsed``
+    Reward ``[N, 1]`` (γ = 1): see :class:`~hrc_torchrl.sim.settings.RewardConfig`. With ``elapsed``
     the undiscounted return is exactly ``-total_time``. With ``reward.shaping="makespan"`` every
     reward also gets Φ(s') - Φ(s), Φ = -minutes_left, so the return is
     ``-total_time + minutes_left(s_0)``. The estimate (shaping, planning observation) is built on

@@ -10,10 +10,15 @@ import torch
 from omegaconf import DictConfig, OmegaConf
 from omegaconf.errors import OmegaConfBaseException
 
-from hrc_torchrl.assembly import Assembly, ConfigError, default_conf_dir, short_repr
-from hrc_torchrl.env import HRCSchedulingEnv, RewardConfig, StressConfig
-from hrc_torchrl.env.config import OBS_MODES
-from hrc_torchrl.operator_models import OperatorTimeModel, expected_durations, make_operator_model
+from hrc_torchrl.errors import ConfigError, short_repr
+from hrc_torchrl.problem.assembly import Assembly, default_conf_dir
+from hrc_torchrl.problem.operator_models import (
+    OperatorTimeModel,
+    expected_durations,
+    make_operator_model,
+)
+from hrc_torchrl.sim import HRCSchedulingEnv, RewardConfig, StressConfig
+from hrc_torchrl.sim.settings import OBS_MODES
 
 SCENARIOS = ("low_variance", "high_variance", "bimodal", "stress", "measured")
 # num_envs * iterations * tasks: the size of the operator-time table (4 bytes per entry), the
@@ -74,7 +79,7 @@ def _plain(cfg: Any, where: str = "config") -> dict:
 
 
 def assembly_from_cfg(cfg: DictConfig) -> Assembly:
-    from hrc_torchrl.assembly import load_assembly
+    from hrc_torchrl.problem.assembly import load_assembly
 
     path = _plain(cfg.get("env"), "env").get("assembly_file")
     if path is not None and (not isinstance(path, str) or not path):
@@ -133,7 +138,7 @@ def make_env_from_cfg(
     """Build the env of a composed config; keyword arguments override ``cfg.env`` values.
 
     Every value is validated before anything is allocated: a bad one raises
-    :class:`~hrc_torchrl.assembly.ConfigError` (or ``AssemblyError``) naming the key.
+    :class:`~hrc_torchrl.problem.assembly.ConfigError` (or ``AssemblyError``) naming the key.
     """
     env_cfg: Mapping[str, Any] = _plain(cfg.get("env"), "env")
     scen = _plain(cfg.get("scenario"), "scenario")

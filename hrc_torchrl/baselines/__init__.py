@@ -1,1 +1,0 @@
-"""Non-learning schedulers and exact solvers."""
