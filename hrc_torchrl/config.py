@@ -17,8 +17,9 @@ from hrc_torchrl.problem.operator_models import (
     expected_durations,
     make_operator_model,
 )
+from hrc_torchrl.problem.problem import Problem
+from hrc_torchrl.problem.settings import OBS_MODES
 from hrc_torchrl.sim import HRCSchedulingEnv, RewardConfig, StressConfig
-from hrc_torchrl.sim.settings import OBS_MODES
 
 SCENARIOS = ("low_variance", "high_variance", "bimodal", "stress", "measured")
 # num_envs * iterations * tasks: the size of the operator-time table (4 bytes per entry), the
@@ -125,6 +126,32 @@ def _seed(key: str, v: Any) -> int:
     return int(v)
 
 
+def problem_from_cfg(cfg: DictConfig, *, obs_mode: str | None = None,
+                     device: torch.device | str = "cpu") -> Problem:
+    """The typed :class:`~hrc_torchrl.problem.problem.Problem` of a composed config (assembly,
+    the scenario's operator model, iterations, stress, reward, observation mode; ``obs_mode``
+    overrides ``env.obs_mode``; ``device``: where the operator model samples). Every value is validated here: a bad one raises
+    :class:`~hrc_torchrl.errors.ConfigError` (or ``AssemblyError``) naming the key."""
+    env_cfg: Mapping[str, Any] = _plain(cfg.get("env"), "env")
+    scen = _plain(cfg.get("scenario"), "scenario")
+    assembly = assembly_from_cfg(cfg)
+    iterations = _positive_int("scenario.iterations", scen.get("iterations", 1))
+    if obs_mode is None:
+        obs_mode = env_cfg.get("obs_mode", "paper")
+    if not isinstance(obs_mode, str) or obs_mode not in OBS_MODES:
+        raise ConfigError(f"env.obs_mode: expected one of {list(OBS_MODES)}, got "
+                          f"{short_repr(obs_mode)}")
+    stress = StressConfig.from_cfg(scen.get("stress"))
+    reward = RewardConfig.from_cfg(_plain(cfg.get("reward"), "reward"))
+    model = make_operator_model(assembly, scen.get("operator_model", {}), device=device)
+    # the makespan estimate (shaping, planning observation) uses the scenario's true expectation
+    needs = reward.shaping != "none" or obs_mode == "planning"
+    means = tuple(expected_durations(model)) if needs else None
+    return Problem(assembly, model, iterations=iterations, stress=stress, reward=reward,
+                   obs_mode=obs_mode, expected_means=means,
+                   scenario=str(scen.get("name", "custom")))
+
+
 def make_env_from_cfg(
     cfg: DictConfig,
     *,
@@ -138,47 +165,37 @@ def make_env_from_cfg(
     """Build the env of a composed config; keyword arguments override ``cfg.env`` values.
 
     Every value is validated before anything is allocated: a bad one raises
-    :class:`~hrc_torchrl.problem.assembly.ConfigError` (or ``AssemblyError``) naming the key.
+    :class:`~hrc_torchrl.errors.ConfigError` (or ``AssemblyError``) naming the key.
+    ``operator_model`` replaces the scenario's sampler (e.g. a bank of evaluation folders); the
+    makespan estimate keeps the scenario's expectation.
     """
     env_cfg: Mapping[str, Any] = _plain(cfg.get("env"), "env")
-    scen = _plain(cfg.get("scenario"), "scenario")
-    assembly = assembly_from_cfg(cfg)
     n = _positive_int("num_envs", num_envs) if num_envs is not None else \
         _positive_int("env.num_envs", env_cfg.get("num_envs", 1))
-    iterations = _positive_int("scenario.iterations", scen.get("iterations", 1))
     dev = _device("device", device) if device else _device("env.device",
                                                            env_cfg.get("device", "cpu"))
-    obs_mode = env_cfg.get("obs_mode", "paper")
-    if not isinstance(obs_mode, str) or obs_mode not in OBS_MODES:
-        raise ConfigError(f"env.obs_mode: expected one of {list(OBS_MODES)}, got "
-                          f"{short_repr(obs_mode)}")
     log = _bool("log_schedule", log_schedule) if log_schedule is not None else \
         _bool("env.log_schedule", env_cfg.get("log_schedule", False))
     allow_idle = _bool("allow_idle", allow_idle)
     if seed is None:
         seed = cfg.get("seed", 0)
     seed = None if seed is None else _seed("seed", seed)  # None: a random seed
-    stress = StressConfig.from_cfg(scen.get("stress"))
-    reward = RewardConfig.from_cfg(_plain(cfg.get("reward"), "reward"))
-    entries = n * iterations * assembly.num_tasks
+    problem = problem_from_cfg(cfg, device=dev)
+    T, iterations, stress = problem.assembly.num_tasks, problem.iterations, problem.stress
+    entries = n * iterations * T
     if log:
-        entries = max(entries, n * (iterations * (assembly.num_tasks
-                                                  + stress.max_consecutive_rests) + 1) * 5)
+        entries = max(entries, n * (iterations * (T + stress.max_consecutive_rests) + 1) * 5)
     if entries > MAX_ENV_ENTRIES:
         raise ConfigError(
-            f"num_envs={n} x scenario.iterations={iterations} x {assembly.num_tasks} tasks needs "
+            f"num_envs={n} x scenario.iterations={iterations} x {T} tasks needs "
             f"{entries:.3g} state entries, more than {MAX_ENV_ENTRIES} (2**31); use fewer "
             "parallel envs (env.num_envs, train.eval_episodes, ...) or fewer iterations")
-    scenario_model = make_operator_model(assembly, scen.get("operator_model", {}), device=dev)
-    model = operator_model or scenario_model
-    # the makespan estimate (shaping, planning observation) uses the scenario's true expectation,
-    # also when `operator_model` replays a bank of sampled folders
-    needs = reward.shaping != "none" or obs_mode == "planning"
-    means = expected_durations(scenario_model) if needs else None
+    model = operator_model or problem.operator_model
+    means = list(problem.expected_means) if problem.expected_means is not None else None
     return HRCSchedulingEnv(
-        assembly, model, num_envs=n, iterations=iterations, stress=stress, reward=reward,
-        obs_mode=obs_mode, allow_idle=allow_idle, log_schedule=log, device=dev, seed=seed,
-        expected_means=means)
+        problem.assembly, model, num_envs=n, iterations=iterations, stress=stress,
+        reward=problem.reward, obs_mode=problem.obs_mode, allow_idle=allow_idle,
+        log_schedule=log, device=dev, seed=seed, expected_means=means)
 
 
 def make_env(

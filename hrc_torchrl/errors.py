@@ -91,3 +91,33 @@ def check_minutes(where: str, value: Any, *, allow_zero: bool = False,
         raise error(f"{where}: expected {'0 or ' if allow_zero else ''}at least {MIN_MINUTES:g} "
                     f"minutes, got {value!r}")
     return v
+
+
+def check_int(where: str, value: Any, *, minimum: int | None = None, maximum: int | None = None,
+              error: type[ValueError] = ConfigError) -> int:
+    """Return ``value`` as int (bools refused), or raise ``error`` naming ``where`` and the range."""
+    lo = "-inf" if minimum is None else minimum
+    hi = "inf" if maximum is None else maximum
+    if (not isinstance(value, int) or isinstance(value, bool)
+            or (minimum is not None and value < minimum)
+            or (maximum is not None and value > maximum)):
+        raise error(f"{where}: expected an integer in [{lo}, {hi}], got {short_repr(value)}")
+    return int(value)
+
+
+def check_bool(where: str, value: Any, *, error: type[ValueError] = ConfigError) -> bool:
+    if not isinstance(value, bool):
+        raise error(f"{where}: expected true or false, got {short_repr(value)}")
+    return value
+
+
+def check_choice(where: str, value: Any, options, *, error: type[ValueError] = ConfigError):
+    """``value`` if it is one of ``options`` (any iterable of hashables), else ``error``."""
+    options = list(options)
+    try:
+        ok = value in options
+    except TypeError:  # unhashable / incomparable
+        ok = False
+    if not ok:
+        raise error(f"{where}: expected one of {options}, got {short_repr(value)}")
+    return value

@@ -3,7 +3,7 @@
 It owns the dynamics of docs/model.md §3–§5 and nothing else: the assembly is data
 (:mod:`hrc_torchrl.problem.assembly`), the operator's durations come from a sampler it is given
 (:mod:`hrc_torchrl.problem.operator_models`), the reward and stress settings are validated config objects
-(:mod:`hrc_torchrl.sim.settings`). All ``num_envs`` episodes step at once in torch; the only Python
+(:mod:`hrc_torchrl.problem.settings`). All ``num_envs`` episodes step at once in torch; the only Python
 loop on the hot path is over simulation *events* (at most a few per step), never over episodes.
 """
 
@@ -19,8 +19,8 @@ from torchrl.envs import EnvBase
 from hrc_torchrl.errors import ConfigError
 from hrc_torchrl.problem.assembly import AGENT_NAMES, COBOT, OPERATOR, Assembly
 from hrc_torchrl.problem.operator_models import OperatorTimeModel
+from hrc_torchrl.problem.settings import OBS_MODES, RewardConfig, StressConfig
 from hrc_torchrl.sim.makespan_estimate import MakespanPotential
-from hrc_torchrl.sim.settings import OBS_MODES, RewardConfig, StressConfig
 
 _INF = math.inf
 
@@ -95,7 +95,7 @@ class HRCSchedulingEnv(EnvBase):
     action 0 elsewhere means "stay idle until the next task completes". A forbidden action raises
     ``ValueError`` and leaves the state unchanged.
 
-    Reward ``[N, 1]`` (γ = 1): see :class:`~hrc_torchrl.sim.settings.RewardConfig`. With ``elapsed``
+    Reward ``[N, 1]`` (γ = 1): see :class:`~hrc_torchrl.problem.settings.RewardConfig`. With ``elapsed``
     the undiscounted return is exactly ``-total_time``. With ``reward.shaping="makespan"`` every
     reward also gets Φ(s') - Φ(s), Φ = -minutes_left, so the return is
     ``-total_time + minutes_left(s_0)``. The estimate (shaping, planning observation) is built on
