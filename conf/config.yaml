@@ -2,7 +2,6 @@
 # problem (assembly, scenario, reward) -> env -> collector -> buffer -> network -> loss -> optim
 # -> logger / checkpoint. Table II (docs/model.md §6) values are the defaults.
 defaults:
-  - assembly: folder
   - scenario: high_variance
   - reward: auto
   - env: default
@@ -16,6 +15,7 @@ defaults:
   - checkpointing: default
   - _self_
 
+assembly: folder            # a name in conf/assemblies/ or a path to an assembly YAML (docs/assembly.md)
 seed: 0                     # drives env, exploration, network init and replay sampling
 resume: null                # run directory or checkpoint file to continue from
 run_name: ${scenario.name}-ddqn-s${seed}-${now:%Y%m%d-%H%M%S}

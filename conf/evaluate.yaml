@@ -3,13 +3,13 @@
 # Same groups as config.yaml; reward=auto is the scenario's own reward (eq. 3 for `stress`), so
 # `return` is the paper's. The config.yaml written next to the results is the one actually used.
 defaults:
-  - assembly: folder
   - scenario: high_variance
   - reward: auto
   - env: default
   - logger: wandb         # wandb (offline) | none | csv (= none here: the results files are always written)
   - _self_
 
+assembly: folder            # a name in conf/assemblies/ or a path to an assembly YAML (docs/assembly.md)
 seed: 0                 # env seed (unused by the replayed folders; kept for the factory)
 episodes: 1000          # evaluation folders (episodes), the same for every scheduler
 eval_seed: 10000        # seeds the sampled folders; disjoint from training seeds (< 10000)

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import numbers
 from collections.abc import Mapping
+from pathlib import Path
 from typing import Any
 
 import torch
@@ -11,7 +12,7 @@ from omegaconf import DictConfig, OmegaConf
 from omegaconf.errors import OmegaConfBaseException
 
 from hrc_torchrl.errors import ConfigError, short_repr
-from hrc_torchrl.problem.assembly import Assembly, default_conf_dir
+from hrc_torchrl.problem.assembly import Assembly, default_conf_dir, load_assembly
 from hrc_torchrl.problem.operator_models import (
     OperatorTimeModel,
     expected_durations,
@@ -56,7 +57,7 @@ def compose_config(overrides: list[str] | None = None, config_name: str = "confi
                               f"{str(exc).splitlines()[0]}") from None
         key, _, value = ov.partition("=")
         group = key.lstrip("+~")
-        if group in ("scenario", "reward", "assembly") and value not in _group_choices(group):
+        if group in ("scenario", "reward") and value not in _group_choices(group):
             raise ConfigError(f"{group}={value!r}: unknown {group}; expected one of "
                               f"{_group_choices(group)}")
     if GlobalHydra.instance().is_initialized():
@@ -80,15 +81,16 @@ def _plain(cfg: Any, where: str = "config") -> dict:
 
 
 def assembly_from_cfg(cfg: DictConfig) -> Assembly:
-    from hrc_torchrl.problem.assembly import load_assembly
-
-    path = _plain(cfg.get("env"), "env").get("assembly_file")
-    if path is not None and (not isinstance(path, str) or not path):
-        raise ConfigError(f"env.assembly_file: expected a path to an assembly YAML or null, got "
-                          f"{short_repr(path)}")
-    if path:
-        return load_assembly(path)
-    return Assembly.from_dict(_plain(cfg.get("assembly"), "assembly"), source="assembly")
+    """The one way to choose an assembly: ``assembly=<name>`` (``conf/assemblies/<name>.yaml``),
+    ``assembly=<path>.yaml`` (any file), or an inline mapping in the config (as
+    :meth:`~hrc_torchrl.problem.assembly.Assembly.from_dict` reads it)."""
+    value = cfg.get("assembly", "folder")
+    if isinstance(value, str) and value:
+        return load_assembly(value)
+    if isinstance(value, DictConfig | Mapping):
+        return Assembly.from_dict(_plain(value, "assembly"), source="assembly")
+    raise ConfigError(f"assembly: expected the name of a file in conf/assemblies/, a path to an "
+                      f"assembly YAML, or a mapping, got {short_repr(value)}")
 
 
 def _positive_int(key: str, v: Any) -> int:
@@ -225,3 +227,55 @@ def make_env(
     ovs += [f"env.{k}={'null' if v is None else v}" for k, v in env_overrides.items()]
     cfg = compose_config(ovs + list(overrides or []))
     return make_env_from_cfg(cfg, num_envs=num_envs, seed=seed, device=device, **ctor)
+
+
+# ---- entry-point guards (used by every Hydra app before anything is written) -------------------
+def refuse_unknown_appended_keys(cfg: DictConfig, task_overrides: list[str],
+                                 config_name: str = "config") -> None:
+    """Hydra's ``+key=value`` adds a key the config does not have, so a typo (``+optim.lrr=0.01``)
+    would otherwise run with rc 0 and the typo ignored. Every appended key must be a config group
+    (``+experiment=tuned``) or exist in the config composed without the appended keys; else a
+    :class:`ConfigError` names the override and the keys its section does have."""
+    appended = [ov for ov in task_overrides if ov.startswith("+") and not ov.startswith("++")]
+    if not appended:
+        return
+    groups = {p.name for p in default_conf_dir().iterdir() if p.is_dir()}
+    base = None
+    for ov in appended:
+        key = ov[1:].partition("=")[0]
+        if key in groups or key.split("@")[0] in groups:
+            continue
+        if base is None:
+            rest = [o for o in task_overrides if o not in appended]
+            base = compose_config(rest, config_name=config_name)
+        if OmegaConf.select(base, key, default=_MISSING) is _MISSING:
+            parent, _, leaf = key.rpartition(".")
+            node = OmegaConf.select(base, parent) if parent else base
+            known = sorted(node.keys()) if isinstance(node, DictConfig) else []
+            where = f"section {parent!r}" if parent else "the config"
+            raise ConfigError(f"override {ov!r}: unknown key {key!r} ({where} has "
+                              f"{known}); drop the '+' to set an existing key")
+
+
+_MISSING = object()
+_HYDRA_STUBS = {".hydra"}
+
+
+def discard_stub_run_dir(run_dir: str | Path) -> bool:
+    """Remove ``run_dir`` if it holds only what Hydra writes before the app runs (``.hydra/`` and
+    empty ``*.log`` files), so that a refused run, or a resume that continues in the original run
+    directory, leaves nothing behind. Returns whether it was removed; a directory holding
+    anything else is never touched."""
+    import shutil
+
+    run_dir = Path(run_dir)
+    if not run_dir.is_dir():
+        return False
+    for p in run_dir.iterdir():
+        if p.name in _HYDRA_STUBS and p.is_dir():
+            continue
+        if p.suffix == ".log" and p.is_file() and p.stat().st_size == 0:
+            continue
+        return False
+    shutil.rmtree(run_dir)
+    return True

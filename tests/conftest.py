@@ -10,7 +10,7 @@ from hrc_torchrl.problem.assembly import Assembly, load_assembly
 
 @pytest.fixture(scope="session")
 def folder_assembly() -> Assembly:
-    """The default folder (``conf/assembly/folder.yaml``, docs/model.md §1)."""
+    """The default folder (``conf/assemblies/folder.yaml``, docs/model.md §1)."""
     return load_assembly("folder")
 
 

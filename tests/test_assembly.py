@@ -65,7 +65,7 @@ def test_default_folder_loads(folder_assembly: Assembly) -> None:
 def test_load_assembly_by_name_and_path(folder_assembly: Assembly, tmp_path) -> None:
     from hrc_torchrl.problem.assembly import default_conf_dir
 
-    by_path = load_assembly(default_conf_dir() / "assembly" / "folder.yaml")
+    by_path = load_assembly(default_conf_dir() / "assemblies" / "folder.yaml")
     assert by_path == folder_assembly
     with pytest.raises(AssemblyError, match="nope"):
         load_assembly("nope")

@@ -52,7 +52,7 @@ from hrc_torchrl.sim import HRCSchedulingEnv, StressConfig
 from hrc_torchrl.train import train, validate_train_cfg
 
 REPO = Path(__file__).resolve().parents[1]
-FOLDER_YAML = default_conf_dir() / "assembly" / "folder.yaml"
+FOLDER_YAML = default_conf_dir() / "assemblies" / "folder.yaml"
 BASE = yaml.safe_load(FOLDER_YAML.read_text())
 
 FUZZ = settings(max_examples=150, deadline=None, derandomize=True, database=None,
@@ -355,8 +355,9 @@ BAD_OVERRIDES = [
     ("env.device=cuda:abc", "env", "env.device"),
     ("env.obs_mode=full", "env", "env.obs_mode"),
     ("env.log_schedule=maybe", "env", "env.log_schedule"),
-    ("env.assembly_file=123", "env", "env.assembly_file"),
-    ("env.assembly_file=/nonexistent/asm.yaml", "env", "assembly file not found"),
+    ("assembly=123", "env", "assembly"),
+    ("assembly=/nonexistent/asm.yaml", "env", "assembly file not found"),
+    ("assembly=nope", "env", "unknown assembly 'nope'"),
     ("seed=abc", "env", "seed"),
     ("seed=1.5", "env", "seed"),
     ("seed=100000000000000000000000", "env", "seed"),
@@ -407,7 +408,6 @@ BAD_OVERRIDES = [
     ("train.eval_seed=0", "train", "train.eval_seed"),
     ("scenario=nope", "compose", "unknown scenario"),
     ("reward=nope", "compose", "unknown reward"),
-    ("assembly=nope", "compose", "unknown assembly"),
 ]
 
 
@@ -722,10 +722,15 @@ def test_forged_header_that_does_not_match_the_weights(runs, tmp_path: Path) -> 
     (["reward=task_duration"], "reward.kind"),
     (["network.num_cells=[64,64]"], "network.num_cells"),
     (["network.activation=tanh"], "network.activation"),
-    (["assembly.tasks.0.operator_mean=0.9"], "assembly.tasks[0].operator_mean"),
+    (["assembly=<modified folder>"], "assembly"),
 ])
 def test_checkpoint_of_another_problem_or_network_is_refused(paper_run: Path, tmp_path: Path,
                                                              extra: list[str], key: str) -> None:
+    if extra == ["assembly=<modified folder>"]:  # same name, other content: refused by content
+        modified = tmp_path / "folder.yaml"
+        modified.write_text(FOLDER_YAML.read_text().replace("operator_mean: 0.505",
+                                                            "operator_mean: 0.9"))
+        extra = [f"assembly={modified}"]
     _refused_resume(paper_run, tmp_path, ConfigError, re.escape(key), *extra)
 
 

@@ -3,4 +3,3 @@ num_envs: 32                # parallel episodes in the batched env
 obs_mode: paper             # paper (docs/model.md Table I) | extended (adds clocks and progress) | planning (extended + makespan-estimate features)
 device: cpu                 # cpu | cuda
 log_schedule: false         # record (task, agent, start, end) for Gantt charts
-assembly_file: null         # path to a custom assembly YAML; null = the `assembly` group

@@ -213,7 +213,7 @@ def validate_resume(ckpt: dict[str, Any], cfg: DictConfig) -> None:
     except Exception as exc:
         raise CheckpointError(f"checkpoint {ckpt['path']!r}: its config is unusable "
                               f"({type(exc).__name__}: {exc})") from None
-    for key in ("scenario.name", "env.obs_mode", "reward.kind", "env.assembly_file", "assembly",
+    for key in ("scenario.name", "env.obs_mode", "reward.kind", "assembly",
                 "network.num_cells", "network.activation", "network.prior", "network.dueling",
                 "train.weight_average_from"):
         a = OmegaConf.select(old, key, default=_ADDED_KEYS.get(key))

@@ -2,7 +2,7 @@
 
 An assembly is a set of tasks, each doable by the cobot, the operator or both ("common"), with a
 deterministic cobot time, the operator's nominal mean and measured sd (minutes), and optional
-precedence pairs ``(before, after)``. It is loaded from YAML (``conf/assembly/*.yaml``) and
+precedence pairs ``(before, after)``. It is loaded from YAML (``conf/assemblies/*.yaml``) and
 validated at load time: every problem is reported as an :class:`AssemblyError` that names the
 field and the bad value.
 
@@ -12,6 +12,8 @@ Internally tasks are indexed ``0..T-1`` in increasing id order; the environment'
 
 from __future__ import annotations
 
+import hashlib
+import json
 import math
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
@@ -110,6 +112,36 @@ class Assembly:
     def cobot_times(self) -> list[float]:
         return [t.cobot_time if t.cobot_ok else math.nan for t in self.tasks]
 
+    # ---- identity -----------------------------------------------------------------------------
+    def to_dict(self) -> dict[str, Any]:
+        """The assembly as the plain mapping :meth:`from_dict` reads (``from_dict(a.to_dict())``
+        equals ``a``); precedence as task-id pairs."""
+        tasks = []
+        for t in self.tasks:
+            row: dict[str, Any] = {"id": t.id, "agents": [n for n, ok in zip(
+                AGENT_NAMES, (t.cobot_ok, t.operator_ok), strict=True) if ok]}
+            if t.cobot_ok:
+                row["cobot_time"] = t.cobot_time
+            if t.operator_ok:
+                row["operator_mean"] = t.operator_mean
+                row["operator_sd"] = t.operator_sd
+            tasks.append(row)
+        ids = self.task_ids
+        return {"name": self.name, "measured_sd_default": self.measured_sd_default,
+                "tasks": tasks, "precedence": [[ids[a], ids[b]] for a, b in self.precedence]}
+
+    def content_hash(self) -> str:
+        """12 hex digits of the SHA-256 of the canonical content (name excluded): two runs share
+        it exactly when they simulated the same tasks, agents, times and precedence."""
+        body = {k: v for k, v in self.to_dict().items() if k != "name"}
+        text = json.dumps(body, sort_keys=True, separators=(",", ":"))
+        return hashlib.sha256(text.encode()).hexdigest()[:12]
+
+    @property
+    def identity(self) -> dict[str, Any]:
+        """``{"name", "hash", "num_tasks"}``: what runs record and ``compare`` groups by."""
+        return {"name": self.name, "hash": self.content_hash(), "num_tasks": self.num_tasks}
+
     # ---- loading ------------------------------------------------------------------------------
     @classmethod
     def from_yaml(cls, path: str | Path) -> Assembly:
@@ -124,8 +156,8 @@ class Assembly:
             data = yaml.safe_load(text)
         except Exception as exc:  # YAMLError, and what PyYAML's constructors let through:
             # ValueError (month 13, 5000-digit ints), RecursionError (deep nesting), ...
-            raise AssemblyError(f"assembly file {str(path)!r} is not valid YAML "
-                                f"({type(exc).__name__}): {str(exc)[:500]}") from None
+            raise AssemblyError(f"assembly file {str(path)!r} is not valid YAML: "
+                                f"{_yaml_problem(exc)}") from None
         return cls.from_dict(data, source=str(path))
 
     @classmethod
@@ -272,19 +304,28 @@ def _find_cycle(n: int, edges: Sequence[tuple[int, int]]) -> list[int] | None:
     return None
 
 
+def _yaml_problem(exc: Exception) -> str:
+    """One line for a YAML error: what is wrong and where (PyYAML's messages span lines)."""
+    mark = getattr(exc, "problem_mark", None)
+    what = getattr(exc, "problem", None) or str(exc).splitlines()[0] if str(exc) else \
+        type(exc).__name__
+    where = f" at line {mark.line + 1}, column {mark.column + 1}" if mark is not None else ""
+    return " ".join(f"{what}{where}".split())[:300]
+
+
 def default_conf_dir() -> Path:
     """The repository's ``conf/`` directory (the Hydra config root)."""
     return Path(__file__).resolve().parents[2] / "conf"
 
 
 def load_assembly(name_or_path: str | Path) -> Assembly:
-    """Load ``conf/assembly/<name>.yaml`` by name, or any YAML file by path."""
+    """Load ``conf/assemblies/<name>.yaml`` by name, or any YAML file by path (``.yaml``/``.yml``)."""
     p = Path(name_or_path)
     if p.suffix in (".yaml", ".yml"):
         return Assembly.from_yaml(p)
-    candidate = default_conf_dir() / "assembly" / f"{name_or_path}.yaml"
+    candidate = default_conf_dir() / "assemblies" / f"{name_or_path}.yaml"
     if not candidate.is_file():
-        known = sorted(f.stem for f in (default_conf_dir() / "assembly").glob("*.yaml"))
+        known = sorted(f.stem for f in (default_conf_dir() / "assemblies").glob("*.yaml"))
         raise AssemblyError(f"unknown assembly {str(name_or_path)!r}; expected a YAML path or one "
                             f"of {known}")
     return Assembly.from_yaml(candidate)
