@@ -1,0 +1,197 @@
+"""Running schedulers on common random numbers (docs/model.md §6).
+
+The evaluation folders are sampled once (:func:`sample_folders`: ``[E, I, T]`` operator times
+from the scenario's model with a ``torch.Generator`` seeded by the evaluation seed). Every
+scheduler then gets its own env (``allow_idle`` for open-loop lists, the ``obs_mode`` a learned
+policy was trained on) with ``num_envs = E`` whose operator model replays those times
+(:class:`~hrc_torchrl.problem.operator_models.OperatorTimeBank`), is reset once and runs every episode to termination
+(:func:`run_scheduler`), so all schedulers see identical folders and every comparison is paired.
+
+Episodes end at different steps; a terminated env takes the placeholder action 0 as a no-op
+(reward 0, state frozen), so the batch is stepped until every episode has terminated and the
+final ``td["episode"]`` holds every episode's statistics.
+"""
+
+from __future__ import annotations
+
+import time
+from collections.abc import Callable
+from dataclasses import dataclass, field
+
+import numpy as np
+import torch
+from omegaconf import DictConfig, OmegaConf
+from tensordict import TensorDictBase
+from torchrl.envs.utils import ExplorationType, set_exploration_type
+
+from hrc_torchrl.config import assembly_from_cfg, make_env_from_cfg
+from hrc_torchrl.problem.assembly import Assembly
+from hrc_torchrl.problem.operator_models import (
+    OperatorTimeBank,
+    OperatorTimeModel,
+    make_operator_model,
+)
+from hrc_torchrl.problem.operator_models import sample_folders as draw_folders
+from hrc_torchrl.schedulers import Clairvoyant, Scheduler
+
+
+@dataclass
+class EpisodeResults:
+    """Per-folder results of one scheduler (numpy, minutes); ``optimal`` only for clairvoyant."""
+
+    name: str
+    total_time: np.ndarray  # [E]
+    iteration_times: np.ndarray | None = None  # [E, I]
+    iteration_stress: np.ndarray | None = None  # [E, I]
+    num_rests: np.ndarray | None = None  # [E]
+    num_steps: np.ndarray | None = None  # [E]
+    steps_above_threshold: np.ndarray | None = None  # [E]
+    returns: np.ndarray | None = None  # [E], sum of the env's rewards
+    optimal: np.ndarray | None = None  # [E] bool (clairvoyant)
+    op_times: torch.Tensor | None = None  # [E, I, T] the env's times after the reset (CRN check)
+    wall_s: float = 0.0
+    info: dict = field(default_factory=dict)
+
+    @property
+    def is_policy(self) -> bool:
+        return self.returns is not None
+
+
+def scenario_model(cfg: DictConfig, assembly: Assembly | None = None) -> OperatorTimeModel:
+    assembly = assembly or assembly_from_cfg(cfg)
+    return make_operator_model(assembly, OmegaConf.to_container(cfg.scenario.operator_model,
+                                                                resolve=True))
+
+
+def sample_folders(cfg: DictConfig, episodes: int, seed: int) -> torch.Tensor:
+    """Operator times ``[E, I, T]`` float32 for the evaluation, from the scenario's model."""
+    return draw_folders(scenario_model(cfg), episodes, int(cfg.scenario.get("iterations", 1)),
+                        seed).cpu()
+
+
+def _env_cfg(cfg: DictConfig, obs_mode: str | None) -> DictConfig:
+    if obs_mode is None or obs_mode == cfg.env.get("obs_mode", "paper"):
+        return cfg
+    cfg = cfg.copy()
+    OmegaConf.set_struct(cfg, False)
+    cfg.env.obs_mode = obs_mode
+    return cfg
+
+
+def make_eval_env(cfg: DictConfig, scheduler, times: torch.Tensor, *, log_schedule: bool = False,
+                  device: str = "cpu"):
+    """The env for ``scheduler`` replaying ``times [E, I, T]`` (num_envs = E)."""
+    assembly = assembly_from_cfg(cfg)
+    bank = OperatorTimeBank(assembly, times, device=device)
+    return make_env_from_cfg(_env_cfg(cfg, scheduler.obs_mode), num_envs=int(times.shape[0]),
+                             seed=0, device=device, operator_model=bank,
+                             allow_idle=scheduler.needs_idle, log_schedule=log_schedule)
+
+
+def run_scheduler(cfg: DictConfig, scheduler: Scheduler, times: torch.Tensor, *,
+                  device: str = "cpu", max_envs: int | None = None,
+                  check_actions: bool = False) -> EpisodeResults:
+    """Run ``scheduler`` on every folder of ``times [E, I, T]`` (in chunks of ``max_envs``)."""
+    t0 = time.perf_counter()
+    E = int(times.shape[0])
+    chunk = E if not max_envs else max(1, int(max_envs))
+    parts = [_run_chunk(cfg, scheduler, times[lo:lo + chunk], device, check_actions)
+             for lo in range(0, E, chunk)]
+    cat = {k: np.concatenate([p[k] for p in parts]) for k in parts[0] if k != "op_times"}
+    op = torch.cat([p["op_times"] for p in parts])
+    return EpisodeResults(name=scheduler.name, op_times=op, wall_s=time.perf_counter() - t0,
+                          **cat)
+
+
+def _run_chunk(cfg, scheduler, times, device, check_actions) -> dict:
+    env = make_eval_env(cfg, scheduler, times, device=device)
+    td = env.reset()
+    op_times = env.op_times.clone().cpu()
+    scheduler.reset(env)
+
+    def policy(td):
+        action = scheduler.act(td)
+        if check_actions:
+            live = ~td["done"].squeeze(-1)
+            ok = td["action_mask"].gather(1, action.unsqueeze(-1)).squeeze(-1) | ~live
+            if not bool(ok.all()):
+                bad = (~ok).nonzero().squeeze(-1)[:5].tolist()
+                raise AssertionError(f"{scheduler.name}: invalid action at env indices {bad}")
+        td.set("action", action)
+        return td
+
+    try:
+        ep = run_to_termination(env, policy, td=td)
+    except RuntimeError as exc:
+        raise RuntimeError(f"{scheduler.name}: {exc}") from None
+    out = {k: ep[k].cpu().numpy().astype(np.float64 if ep[k].dtype.is_floating_point else np.int64)
+           for k in ("total_time", "iteration_times", "iteration_stress", "num_rests",
+                     "num_steps", "steps_above_threshold")}
+    out["returns"] = ep["episode_return"].cpu().double().numpy()
+    out["op_times"] = op_times
+    return out
+
+
+def run_clairvoyant(cfg: DictConfig, clairvoyant: Clairvoyant, times: torch.Tensor
+                    ) -> EpisodeResults:
+    t0 = time.perf_counter()
+    makespans, optimal = clairvoyant.solve(assembly_from_cfg(cfg), times)
+    return EpisodeResults(name=clairvoyant.name, total_time=makespans, optimal=optimal,
+                          wall_s=time.perf_counter() - t0)
+
+
+def run_gantt(cfg: DictConfig, scheduler: Scheduler, times: torch.Tensor, episode: int = 0,
+              device: str = "cpu") -> tuple[list[dict], float]:
+    """The logged schedule (``env.schedule(0)``) of ``scheduler`` on folder ``episode``, and that
+    episode's total time."""
+    env = make_eval_env(cfg, scheduler, times[episode:episode + 1], log_schedule=True,
+                        device=device)
+    td = env.reset()
+    scheduler.reset(env)
+    while not bool(td["terminated"].all()):
+        td.set("action", scheduler.act(td))
+        td = env.step(td)["next"]
+    return env.schedule(0), float(td["episode", "total_time"][0])
+
+
+def applicable(name: str, cfg: DictConfig, has_policy: bool) -> tuple[bool, str]:
+    """Whether scheduler ``name`` applies to the configured scenario, with the reason if not."""
+    iterations = int(cfg.scenario.get("iterations", 1))
+    stress = cfg.scenario.get("stress", {}) or {}
+    rest = bool(stress.get("enabled", False)) and bool(stress.get("allow_rest", True)) and int(
+        stress.get("max_consecutive_rests", 10)) > 0
+    if name == "clairvoyant" and iterations != 1:
+        return False, "clairvoyant is defined for setup 1 (one folder per episode) only"
+    if name == "rollout" and iterations != 1:
+        return False, "rollout simulates one folder per episode (setup 1) only"
+    if name == "static_rest" and not rest:
+        return False, "static_rest needs the stress setup (rest enabled)"
+    if name == "rl" and not has_policy:
+        return False, "no checkpoint given"
+    return True, ""
+
+
+def run_to_termination(env,
+                       policy: Callable[[TensorDictBase], TensorDictBase],
+                       max_steps: int | None = None,
+                       td: TensorDictBase | None = None) -> TensorDictBase:
+    """Step ``policy`` greedily until every episode of ``env`` has terminated.
+
+    ``policy`` reads the observation tensordict and writes ``"action"`` ``[N]``. ``td`` is the
+    output of an ``env.reset()`` the caller already did (else the env is reset here). Returns the
+    final ``episode`` statistics ``[N]`` (see :class:`~hrc_torchrl.sim.HRCSchedulingEnv`).
+    """
+    # an iteration needs at most T assignments, T idles and the rests at its boundary
+    limit = max_steps or env.iterations * (2 * env.T + env.stress_cfg.max_consecutive_rests + 2) + 10
+    td = env.reset() if td is None else td
+    with set_exploration_type(ExplorationType.DETERMINISTIC), torch.no_grad():
+        for _ in range(limit + 1):
+            done = td["done"].squeeze(-1)
+            if bool(done.all()):
+                return td["episode"]
+            td = policy(td)
+            # terminated episodes take the placeholder action 0 (a no-op) until the batch ends
+            td.set("action", torch.where(done, torch.zeros_like(td["action"]), td["action"]))
+            td = env.step(td)["next"]
+    raise RuntimeError(f"run_to_termination: {int((~done).sum())} episodes did not terminate "
+                       f"within {limit} steps")

@@ -1,0 +1,1 @@
+"""Learners: Double DQN components, checkpoints, evaluation rollouts."""

@@ -1,0 +1,198 @@
+"""``rollout``: one-step Monte Carlo look-ahead over the ``dispatch`` rule (a rollout policy).
+
+At a decision where the agent being decided for may start a common task, every candidate action
+``a`` (each valid common task, plus the rule's own choice) is scored by simulating the rest of the
+folder ``K`` times with :class:`~hrc_torchrl.schedulers.DispatchScheduler` (``replan``)
+as the base policy::
+
+    Q(s, a) ~ (1/K) sum_k  total time of [start a now, then dispatch]  under future draw k
+
+The future draws use only what a controller knows (the scenario's operator model, the state):
+the durations of the operator tasks not started yet are sampled afresh; the operator's task in
+progress is sampled conditioned on having already run its elapsed minutes (``D | D > elapsed``,
+by rejection); the cobot's task in progress ends at its start plus its fixed time. The sampled
+durations of the folder being scheduled are never read. The same ``K`` draws serve every
+candidate of a state (common random numbers), so the paired difference ``Q(s, a) - Q(s, base)``
+is far less noisy than either estimate. The rule's action is replaced only by a candidate whose
+mean paired difference is below ``-z`` times its standard error (``z = 0``: plain argmin); the
+best such candidate is taken. Decisions without a valid common task keep the rule's action
+(then only the order of the agent's own exclusive tasks is open, which does not change its load).
+
+This is the classical rollout algorithm (Bertsekas, Tsitsiklis & Wu, 1997; Bertsekas,
+*Rollout, Policy Iteration, and Distributed RL*, 2020): with exact Q-values the one-step
+look-ahead of a base policy is never worse than the base policy. Its margin over ``dispatch`` is
+therefore a measured lower bound on how much an online scheduler can gain over ``dispatch``
+(the clairvoyant bound is the upper one): the headroom available to a learned policy.
+
+Cost: each look-ahead decision simulates ``candidates * K`` continuations of up to ``T`` steps,
+each step running the rule (``[M, T, 2^k]`` for ``k`` common tasks), in chunks of ``max_envs``
+simulated envs. 40-50 min for 1000 folders with ``K = 64`` on the 2-core CPU machine, so it is
+not in the evaluation's default scheduler list. Setup 1 only (one folder per episode).
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Sequence
+
+import torch
+from tensordict import TensorDict, TensorDictBase
+
+from hrc_torchrl.evaluation.runner import run_to_termination
+from hrc_torchrl.problem.assembly import COBOT, OPERATOR
+from hrc_torchrl.problem.operator_models import OperatorTimeModel
+from hrc_torchrl.schedulers import DispatchScheduler, Scheduler
+from hrc_torchrl.sim import HRCSchedulingEnv
+
+
+class RolloutScheduler(Scheduler):
+    """One-step Monte Carlo look-ahead over ``dispatch`` (see the module docstring).
+
+    Args:
+        operator_model: the scenario's operator time model (the distribution, not the draws).
+        operator_means: expected operator durations ``[T]`` for the base rule (as ``dispatch``).
+        samples: ``K``, simulated futures per state (>= 2: the gate needs a standard error).
+        z: replace the rule's action only where the paired mean gain exceeds ``z`` standard
+            errors (>= 0).
+        seed: seeds the look-ahead's own generator, re-seeded at every :meth:`reset`.
+        max_envs: simulated envs stepped at once (memory bound; at least ``samples``).
+        max_tries: rejection draws for the operator's task in progress; where none exceeds the
+            elapsed time the task is taken to end now (counted in ``conditional_fallbacks``).
+    """
+
+    name = "rollout"
+
+    def __init__(self, operator_model: OperatorTimeModel, *,
+                 operator_means: Sequence[float] | None = None, samples: int = 64,
+                 z: float = 2.0, seed: int = 50_000, max_envs: int = 16384, max_tries: int = 128):
+        for key, v, low in (("samples", samples, 2), ("max_envs", max_envs, samples),
+                            ("max_tries", max_tries, 1), ("seed", seed, 0)):
+            if isinstance(v, bool) or not isinstance(v, int) or v < low:
+                raise ValueError(f"rollout.{key}: expected an integer >= {low}, got {v!r}")
+        if isinstance(z, bool) or not isinstance(z, int | float) or not z >= 0 or math.isinf(z):
+            raise ValueError(f"rollout.z: expected a finite number >= 0, got {z!r}")
+        self.model = operator_model
+        self.operator_means = None if operator_means is None else list(operator_means)
+        self.samples, self.z, self.seed = samples, float(z), int(seed)
+        self.max_envs, self.max_tries = max_envs, max_tries
+        #: totals over every reset: live decisions, decisions looked ahead, rule overridden,
+        #: simulated continuations, in-progress draws that fell back to "ends now"
+        self.counts = dict.fromkeys(("decisions", "looked_ahead", "switched", "rollouts",
+                                     "conditional_fallbacks"), 0)
+
+    def reset(self, env) -> None:
+        if env.iterations != 1:
+            raise ValueError(f"rollout: setup 1 only (one folder per episode), the env has "
+                             f"{env.iterations} iterations")
+        super().reset(env)
+        self.model.to(env.device)  # its draws go into env tensors
+        self.base = DispatchScheduler(operator_means=self.operator_means, name="dispatch")
+        self.base.reset(env)
+        self.gen = torch.Generator(device=env.device).manual_seed(self.seed)
+        self._sims: dict[int, tuple[HRCSchedulingEnv, DispatchScheduler]] = {}
+
+    def run_info(self) -> dict:
+        return {"samples": self.samples, "z": self.z, **self.counts}
+
+    # ------------------------------------------------------------------ look-ahead
+    def act(self, td: TensorDictBase) -> torch.Tensor:
+        env = self.env
+        base = self.base.act(td)
+        mask = td["action_mask"][:, 1:]
+        live = ~env.terminated
+        cand = mask & self.base.common & live.unsqueeze(-1)
+        has_common = cand.any(-1)
+        cand[has_common, (base[has_common] - 1).clamp(min=0)] = True  # the rule's own choice
+        rows = (cand.sum(-1) > 1).nonzero().squeeze(-1)  # [n] states worth a look-ahead
+        self.counts["decisions"] += int(live.sum())
+        if rows.numel() == 0:
+            return base
+        q = self._q_values(rows, cand[rows])  # [n, T, K]
+        n = rows.numel()
+        base_col = base[rows] - 1
+        diff = q - q[torch.arange(n, device=q.device), base_col].unsqueeze(1)
+        gain, se = diff.mean(-1), diff.std(-1) / math.sqrt(self.samples)
+        better = cand[rows] & (gain < 0) & (gain < -self.z * se)
+        pick = torch.where(better, gain, torch.full_like(gain, math.inf)).argmin(-1) + 1
+        switch = better.any(-1)
+        action = base.clone()
+        action[rows] = torch.where(switch, pick, base[rows])
+        self.counts["looked_ahead"] += n
+        self.counts["switched"] += int(switch.sum())
+        return action
+
+    def _q_values(self, rows: torch.Tensor, cand: torch.Tensor) -> torch.Tensor:
+        """Total times ``[n, T, K]`` (float64, minutes; 0 where ``cand [n, T]`` is False) of
+        every candidate of the states ``rows [n]`` under ``K`` shared future draws."""
+        env, K = self.env, self.samples
+        n = rows.numel()
+        future = self.model.sample((n, K), self.gen)  # [n, K, T] unstarted tasks' durations
+        busy_c, busy_o = env.busy[rows, COBOT], env.busy[rows, OPERATOR]
+        start = env.busy_start[rows]
+        end_c = torch.where(busy_c >= 0, start[:, COBOT] + env.cobot_time[busy_c.clamp(min=0)],
+                            torch.full_like(start[:, COBOT], math.inf))
+        end_o = torch.full((n, K), math.inf, dtype=start.dtype, device=start.device)
+        working = busy_o >= 0
+        if bool(working.any()):
+            elapsed = env.clock[rows] - start[:, OPERATOR]
+            d = self._in_progress_draws(busy_o[working], elapsed[working])
+            end_o[working] = start[working, OPERATOR].unsqueeze(-1) + d
+        pe, pa = cand.nonzero(as_tuple=True)  # (state, task) pairs
+        q = torch.zeros(n, env.T, K, dtype=torch.float64, device=start.device)
+        per = max(1, self.max_envs // K)
+        for lo in range(0, pe.numel(), per):  # chunks of simulated envs, not episodes
+            e, a = pe[lo:lo + per], pa[lo:lo + per]
+            q[e, a] = self._simulate(rows[e], e, a, future, end_c, end_o)
+        self.counts["rollouts"] += pe.numel() * K
+        return q
+
+    def _in_progress_draws(self, task: torch.Tensor, elapsed: torch.Tensor) -> torch.Tensor:
+        """``[m, K]`` durations of the operator's tasks in progress ``task [m]`` drawn from the
+        model conditioned on exceeding ``elapsed [m]`` minutes (rejection, ``max_tries``)."""
+        m, K = task.numel(), self.samples
+        out = elapsed.unsqueeze(-1).expand(m, K).clone()
+        todo = torch.ones(m, K, dtype=torch.bool, device=task.device)
+        for _ in range(self.max_tries):
+            ti, tk = todo.nonzero(as_tuple=True)
+            if ti.numel() == 0:
+                break
+            draw = self.model.sample((ti.numel(),), self.gen).gather(
+                1, task[ti].unsqueeze(-1)).squeeze(-1)
+            ok = draw > elapsed[ti]
+            out[ti[ok], tk[ok]] = draw[ok]
+            todo[ti[ok], tk[ok]] = False
+        self.counts["conditional_fallbacks"] += int(todo.sum())
+        return out
+
+    def _simulate(self, src: torch.Tensor, pos: torch.Tensor, action: torch.Tensor,
+                  future: torch.Tensor, end_c: torch.Tensor, end_o: torch.Tensor) -> torch.Tensor:
+        """Total times ``[p, K]`` of starting task ``action [p]`` in env ``src [p]`` of the
+        scheduled batch (state ``pos [p]`` of the look-ahead), then following the rule."""
+        K, p = self.samples, action.numel()
+        sim, rule = self._sim(p * K)
+        sim.copy_state_from(self.env, src.repeat_interleave(K))  # observable state only
+        pos = pos.repeat_interleave(K)
+        k = torch.arange(K, device=pos.device).repeat(p)
+        sim.op_times[:, 0] = future[pos, k]
+        sim.busy_end[:, COBOT] = end_c[pos]
+        sim.busy_end[:, OPERATOR] = end_o[pos, k]
+        td = TensorDict({"action": action.repeat_interleave(K) + 1}, batch_size=[p * K],
+                        device=sim.device)
+        td = sim.step(td)["next"]
+
+        def policy(t: TensorDictBase) -> TensorDictBase:
+            return t.set("action", rule.act(t))
+
+        ep = run_to_termination(sim, policy, td=td)
+        return ep["total_time"].double().view(p, K)
+
+    def _sim(self, size: int) -> tuple[HRCSchedulingEnv, DispatchScheduler]:
+        """A simulation env of ``size`` envs (cached per size) and the rule bound to it."""
+        if size not in self._sims:
+            env = self.env
+            sim = HRCSchedulingEnv(env.assembly, self.model, num_envs=size, iterations=1,
+                                   stress=env.stress_cfg, device=env.device, seed=0)
+            rule = DispatchScheduler(operator_means=self.operator_means, name="dispatch")
+            rule.reset(sim)
+            self._sims[size] = (sim, rule)
+        return self._sims[size]

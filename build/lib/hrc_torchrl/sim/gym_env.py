@@ -1,0 +1,545 @@
+"""The Gymnasium face of the simulator: :class:`FolderAssemblyEnv`, one episode at a time.
+
+It owns a plain Python/NumPy re-implementation of the dynamics of
+:class:`~hrc_torchrl.sim.HRCSchedulingEnv` (docs/model.md §3–§5) for Gymnasium users (sb3 / sb3-contrib
+``MaskablePPO``, ``SyncVectorEnv``, any ``gymnasium.make`` consumer), and its registration under
+``"hrc_torchrl/FolderAssembly-v0"``. It does not parse configs: the problem (assembly, operator
+time model, stress and reward settings, observation layout) is taken from a batched env built by
+:func:`hrc_torchrl.config.make_env` / :func:`~hrc_torchrl.config.make_env_from_cfg`, so both envs
+read the same Hydra configs in one place.
+
+The step path uses no torch: state lives in Python scalars and small preallocated NumPy arrays,
+updated in place, event by event. Clocks, stress and rewards are ``numpy.float32`` scalars so that
+every rounding is the batched env's float32 rounding: with the same operator times and the same
+actions, both envs give bit-identical observations, masks and rewards (ties between events
+included). Operator times are sampled at reset with the scenario's
+:class:`~hrc_torchrl.problem.operator_models.OperatorTimeModel` and a ``torch.Generator``, exactly as the
+batched env samples them for ``num_envs=1``.
+"""
+
+from __future__ import annotations
+
+import functools
+import math
+import operator
+from typing import Any, NamedTuple
+
+import gymnasium as gym
+import numpy as np
+import torch
+from gymnasium import spaces
+
+from hrc_torchrl.errors import ConfigError
+from hrc_torchrl.problem.assembly import COBOT, OPERATOR, Assembly
+from hrc_torchrl.problem.operator_models import OperatorTimeModel
+from hrc_torchrl.sim import HRCSchedulingEnv, RewardConfig, StressConfig
+
+ENV_ID = "hrc_torchrl/FolderAssembly-v0"
+INVALID_ACTION_MODES = ("raise", "resample")
+
+_F32 = np.float32
+_ZERO, _ONE, _INF = _F32(0.0), _F32(1.0), _F32(math.inf)
+
+
+class _Problem(NamedTuple):
+    """What a batched env was built with, minus the batch: everything the dynamics depend on."""
+
+    assembly: Assembly
+    operator_model: OperatorTimeModel
+    iterations: int
+    stress: StressConfig
+    reward: RewardConfig
+    obs_mode: str
+    obs_layout: dict[str, slice]
+
+    @classmethod
+    def of(cls, env: HRCSchedulingEnv) -> _Problem:
+        if env.device.type != "cpu":
+            raise ConfigError(f"FolderAssemblyEnv: the batched env is on {env.device}; build it on "
+                              "cpu (operator times are drawn with a CPU torch.Generator)")
+        if env.allow_idle:
+            raise ConfigError("FolderAssemblyEnv: allow_idle=True (open-loop baselines) is not "
+                              "supported; build the batched env with allow_idle=False")
+        if env.obs_mode not in ("paper", "extended"):
+            raise ConfigError(f"FolderAssemblyEnv: obs_mode {env.obs_mode!r} is not supported; "
+                              "expected 'paper' or 'extended' (the planning features live in "
+                              "the batched env only)")
+        if env.reward_cfg.shaping != "none":
+            raise ConfigError(f"FolderAssemblyEnv: reward.shaping={env.reward_cfg.shaping!r} is "
+                              "not supported; expected 'none' (shaping lives in the batched env)")
+        return cls(env.assembly, env.operator_model, env.iterations, env.stress_cfg,
+                   env.reward_cfg, env.obs_mode, dict(env.obs_layout))
+
+
+@functools.lru_cache(maxsize=32)
+def _problem_for(scenario: str, reward: str | None, obs_mode: str,
+                 overrides: tuple[str, ...]) -> _Problem:
+    # Composing Hydra configs takes tens of ms; a vector of thousands of envs shares one result.
+    # Every part is immutable or stateless (operator models keep no state between samples).
+    from hrc_torchrl.config import make_env
+
+    env = make_env(scenario, num_envs=1, seed=0, device="cpu", reward=reward,
+                   overrides=list(overrides), obs_mode=obs_mode)
+    return _Problem.of(env)
+
+
+class FolderAssemblyEnv(gym.Env):
+    """Two agents (cobot, operator) assemble ``I`` folders; each step assigns one task.
+
+    The same process as :class:`~hrc_torchrl.sim.HRCSchedulingEnv` with ``num_envs=1`` (docs/model.md
+    §3–§5), as a single-episode ``gymnasium.Env``. Let ``T`` = number of tasks (20 for the
+    default folder), ``Tc``/``To`` = tasks the cobot/operator may do (13/13), ``I`` = folders per
+    episode (1; 15 in the ``stress`` scenario). All times are in **minutes**.
+
+    Decision process: the clock jumps from event to event (task completions). A step is needed
+    whenever an agent is idle and a task it may do is available (not done, not in progress,
+    predecessors done); if both are idle the cobot is decided for first. An iteration (folder) ends
+    when its last task completes (both agents wait for it); in the stress setup the policy may then
+    rest (action 0) before assigning the first task of the next folder.
+
+    Observation: ``np.ndarray`` float32 ``(D,)``; ``D = 3*Tc + 2*To + 5`` (70 for the folder) with
+    ``obs_mode="paper"`` (docs/model.md Table I), ``D + 5`` (75) with ``"extended"``. Fields, in order
+    (slices in :attr:`obs_layout`, identical to the batched env's):
+
+    ================ ======== ======= =======================================================
+    field            shape    range   meaning
+    ================ ======== ======= =======================================================
+    cobot_done       (Tc,)    {0, 1}  1 if the cobot completed that task in this folder
+    operator_done    (To,)    {0, 1}  1 if the operator completed that task in this folder
+    cobot_busy       (Tc+1,)  {0, 1}  one-hot of the cobot's task in progress; last = none
+    operator_busy    (To+1,)  {0, 1}  one-hot of the operator's task in progress; last = none
+    cobot_times      (Tc,)    [0, ∞)  the cobot's fixed task times, minutes
+    stress           (1,)     [0, 1]  the operator's stress Λ (0 without the stress model)
+    agent            (2,)     {0, 1}  one-hot of the agent decided for: (cobot, operator)
+    *extended only:*
+    busy_elapsed     (2,)     [0, ∞)  minutes each agent has spent on its task in progress
+                                      (0 when idle): (cobot, operator)
+    iteration_clock  (1,)     [0, ∞)  minutes since the current folder's first assignment
+                                      (at a boundary: since the previous folder ended, i.e.
+                                      the minutes rested so far)
+    iteration_index  (1,)     [0, 1)  index of the current folder / I (at a boundary: of the
+                                      next folder)
+    at_boundary      (1,)     {0, 1}  1 between two folders (stress setup: rest allowed)
+    ================ ======== ======= =======================================================
+
+    The operator's sampled durations are not observed (but in the stress setup Λ jumps by λ·Δ
+    when an operator task of duration Δ is assigned, so Δ can be read off ``stress``). Task order within a field is increasing
+    task id (``assembly.cobot_tasks`` / ``assembly.operator_tasks``).
+
+    Action: ``Discrete(T+1)``; ``k >= 1`` assigns task index ``k-1`` (for the folder: task id
+    ``k``) to the agent being decided for; ``0`` = rest for ``rest_minutes`` (1 min; Λ ← (1-η)Λ,
+    or max(0, Λ-η) with ``rest_mode=subtract``), valid only with the stress model, at a folder boundary, at most ``max_consecutive_rests`` (10)
+    in a row. Valid actions: :meth:`action_masks` (bool ``(T+1,)``, the sb3-contrib
+    ``MaskablePPO`` convention) and ``info["action_mask"]`` (the same). A non-terminal state always
+    has a valid action. An action the mask forbids raises ``ValueError`` and leaves the state
+    unchanged (``invalid_action="raise"``, the default, like the batched env); with
+    ``invalid_action="resample"`` it is replaced by a valid action drawn uniformly with
+    :attr:`np_random` (for tools that sample the raw ``action_space``, such as Gymnasium's
+    ``check_env``).
+
+    Reward (float, γ = 1), config group ``reward``: ``elapsed`` (default outside the stress
+    scenario): ``-(minutes the clock advanced during the step)``, so the return is exactly
+    ``-total_time``; ``task_duration``: ``-duration of the assigned task`` (rest: ``-rest_minutes``);
+    ``stress`` (default of the stress scenario): the base reward ``- β (Λ' - Λ*) 1{Λ' ≥ Λ*}`` with
+    Λ' the stress after the assignment or rest.
+
+    Episode end: ``terminated=True`` when the last task of the last folder completes;
+    ``truncated`` is always False. The terminal step's ``info`` also holds the episode statistics:
+    ``total_time`` (float, minutes, rests included), ``iteration_times`` (float32 ``(I,)``, first
+    assignment to last completion of each folder, minutes), ``iteration_stress`` (float32
+    ``(I,)``, Λ when each folder ended), ``num_rests``, ``num_steps`` (decision steps, tasks and
+    rests), ``steps_above_threshold`` (steps after which Λ ≥ Λ*; 0 without stress), and
+    ``episode_return`` (float). Stepping a terminated episode with action 0 is a no-op with reward
+    0 (the batched env's placeholder); any other action raises.
+
+    Seeding: ``reset(seed=s)`` seeds a ``torch.Generator`` with ``s`` and draws the episode's
+    operator times with ``operator_model.sample((1, I), generator)`` — what
+    ``make_env(scenario, num_envs=1, seed=s).reset()`` draws. ``reset()`` without a seed continues
+    the generator (the batched env's next episode); the first unseeded reset seeds it from
+    :attr:`np_random`.
+
+    Args:
+        scenario: a ``conf/scenario`` name (``low_variance``, ``high_variance``, ``bimodal``,
+            ``stress``, ``measured``).
+        reward: a ``conf/reward`` name; ``None`` = the scenario's default (``reward=auto``).
+        obs_mode: ``"paper"`` or ``"extended"``.
+        overrides: raw Hydra overrides, e.g. ``["scenario.stress.eta=0.2"]``.
+        operator_model: replaces the scenario's operator time model (e.g. an
+            :class:`~hrc_torchrl.problem.operator_models.OperatorTimeBank` for common random numbers).
+        invalid_action: ``"raise"`` or ``"resample"`` (see Action).
+        render_mode: only ``None`` (no rendering).
+    """
+
+    metadata: dict[str, Any] = {"render_modes": []}
+
+    def __init__(
+        self,
+        scenario: str = "high_variance",
+        reward: str | None = None,
+        obs_mode: str = "paper",
+        overrides: list[str] | tuple[str, ...] | None = None,
+        *,
+        operator_model: OperatorTimeModel | None = None,
+        invalid_action: str = "raise",
+        render_mode: str | None = None,
+    ):
+        problem = _problem_for(scenario, reward, obs_mode, tuple(overrides or ()))
+        if operator_model is not None:
+            problem = problem._replace(operator_model=operator_model)
+        self._setup(problem, invalid_action, render_mode)
+
+    @classmethod
+    def from_env(cls, env: HRCSchedulingEnv, *, invalid_action: str = "raise",
+                 render_mode: str | None = None) -> FolderAssemblyEnv:
+        """The single-episode twin of a batched env: same assembly (any, precedence included),
+        operator model, iterations, stress, reward and observation mode."""
+        self = cls.__new__(cls)
+        self._setup(_Problem.of(env), invalid_action, render_mode)
+        return self
+
+    @classmethod
+    def from_cfg(cls, cfg: Any, *, invalid_action: str = "raise",
+                 render_mode: str | None = None) -> FolderAssemblyEnv:
+        """From a composed Hydra config (``compose_config([...])``), like ``make_env_from_cfg``."""
+        from hrc_torchrl.config import make_env_from_cfg
+
+        return cls.from_env(make_env_from_cfg(cfg, num_envs=1, seed=0, device="cpu"),
+                            invalid_action=invalid_action, render_mode=render_mode)
+
+    # ------------------------------------------------------------------ construction
+    def _setup(self, p: _Problem, invalid_action: str, render_mode: str | None) -> None:
+        if invalid_action not in INVALID_ACTION_MODES:
+            raise ConfigError(f"invalid_action: expected one of {list(INVALID_ACTION_MODES)}, "
+                              f"got {invalid_action!r}")
+        if render_mode is not None:
+            raise ConfigError(f"render_mode: FolderAssemblyEnv does not render; expected None, "
+                              f"got {render_mode!r}")
+        self.render_mode = None
+        self.invalid_action = invalid_action
+        asm = p.assembly
+        self.assembly, self.operator_model, self.iterations = asm, p.operator_model, p.iterations
+        self.stress_cfg, self.reward_cfg, self.obs_mode = p.stress, p.reward, p.obs_mode
+        self.obs_layout = p.obs_layout
+        T = asm.num_tasks
+        self.T, self.A = T, T + 1
+        lay = p.obs_layout
+        self.obs_dim = max(s.stop for s in lay.values())
+
+        # -- static tables, indexed by task index k (or by agent, then k)
+        feasible = [[t.cobot_ok for t in asm.tasks], [t.operator_ok for t in asm.tasks]]
+        self._agents_of = [tuple(a for a in (COBOT, OPERATOR) if feasible[a][k]) for k in range(T)]
+        self._cobot_time = [_F32(t.cobot_time or 0.0) for t in asm.tasks]
+        self._done_pos: list[list[int]] = [[-1] * T, [-1] * T]
+        self._busy_pos: list[list[int]] = [[-1] * T, [-1] * T]
+        for a, done_key, busy_key, idx in ((COBOT, "cobot_done", "cobot_busy", asm.cobot_tasks),
+                                           (OPERATOR, "operator_done", "operator_busy",
+                                            asm.operator_tasks)):
+            for j, k in enumerate(idx):
+                self._done_pos[a][k] = lay[done_key].start + j
+                self._busy_pos[a][k] = lay[busy_key].start + j
+        self._busy_none = (lay["cobot_busy"].stop - 1, lay["operator_busy"].stop - 1)
+        self._done_slices = (lay["cobot_done"], lay["operator_done"])
+        self._stress_pos = lay["stress"].start
+        self._agent_pos = lay["agent"].start
+        self._extended = p.obs_mode == "extended"
+        if self._extended:
+            self._elapsed_pos = lay["busy_elapsed"].start
+            self._iter_clock_pos = lay["iteration_clock"].start
+            self._iter_index_pos = lay["iteration_index"].start
+            self._boundary_pos = lay["at_boundary"].start
+
+        # precedence: successors and predecessor counts; a task is available once its count is 0
+        self._succ: list[list[int]] = [[] for _ in range(T)]
+        n_pred = [0] * T
+        for before, after in asm.precedence:
+            self._succ[before].append(after)
+            n_pred[after] += 1
+        self._has_precedence = bool(asm.precedence)
+        self._n_pred0 = n_pred
+        # per agent: valid task actions of a fresh folder (index 0 = the rest slot, set apart)
+        self._agent_mask0 = np.zeros((2, self.A), dtype=bool)
+        for k in range(T):
+            if n_pred[k] == 0:
+                for a in self._agents_of[k]:
+                    self._agent_mask0[a, k + 1] = True
+        self._n_can0 = [int(self._agent_mask0[COBOT].sum()), int(self._agent_mask0[OPERATOR].sum())]
+
+        s, r = self.stress_cfg, self.reward_cfg
+        self._stress_on = s.enabled
+        self._stress_both = s.source == "both"
+        self._rest_on = s.rest_enabled
+        self._max_rests = s.max_consecutive_rests
+        self._rest_minutes = _F32(s.rest_minutes)
+        self._reward_base = r.base if r.kind == "stress" else r.kind
+        self._reward_stress = r.kind == "stress"
+
+        # -- spaces
+        low = np.zeros(self.obs_dim, dtype=np.float32)
+        high = np.ones(self.obs_dim, dtype=np.float32)
+        for key in ("cobot_times", "busy_elapsed", "iteration_clock"):
+            if key in lay:
+                high[lay[key]] = np.inf
+        self.observation_space = spaces.Box(low, high, dtype=np.float32)
+        self.action_space = spaces.Discrete(self.A)
+
+        # -- state buffers (reused across episodes)
+        self._obs = np.zeros(self.obs_dim, dtype=np.float32)
+        self._obs[lay["cobot_times"]] = [self._cobot_time[k] for k in asm.cobot_tasks]
+        self._agent_mask = self._agent_mask0.copy()
+        self._mask_rows = (self._agent_mask[COBOT], self._agent_mask[OPERATOR])  # 1-D views
+        self._n_can = list(self._n_can0)
+        self._n_pred = list(self._n_pred0)
+        self._iteration_times = np.zeros(self.iterations, dtype=np.float32)
+        self._iteration_stress = np.zeros(self.iterations, dtype=np.float32)
+        self._rng = torch.Generator(device="cpu")
+        self._rng_seeded = False
+        self._op_times: np.ndarray | None = None
+
+    # ------------------------------------------------------------------ Gymnasium API
+    def reset(self, *, seed: int | None = None,
+              options: dict[str, Any] | None = None) -> tuple[np.ndarray, dict[str, Any]]:
+        super().reset(seed=seed)
+        if seed is not None:
+            self._rng.manual_seed(int(seed))
+        elif not self._rng_seeded:
+            self._rng.manual_seed(int(self.np_random.integers(2**63)))
+        self._rng_seeded = True
+        times = self.operator_model.sample((1, self.iterations), self._rng)
+        self._op_times = times[0].cpu().numpy()  # float32 [I, T], NaN where not operator-feasible
+
+        self._clock = self._iter_start = self._stress = self._return = _ZERO
+        self._iter = 0
+        self._op_row = self._op_times[0]
+        self._busy = [-1, -1]
+        self._busy_start = [_ZERO, _ZERO]
+        self._busy_end = [_INF, _INF]
+        self._at_boundary = self._terminated = False
+        self._consecutive_rests = self._num_rests = self._num_steps = self._steps_above = 0
+        self._iteration_times[:] = 0.0
+        self._iteration_stress[:] = 0.0
+        self._clear_busy_obs()
+        self._new_folder()
+        self._advance()
+        return self._observation(), self._info()
+
+    def step(self, action: Any) -> tuple[np.ndarray, float, bool, bool, dict[str, Any]]:
+        a = self._check_action(action)
+        if self._terminated:  # the placeholder no-op of a finished episode
+            info = self._info()
+            info.update(self.episode_statistics())
+            return self._observation(), 0.0, True, False, info
+        agent = self._agent
+        clock_before = self._clock
+        if a:
+            k = a - 1
+            dur = self._cobot_time[k] if agent == COBOT else self._op_row[k]
+            if self._at_boundary:  # the first assignment starts the next folder
+                self._iter_start = self._clock
+                self._at_boundary = False
+            self._busy[agent] = k
+            self._busy_start[agent] = self._clock
+            self._busy_end[agent] = self._clock + dur
+            rows, n_can = self._mask_rows, self._n_can
+            for b in self._agents_of[k]:
+                rows[b][a] = False
+                n_can[b] -= 1
+            obs = self._obs
+            obs[self._busy_none[agent]] = 0.0
+            obs[self._busy_pos[agent][k]] = 1.0
+            if self._stress_on and (agent == OPERATOR or self._stress_both):
+                st = self._stress + self.stress_cfg.rate * dur
+                self._stress = _ONE if st > 1.0 else st
+            self._consecutive_rests = 0
+        else:  # rest, at a folder boundary
+            dur = _ZERO
+            cfg = self.stress_cfg
+            self._clock = self._clock + self._rest_minutes
+            if cfg.rest_mode == "scale":
+                self._stress = self._stress * (1.0 - cfg.eta)
+            else:
+                st = self._stress - cfg.eta
+                self._stress = _ZERO if st < 0.0 else st
+            self._consecutive_rests += 1
+            self._num_rests += 1
+        self._num_steps += 1
+        stress_after = self._stress
+        if self._stress_on and stress_after >= self.stress_cfg.threshold:
+            self._steps_above += 1
+        self._advance()
+
+        if self._reward_base == "elapsed":
+            r = -(self._clock - clock_before)
+        else:
+            r = -(dur if a else self._rest_minutes)
+        if self._reward_stress:
+            thr = self.reward_cfg.threshold
+            excess = stress_after - thr
+            r = r - self.reward_cfg.beta * excess * (1.0 if stress_after >= thr else 0.0)
+        self._return = self._return + r
+        info = self._info()
+        if self._terminated:
+            info.update(self.episode_statistics())
+        return self._observation(), float(r), self._terminated, False, info
+
+    def action_masks(self) -> np.ndarray:
+        """Valid actions, bool ``(T+1,)`` (sb3-contrib ``MaskablePPO``); a fresh array."""
+        m = self._mask_rows[self._agent].copy()
+        m[0] = self._rest_ok
+        return m
+
+    def episode_statistics(self) -> dict[str, Any]:
+        """The running episode statistics (final once terminated); see the class docstring."""
+        return {
+            "total_time": float(self._clock),
+            "iteration_times": self._iteration_times.copy(),
+            "iteration_stress": self._iteration_stress.copy(),
+            "num_rests": self._num_rests,
+            "num_steps": self._num_steps,
+            "steps_above_threshold": self._steps_above,
+            "episode_return": float(self._return),
+        }
+
+    @property
+    def agent(self) -> int:
+        """The agent being decided for: 0 = cobot, 1 = operator."""
+        return self._agent
+
+    @property
+    def operator_times(self) -> np.ndarray:
+        """This episode's sampled operator durations, float32 ``(I, T)`` minutes (hidden from the
+        policy; NaN where the operator cannot do a task)."""
+        if self._op_times is None:
+            raise RuntimeError("operator_times: call reset() first")
+        return self._op_times.copy()
+
+    # ------------------------------------------------------------------ dynamics
+    def _clear_busy_obs(self) -> None:
+        obs = self._obs
+        for a, key in ((COBOT, "cobot_busy"), (OPERATOR, "operator_busy")):
+            obs[self.obs_layout[key]] = 0.0
+            obs[self._busy_none[a]] = 1.0
+
+    def _new_folder(self) -> None:
+        """Clear the per-folder state: nothing done, every unconstrained task available."""
+        for sl in self._done_slices:
+            self._obs[sl] = 0.0
+        self._agent_mask[:] = self._agent_mask0
+        self._n_can[:] = self._n_can0  # in place: _advance holds a reference
+        self._n_done = 0
+        if self._has_precedence:
+            self._n_pred[:] = self._n_pred0
+
+    def _advance(self) -> None:
+        """Run events (completions, folder ends) until a decision is due or the episode ends."""
+        busy, busy_end, n_can = self._busy, self._busy_end, self._n_can
+        while True:
+            can_c = busy[COBOT] < 0 and n_can[COBOT] > 0
+            self._agent = COBOT if can_c else OPERATOR
+            if can_c or self._terminated or self._at_boundary or (
+                    busy[OPERATOR] < 0 and n_can[OPERATOR] > 0):
+                break
+            e_c, e_o = busy_end
+            t_next = e_c if e_c <= e_o else e_o
+            if t_next == _INF:
+                raise RuntimeError("FolderAssemblyEnv: no task in progress and none available "
+                                   "(infeasible assembly?)")
+            self._clock = t_next
+            if busy[COBOT] >= 0 and e_c == t_next:
+                self._complete(COBOT)
+            if busy[OPERATOR] >= 0 and e_o == t_next:
+                self._complete(OPERATOR)
+            if self._n_done == self.T:
+                self._end_folder()
+        self._rest_ok = self._terminated or (
+            self._rest_on and self._at_boundary and self._consecutive_rests < self._max_rests)
+
+    def _complete(self, a: int) -> None:
+        k = self._busy[a]
+        obs = self._obs
+        obs[self._done_pos[a][k]] = 1.0
+        obs[self._busy_pos[a][k]] = 0.0
+        obs[self._busy_none[a]] = 1.0
+        self._busy[a] = -1
+        self._busy_end[a] = _INF
+        self._n_done += 1
+        if self._has_precedence:
+            n_pred, rows, n_can = self._n_pred, self._mask_rows, self._n_can
+            for s in self._succ[k]:
+                n_pred[s] -= 1
+                if n_pred[s] == 0:
+                    for b in self._agents_of[s]:
+                        rows[b][s + 1] = True
+                        n_can[b] += 1
+
+    def _end_folder(self) -> None:
+        it = self._iter
+        self._iteration_times[it] = self._clock - self._iter_start
+        self._iteration_stress[it] = self._stress
+        if it == self.iterations - 1:
+            self._terminated = True
+            return
+        self._iter = it + 1
+        self._op_row = self._op_times[it + 1]
+        self._new_folder()
+        self._consecutive_rests = 0
+        self._iter_start = self._clock  # set again at the first assignment after rests
+        if self._rest_on:
+            self._at_boundary = True
+
+    def _check_action(self, action: Any) -> int:
+        if self._op_times is None:
+            raise gym.error.ResetNeeded("FolderAssemblyEnv.step: call reset() before step()")
+        if isinstance(action, (bool, np.bool_)):
+            raise TypeError("FolderAssemblyEnv.step: action must be an integer (task index + 1, "
+                            f"0 = rest), got {action!r}")
+        try:
+            a = operator.index(action)
+        except TypeError:
+            arr = np.asarray(action)
+            if arr.size != 1 or arr.dtype.kind not in "iu":
+                raise TypeError("FolderAssemblyEnv.step: action must be an integer (task index "
+                                f"+ 1, 0 = rest), got {action!r}") from None
+            a = int(arr.reshape(()))
+        if a == 0:
+            ok = self._rest_ok
+        else:
+            ok = 0 < a < self.A and self._mask_rows[self._agent][a]
+        if ok:
+            return a
+        if self._terminated:
+            raise ValueError(f"FolderAssemblyEnv.step: the episode has terminated and got action "
+                             f"{a}; a terminated episode only takes the placeholder action 0 (a "
+                             "no-op); call reset() to start a new episode")
+        if self.invalid_action == "resample":
+            valid = np.flatnonzero(self.action_masks())
+            return int(valid[self.np_random.integers(valid.size)])
+        valid = np.flatnonzero(self.action_masks()).tolist()
+        agent = ("cobot", "operator")[self._agent]
+        raise ValueError(f"FolderAssemblyEnv.step: action {a} is not allowed by the action mask "
+                         f"for the {agent} (0 = rest, k = task index k-1); valid actions: {valid}")
+
+    # ------------------------------------------------------------------ outputs
+    def _observation(self) -> np.ndarray:
+        obs = self._obs
+        obs[self._stress_pos] = self._stress
+        ap = self._agent_pos
+        obs[ap] = 1.0 - self._agent
+        obs[ap + 1] = self._agent
+        if self._extended:
+            clock, busy, start = self._clock, self._busy, self._busy_start
+            e = self._elapsed_pos
+            obs[e] = clock - start[COBOT] if busy[COBOT] >= 0 else _ZERO
+            obs[e + 1] = clock - start[OPERATOR] if busy[OPERATOR] >= 0 else _ZERO
+            obs[self._iter_clock_pos] = clock - self._iter_start
+            obs[self._iter_index_pos] = _F32(self._iter) / self.iterations
+            obs[self._boundary_pos] = self._at_boundary
+        return obs.copy()
+
+    def _info(self) -> dict[str, Any]:
+        return {"action_mask": self.action_masks()}
+
+
+def register_envs() -> None:
+    """Register ``"hrc_torchrl/FolderAssembly-v0"`` with Gymnasium (idempotent)."""
+    if ENV_ID not in gym.registry:
+        gym.register(ENV_ID, entry_point="hrc_torchrl.sim.gym_env:FolderAssemblyEnv")

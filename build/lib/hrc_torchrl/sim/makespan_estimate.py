@@ -1,0 +1,135 @@
+"""Certainty-equivalent makespan estimates from the env state, for reward shaping and dispatching.
+
+:class:`MakespanPotential` estimates, for every env of a batch, how many minutes of the episode
+are left if every remaining operator task takes its *expected* duration and the remaining common
+tasks are split optimally between the agents (a load-balance estimate: precedence is ignored).
+It reads only state a real controller has (done / in-progress tasks, start times, the clock) and
+the operator's expected durations, never the sampled ones.
+
+Used as the potential Φ(s) = -(estimated minutes left) of potential-based reward shaping
+(Ng, Harada & Russell, 1999): the env adds Φ(s') - Φ(s) to every reward (``reward.shaping=
+makespan``). With γ = 1, Φ(terminal) = 0 and one fixed initial state, the shaped return of *any*
+policy is its unshaped return minus the constant Φ(s_0), so the ranking of policies, and the
+optimal policy, are unchanged; only the learning signal is denser (the one-step shaped reward of
+an action is already its effect on the estimated makespan).
+
+:meth:`MakespanPotential.candidate_left` is the same estimate after each candidate assignment:
+the ``dispatch`` baseline's rule (take the least), and the ``obs_mode="planning"`` features.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+
+import torch
+
+from hrc_torchrl.problem.assembly import COBOT, OPERATOR
+
+
+def split_masks(k: int, device: torch.device | str = "cpu") -> torch.Tensor:
+    """Every subset of ``k`` items as a 0/1 float64 matrix ``[2^k, k]`` (row m = bits of m)."""
+    m = torch.arange(1 << k, device=device)
+    return ((m.unsqueeze(-1) >> torch.arange(k, device=device)) & 1).double()
+
+
+def tie_break_rank(durations: torch.Tensor, exclusive: torch.Tensor) -> torch.Tensor:
+    """The dispatching rules' tie-break ``[2, T]`` (per deciding agent, per task): 2 for a task
+    only one agent may do, plus the agent's (expected) duration ``durations [2, T]`` over the
+    longest of either agent (in [0, 1]). Larger first: exclusive tasks, then the longest.
+    ``exclusive [T]`` is 0/1; the result has ``durations``' dtype."""
+    return 2.0 * exclusive + durations / durations.max().clamp(min=1e-9)
+
+
+class MakespanPotential:
+    """Estimated minutes left ``[N]`` (float64) of the episode of each env of ``env``.
+
+    With ``c`` the cobot's times, ``mu`` the operator's expected times, ``F`` each agent's
+    expected free time (the cobot's exact, from its fixed times; the operator's
+    ``max(start + mu, now)`` for its task in progress), ``L`` its remaining exclusive work and
+    ``R`` the unstarted common tasks of the current iteration::
+
+        left(s) = min over S ⊆ R of max(F_c + L_c + sum_{R \\ S} c,  F_o + L_o + sum_S mu) - now
+                  + (iterations still to start) * C
+
+    where ``C`` = ``left`` of a fresh iteration (nothing done, both agents free). ``left`` is 0
+    exactly at termination. Cost: ``[N, 2^k]`` for ``k`` common tasks (``max_common`` caps k).
+    """
+
+    def __init__(self, env, operator_means: Sequence[float], max_common: int = 12):
+        T = env.T
+        if len(operator_means) != T:
+            raise ValueError(f"MakespanPotential: operator_means has {len(operator_means)} "
+                             f"entries, the assembly {T} tasks")
+        dev = env.device
+        self.env = env
+        self.cob = env.cobot_time.double()  # [T], 0 where the cobot cannot work
+        mu = torch.tensor(list(operator_means), dtype=torch.float64, device=dev)
+        self.mu = torch.nan_to_num(mu, nan=0.0)  # [T], 0 where the operator cannot work
+        feas = env.feasible  # [2, T]
+        common = feas[COBOT] & feas[OPERATOR]
+        self.excl_c = (feas[COBOT] & ~common).double() * self.cob  # [T]
+        self.excl_o = (feas[OPERATOR] & ~common).double() * self.mu  # [T]
+        self.common_idx = common.nonzero().squeeze(-1)
+        k = self.common_idx.numel()
+        if k > max_common:
+            raise ValueError(f"MakespanPotential: {k} common tasks exceed max_common={max_common} "
+                             f"(2^k splits are enumerated)")
+        self.bits = split_masks(k, dev)  # [2^k, k]
+        self._not_self = 1.0 - torch.eye(T, dtype=torch.float64, device=dev)[:, self.common_idx]
+        all_common = torch.ones(1, k, dtype=torch.float64, device=dev)
+        fresh = self._best_split(self.excl_c.sum().view(1), self.excl_o.sum().view(1), all_common)
+        self.fresh_iteration = float(fresh)  # C, minutes
+
+    def _best_split(self, load_c: torch.Tensor, load_o: torch.Tensor,
+                    common_left: torch.Tensor) -> torch.Tensor:
+        """min over splits S of the common tasks still to do (``common_left [*B, k]``, 0/1) of
+        max(load_c + their cobot times outside S, load_o + their operator times in S): ``[*B]``."""
+        c_w = common_left * self.cob[self.common_idx]
+        o_w = common_left * self.mu[self.common_idx]
+        cob_sum = c_w.sum(-1, keepdim=True) - c_w @ self.bits.T  # [*B, 2^k]
+        op_sum = o_w @ self.bits.T
+        return torch.maximum(load_c.unsqueeze(-1) + cob_sum,
+                             load_o.unsqueeze(-1) + op_sum).min(-1).values
+
+    def free_times(self) -> tuple[torch.Tensor, torch.Tensor]:
+        """Expected free times ``[N]`` (minutes, float64) of the cobot and the operator."""
+        env = self.env
+        t = env.clock.double()
+        bc, bo = env.busy[:, COBOT], env.busy[:, OPERATOR]
+        fc = torch.where(bc >= 0, env.busy_start[:, COBOT].double() + self.cob[bc.clamp(min=0)], t)
+        fo = torch.where(bo >= 0, torch.maximum(env.busy_start[:, OPERATOR].double()
+                                                + self.mu[bo.clamp(min=0)], t), t)
+        return fc, fo
+
+    def __call__(self) -> torch.Tensor:
+        env = self.env
+        fc, fo = self.free_times()
+        rem = (~env.done & ~env.in_progress).double()  # [N, T] unstarted tasks
+        end = self._best_split(fc + rem @ self.excl_c, fo + rem @ self.excl_o,
+                               rem[:, self.common_idx])
+        left = end - env.clock.double()
+        to_start = (env.iterations - 1 - env.iter_index).double()
+        return torch.where(env.terminated, torch.zeros_like(left),
+                           left + to_start * self.fresh_iteration)
+
+    def candidate_left(self, agent: torch.Tensor) -> torch.Tensor:
+        """Estimated minutes left ``[N, T]`` (float64) if ``agent [N]`` (idle, being decided for)
+        starts task ``j`` now, for every ``j`` (meaningful where the assignment is valid).
+
+        The deciding agent's free time becomes ``now + d_j`` (its own duration of ``j``: the
+        cobot's time or the operator's expectation); ``j`` leaves the remaining work (exclusive
+        or common) and the rest is split as in :meth:`__call__`."""
+        env = self.env
+        N = env.num_envs
+        t = env.clock.double().view(N, 1)
+        fc, fo = self.free_times()
+        rem = (~env.done & ~env.in_progress).double()  # [N, T]
+        lc, lo = (rem @ self.excl_c).view(N, 1), (rem @ self.excl_o).view(N, 1)
+        is_cobot = (agent == COBOT).view(N, 1)
+        # each agent's committed end after assigning j: [N, T]
+        commit_c = torch.where(is_cobot, t + self.cob - self.excl_c + lc, fc.view(N, 1) + lc)
+        commit_o = torch.where(is_cobot, fo.view(N, 1) + lo, t + self.mu - self.excl_o + lo)
+        rc = rem[:, self.common_idx].unsqueeze(1) * self._not_self  # [N, T(j), k] left after j
+        end = self._best_split(commit_c, commit_o, rc)
+        to_start = (env.iterations - 1 - env.iter_index).double().view(N, 1)
+        return end - t + to_start * self.fresh_iteration
