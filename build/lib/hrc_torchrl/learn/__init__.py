@@ -1,1 +1,0 @@
-"""Learners: Double DQN components, checkpoints, evaluation rollouts."""
