@@ -364,3 +364,16 @@ def test_reward_threshold_follows_the_stress_threshold() -> None:
     assert env.reward_cfg.kind == "task_duration"
     assert (env.stress_cfg.rest_mode, env.stress_cfg.source) == ("subtract", "both")
     assert make_env("low_variance", reward="stress").reward_cfg.threshold == 0.6
+
+
+def test_file_errors_keep_the_file_name_apart_from_the_key(tmp_path) -> None:
+    """``<file>: tasks[id=1].cobot_time: ...``, not ``<file>.tasks[...]`` (the key of a config)."""
+    path = tmp_path / "bad_prec.yaml"
+    path.write_text("tasks:\n  - {id: 1, agents: [cobot], cobot_time: 0.5}\n"
+                    "precedence: [[1, 9]]\n")
+    with pytest.raises(AssemblyError) as info:
+        Assembly.from_yaml(path)
+    assert str(info.value).startswith(f"{path}: precedence[0]"), str(info.value)
+    with pytest.raises(AssemblyError) as info:
+        Assembly.from_dict({"tasks": [{"id": 1, "agents": ["cobot"], "cobot_time": -1}]})
+    assert str(info.value).startswith("assembly.tasks[id=1].cobot_time: "), str(info.value)

@@ -96,10 +96,16 @@ FIELD_RE = (r"(?P<path>\.(name|measured_sd_default|tasks|precedence)(\[(\d+|id=\
             r"(\.(id|agents|cobot_time|operator_mean|operator_sd|operator_n))?)?: ")
 
 
-def assert_names_field(msg: str, source: str = "assembly") -> None:
-    """The message starts with the path of the bad field (``assembly.tasks[id=3].cobot_time: ``);
+def assert_names_field(msg: str, source: str = "assembly", in_file: bool = False) -> None:
+    """The message starts with the path of the bad field (``assembly.tasks[id=3].cobot_time: ``;
+    from a file: ``<file>: tasks[id=3].cobot_time: ``, the file name kept apart from the key);
     a bare ``assembly: `` / ``assembly.tasks[k]: `` only for a wrong container or unknown keys."""
     assert len(msg) < 2000, f"unbounded message ({len(msg)} chars)"
+    if in_file:
+        assert not msg.startswith(f"{source}."), f"the file name runs into the key: {msg!r}"
+        rest = msg[len(source) + 2:] if msg.startswith(f"{source}: ") else ""
+        if re.match(r"(name|measured_sd_default|tasks|precedence)\b", rest):
+            msg = f"{source}.{rest}"  # compare the key path as for a config source
     m = re.match(re.escape(source) + FIELD_RE, msg)
     assert m, f"the message does not start with the field's path: {msg!r}"
     path = m.group("path") or ""
@@ -318,7 +324,7 @@ def test_fuzzed_yaml_is_valid_or_fails_naming_the_file_and_field(raw: bytes, see
                     assert repr(str(path)) in msg, msg
                     assert len(msg) < 2000
                 else:
-                    assert_names_field(msg, source=str(path))
+                    assert_names_field(msg, source=str(path), in_file=True)
                 return
             event("valid assembly: env stepped")
             assert_env_runs(asm, "gaussian", seed)

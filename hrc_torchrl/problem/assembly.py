@@ -158,12 +158,16 @@ class Assembly:
             # ValueError (month 13, 5000-digit ints), RecursionError (deep nesting), ...
             raise AssemblyError(f"assembly file {str(path)!r} is not valid YAML: "
                                 f"{_yaml_problem(exc)}") from None
-        return cls.from_dict(data, source=str(path))
+        return cls.from_dict(data, source=str(path), in_file=True)
 
     @classmethod
-    def from_dict(cls, data: Any, source: str = "assembly") -> Assembly:
-        """Validate a plain mapping (as loaded from YAML or an OmegaConf container)."""
+    def from_dict(cls, data: Any, source: str = "assembly", in_file: bool = False) -> Assembly:
+        """Validate a plain mapping (as loaded from YAML or an OmegaConf container).
+
+        Errors name the bad field as ``<source>.tasks[id=3].cobot_time`` (a config key), or as
+        ``<file>: tasks[id=3].cobot_time`` when ``in_file`` (``source`` is then a file path)."""
         err = AssemblyError
+        field = f"{source}: " if in_file else f"{source}."
         if not isinstance(data, Mapping):
             raise err(f"{source}: expected a mapping with a 'tasks' list, got {type(data).__name__}")
         unknown = set(data) - {"name", "tasks", "precedence", "measured_sd_default"}
@@ -172,21 +176,21 @@ class Assembly:
                       "precedence, measured_sd_default")
         name = data.get("name", "assembly")
         if not isinstance(name, str):
-            raise err(f"{source}.name: expected a string, got {short_repr(name)}")
-        sd_default = check_minutes(f"{source}.measured_sd_default",
+            raise err(f"{field}name: expected a string, got {short_repr(name)}")
+        sd_default = check_minutes(f"{field}measured_sd_default",
                                    data.get("measured_sd_default", 0.1), allow_zero=True, error=err)
         raw_tasks = data.get("tasks")
         if not isinstance(raw_tasks, Sequence) or isinstance(raw_tasks, (str, bytes)):
-            raise err(f"{source}.tasks: expected a non-empty list of tasks, got "
+            raise err(f"{field}tasks: expected a non-empty list of tasks, got "
                       f"{short_repr(raw_tasks)}")
         if len(raw_tasks) == 0:
-            raise err(f"{source}.tasks: expected a non-empty list of tasks, got an empty list")
+            raise err(f"{field}tasks: expected a non-empty list of tasks, got an empty list")
 
         tasks: list[Task] = []
         seen: set[int] = set()
         allowed_keys = {"id", "agents", "cobot_time", "operator_mean", "operator_sd", "operator_n"}
         for k, rt in enumerate(raw_tasks):
-            where = f"{source}.tasks[{k}]"
+            where = f"{field}tasks[{k}]"
             if not isinstance(rt, Mapping):
                 raise err(f"{where}: expected a mapping, got {short_repr(rt)}")
             extra = set(rt) - allowed_keys
@@ -199,7 +203,7 @@ class Assembly:
             if tid in seen:
                 raise err(f"{where}.id: duplicate task id {tid}")
             seen.add(tid)
-            where = f"{source}.tasks[id={tid}]"
+            where = f"{field}tasks[id={tid}]"
             agents = rt.get("agents")
             if (not isinstance(agents, Sequence) or isinstance(agents, (str, bytes))
                     or any(a not in AGENT_NAMES for a in agents)):
@@ -242,11 +246,11 @@ class Assembly:
 
         raw_prec = data.get("precedence") or []
         if not isinstance(raw_prec, Sequence) or isinstance(raw_prec, (str, bytes)):
-            raise err(f"{source}.precedence: expected a list of [before, after] pairs, "
+            raise err(f"{field}precedence: expected a list of [before, after] pairs, "
                       f"got {short_repr(raw_prec)}")
         prec: list[tuple[int, int]] = []
         for k, pair in enumerate(raw_prec):
-            where = f"{source}.precedence[{k}]"
+            where = f"{field}precedence[{k}]"
             if (not isinstance(pair, Sequence) or isinstance(pair, (str, bytes)) or len(pair) != 2):
                 raise err(f"{where}: expected a [before, after] pair, got {short_repr(pair)}")
             a, b = pair
@@ -261,7 +265,7 @@ class Assembly:
         cycle = _find_cycle(len(tasks), prec)
         if cycle:
             ids = " -> ".join(str(tasks[i].id) for i in cycle)
-            raise err(f"{source}.precedence: precedence cycle {ids}")
+            raise err(f"{field}precedence: precedence cycle {ids}")
         return cls(name=name, tasks=tuple(tasks), precedence=tuple(sorted(set(prec))),
                    measured_sd_default=sd_default)
 
