@@ -13,8 +13,10 @@ Steps (each one a command whose outputs stay under ``--work``):
 4. ``hrc_torchrl.evaluate`` of every trained policy against every applicable baseline on the
    same evaluation folders (common random numbers, ``eval_seed`` disjoint from training seeds),
    and, with two or more seeds, of the tuned policies' seed ensemble (greedy on their mean Q);
-5. the report: tables, the paper's claims answered with these numbers (the criteria are stated
-   next to each verdict), and figures copied to ``<out>/figures``.
+5. the report: tables, the paper's claims answered with these numbers, and figures copied to
+   ``<out>/figures``. Each claim is first computed as a :class:`Verdict` (claim, criterion, the
+   numbers per seed, each part of the criterion, whether it holds) by a pure function of the
+   evaluation results, then rendered to markdown with its criterion next to it.
 """
 
 from __future__ import annotations
@@ -26,6 +28,8 @@ import shutil
 import subprocess
 import sys
 import time
+from collections.abc import Callable, Mapping, Sequence
+from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
@@ -113,93 +117,233 @@ def paired_vs(result: dict, name: str, base: str) -> dict:
                              np.array([times[base][e] for e in eps]), seed=0)
 
 
-def _delta(stats: dict, name: str) -> tuple[float, float, float]:
-    d = stats[name]["vs_static"]
-    return float(d["mean"]), float(d["ci_low"]), float(d["ci_high"])
+# ----------------------------------------------------------------------------- verdicts (data)
+@dataclass(frozen=True)
+class Interval:
+    """A mean paired difference ``x − baseline`` of total time over the same folders (minutes;
+    negative = ``x`` is faster) with the bounds of its 95% bootstrap CI."""
+
+    mean: float
+    ci_low: float
+    ci_high: float
+
+    @classmethod
+    def of(cls, d: Mapping) -> Interval:
+        """From a ``paired_difference`` dict (``vs_static`` of results.json, or :func:`paired_vs`)."""
+        return cls(float(d["mean"]), float(d["ci_low"]), float(d["ci_high"]))
+
+    def md(self, unit: str = "") -> str:
+        return f"{self.mean:+.3f}{unit} [{self.ci_low:+.3f}, {self.ci_high:+.3f}]"
 
 
-def claims_text(evals: dict[str, list[dict]]) -> list[str]:
-    out = ["## The paper's claims, answered with these numbers", ""]
+@dataclass(frozen=True)
+class Verdict:
+    """One claim answered with the evaluation's numbers; the report renders it last.
 
-    def deltas(scen):
-        return [_delta(r["stats"], "rl") for r in evals[scen]]
+    - ``claim``: ``"1"``–``"4"`` (the paper's claims), ``"dispatch"`` (RL vs the online
+      ``dispatch`` rule, beyond the paper) or ``"target"`` (the tuned policies' quality target
+      against ``baseline``);
+    - ``statement``, ``criterion``: the claim and the test it is held to, in words;
+    - ``numbers``: named tuples with one entry per evaluation (per seed, in seed order), in
+      minutes unless named otherwise (``pct``: % of static's mean; ``share_*``: fraction of
+      decision steps; ``return_*``: eq. 3 return); the one scalar is claim 1's
+      ``static_mean``, static's mean total time averaged over seeds;
+    - ``components``: each part of the criterion (it holds on every seed or not);
+    - ``holds``: whether the statement is true: every component for claims 1–4 and the target,
+      ``rl_better`` for ``"dispatch"`` (whose components are the two one-sided outcomes).
+    """
 
+    claim: str
+    scenario: str
+    baseline: str
+    statement: str
+    criterion: str
+    numbers: Mapping[str, tuple | float]
+    components: Mapping[str, bool]
+    holds: bool
+
+
+def _rl_vs_static(rows: Sequence[Mapping]) -> tuple[Interval, ...]:
+    return tuple(Interval.of(r["stats"]["rl"]["vs_static"]) for r in rows)
+
+
+def similar_verdict(rows: Sequence[Mapping]) -> Verdict:
+    """Claim 1 on ``low_variance`` (``rows``: one evaluation per seed): RL ≈ static."""
+    static = float(np.mean([_tt(r["stats"], "static") for r in rows]))
+    ds = _rl_vs_static(rows)
+    pct = tuple(100 * d.mean / static for d in ds)
+    similar = all(abs(p) < SIMILAR_PCT for p in pct)
+    return Verdict(
+        "1", "low_variance", "static", "Low variance: RL ≈ static.",
+        f"the mean paired difference RL − static is within ±{SIMILAR_PCT:.0f}% of static's "
+        "mean, for every seed.",
+        {"delta": ds, "pct": pct, "static_mean": static}, {"similar": similar}, similar)
+
+
+def beats_static_verdict(claim: str, scenario: str, rows: Sequence[Mapping]) -> Verdict:
+    """Claims 2 (``high_variance``) and 3 (``bimodal``): RL beats static, with fewer outliers."""
+    ds = _rl_vs_static(rows)
+    out_rl = tuple(int(r["stats"]["rl"]["total_time"]["outliers"]) for r in rows)
+    out_st = tuple(int(r["stats"]["static"]["total_time"]["outliers"]) for r in rows)
+    beats = all(d.ci_high < 0 for d in ds)
+    fewer = all(a < b for a, b in zip(out_rl, out_st, strict=True))
+    return Verdict(
+        claim, scenario, "static", f"{scenario}: RL beats static, with far fewer outliers.",
+        "the 95% bootstrap CI of the paired difference lies below 0 for every seed, and RL has "
+        "fewer box-plot outliers (1.5·IQR) than static.",
+        {"delta": ds, "outliers_rl": out_rl, "outliers_static": out_st},
+        {"beats": beats, "fewer_outliers": fewer}, beats and fewer)
+
+
+def dispatch_verdict(scenario: str, deltas: Sequence[Interval]) -> Verdict:
+    """Beyond the paper: RL vs the online ``dispatch`` rule, from the paired RL − dispatch
+    differences per seed (:func:`paired_vs`)."""
+    ds = tuple(deltas)
+    rl_better = all(d.ci_high < 0 for d in ds)
+    dispatch_better = all(d.ci_low > 0 for d in ds)
+    return Verdict(
+        "dispatch", scenario, "dispatch", f"{scenario}: RL vs the online `dispatch` rule.",
+        "RL is better if the 95% CI of the paired difference RL − dispatch lies below 0 on "
+        "every seed, dispatch is better if it lies above 0 on every seed; otherwise no clear "
+        "winner.",
+        {"delta": ds}, {"rl_better": rl_better, "dispatch_better": dispatch_better}, rl_better)
+
+
+def stress_verdict(rows: Sequence[Mapping]) -> Verdict:
+    """Claim 4 on ``stress``: RL keeps stress below Λ* at the cost of longer folders than
+    ``static_rest``."""
+    def per_seed(name: str, metric: str, key: str) -> tuple[float, ...]:
+        return tuple(float(r["stats"][name][metric][key]) for r in rows)
+
+    def median_folder_time(name: str) -> tuple[float, ...]:
+        return tuple(float(np.median(r["stats"][name]["iteration_time"]["median"]))
+                     for r in rows)
+
+    n = {"share_rl": per_seed("rl", "steps_above_threshold", "share"),
+         "share_static_rest": per_seed("static_rest", "steps_above_threshold", "share"),
+         "folder_time_rl": median_folder_time("rl"),
+         "folder_time_static_rest": median_folder_time("static_rest"),
+         "return_rl": per_seed("rl", "return", "mean"),
+         "return_static_rest": per_seed("static_rest", "return", "mean")}
+    below = all(a < b for a, b in zip(n["share_rl"], n["share_static_rest"], strict=True))
+    longer = all(a > b for a, b in zip(n["folder_time_rl"], n["folder_time_static_rest"],
+                                       strict=True))
+    return Verdict(
+        "4", "stress", "static_rest", "Stress: RL keeps stress below Λ* at the cost of a longer "
+        "time per folder than static_rest.",
+        "RL's share of decision steps with Λ ≥ Λ* is below static_rest's, and RL's median "
+        "per-folder time is above static_rest's.",
+        n, {"less_stress": below, "longer_folders": longer}, below and longer)
+
+
+def target_verdict(scenario: str, rows: Sequence[Mapping], base: str,
+                   deltas: Sequence[Interval]) -> Verdict:
+    """The tuned quality target against ``base`` over ``rows`` (evaluations of one policy each)
+    with the paired RL − ``base`` differences of each row (:func:`paired_vs`)."""
+    ds = tuple(deltas)
+    p95_rl = tuple(_tt(r["stats"], "rl", "p95") for r in rows)
+    p95_base = tuple(_tt(r["stats"], base, "p95") for r in rows)
+    mean_ok = all(d.ci_high < 0 for d in ds)
+    p95_ok = all(a < b for a, b in zip(p95_rl, p95_base, strict=True))
+    return Verdict(
+        "target", scenario, base, f"Tuned RL beats {base}.",
+        f"the paired 95% CI of RL − {base} lies below 0, and RL's p95 is below {base}'s, on "
+        "every row.",
+        {"delta": ds, "p95_rl": p95_rl, "p95_baseline": p95_base},
+        {"beats_mean": mean_ok, "beats_p95": p95_ok}, mean_ok and p95_ok)
+
+
+PairedFn = Callable[[Mapping, str, str], Mapping]
+
+
+def paper_verdicts(evals: Mapping[str, Sequence[Mapping]],
+                   paired: PairedFn = paired_vs) -> list[Verdict]:
+    """The paper's claims (and RL vs ``dispatch``) on every scenario of ``evals`` (scenario →
+    one evaluation per seed), in report order; ``paired(result, name, base)`` gives the paired
+    difference over that evaluation's folders (read from its episodes.csv by default)."""
+    out = []
     if "low_variance" in evals:
-        static = np.mean([_tt(r["stats"], "static") for r in evals["low_variance"]])
-        ds = deltas("low_variance")
-        pct = [100 * d[0] / static for d in ds]
-        holds = all(abs(p) < SIMILAR_PCT for p in pct)
-        out += [f"**(1) Low variance: RL ≈ static.** Criterion: the mean paired difference RL − "
-                f"static is within ±{SIMILAR_PCT:.0f}% of static's mean, for every seed. Per seed: "
-                + "; ".join(f"{d[0]:+.3f} min [{d[1]:+.3f}, {d[2]:+.3f}] ({p:+.2f}%)"
-                            for d, p in zip(ds, pct, strict=True))
-                + f". **{'Holds' if holds else 'Does not hold'}.**", ""]
-    for k, scen in ((2, "high_variance"), (3, "bimodal")):
-        if scen not in evals:
-            continue
-        ds = deltas(scen)
-        beats = all(d[2] < 0 for d in ds)
-        out_rl = [r["stats"]["rl"]["total_time"]["outliers"] for r in evals[scen]]
-        out_st = [r["stats"]["static"]["total_time"]["outliers"] for r in evals[scen]]
-        fewer = all(a < b for a, b in zip(out_rl, out_st, strict=True))
-        out += [f"**({k}) {scen}: RL beats static, with far fewer outliers.** Criterion: the 95% "
-                "bootstrap CI of the paired difference lies below 0 for every seed, and RL has "
-                "fewer box-plot outliers (1.5·IQR) than static. Per seed Δ: "
-                + "; ".join(f"{d[0]:+.3f} [{d[1]:+.3f}, {d[2]:+.3f}]" for d in ds)
-                + f"; outliers RL {out_rl} vs static {out_st}. Beats static: "
-                f"**{'yes' if beats else 'no'}**; fewer outliers: **{'yes' if fewer else 'no'}**.",
-                ""]
+        out.append(similar_verdict(evals["low_variance"]))
+    for claim, scen in (("2", "high_variance"), ("3", "bimodal")):
+        if scen in evals:
+            out.append(beats_static_verdict(claim, scen, evals[scen]))
     for scen in ("high_variance", "bimodal"):
-        if scen not in evals or "dispatch" not in evals[scen][0]["stats"]:
-            continue
-        ds = [paired_vs(r, "rl", "dispatch") for r in evals[scen]]
-        verdict = ("RL is better" if all(d["ci_high"] < 0 for d in ds) else
-                   "dispatch is better" if all(d["ci_low"] > 0 for d in ds) else "no clear winner")
-        out += [f"**(beyond the paper) {scen}: RL vs the online `dispatch` rule.** Paired RL − "
-                "dispatch per seed: " + "; ".join(
-                    f"{d['mean']:+.3f} [{d['ci_low']:+.3f}, {d['ci_high']:+.3f}]" for d in ds)
-                + f". **{verdict}** (95% CI on every seed).", ""]
+        if scen in evals and "dispatch" in evals[scen][0]["stats"]:
+            out.append(dispatch_verdict(scen, [Interval.of(paired(r, "rl", "dispatch"))
+                                               for r in evals[scen]]))
     if "stress" in evals:
-        rows = evals["stress"]
-        sh_rl = [r["stats"]["rl"]["steps_above_threshold"]["share"] for r in rows]
-        sh_sr = [r["stats"]["static_rest"]["steps_above_threshold"]["share"] for r in rows]
-        it_rl = [float(np.median(r["stats"]["rl"]["iteration_time"]["median"])) for r in rows]
-        it_sr = [float(np.median(r["stats"]["static_rest"]["iteration_time"]["median"]))
-                 for r in rows]
-        ret_rl = [r["stats"]["rl"]["return"]["mean"] for r in rows]
-        ret_sr = [r["stats"]["static_rest"]["return"]["mean"] for r in rows]
-        below = all(a < b for a, b in zip(sh_rl, sh_sr, strict=True))
-        longer = all(a > b for a, b in zip(it_rl, it_sr, strict=True))
-        out += ["**(4) Stress: RL keeps stress below Λ* at the cost of a longer time per folder "
-                "than static_rest.** Criterion: RL's share of decision steps with Λ ≥ Λ* is below "
-                "static_rest's, and RL's median per-folder time is above static_rest's. Per seed: "
-                "share above Λ* RL " + ", ".join(f"{x:.1%}" for x in sh_rl) + " vs static_rest "
-                + ", ".join(f"{x:.1%}" for x in sh_sr) + "; median folder time RL "
-                + ", ".join(f"{x:.3f}" for x in it_rl) + " vs static_rest "
-                + ", ".join(f"{x:.3f}" for x in it_sr) + " min; return (eq. 3) RL "
-                + ", ".join(f"{x:.1f}" for x in ret_rl) + " vs static_rest "
-                + ", ".join(f"{x:.1f}" for x in ret_sr)
-                + f". Less stress: **{'yes' if below else 'no'}**; longer folders: "
-                f"**{'yes' if longer else 'no'}**.", ""]
+        out.append(stress_verdict(evals["stress"]))
     return out
 
 
-def _target_line(rows: list[dict], base: str, head: str = "- ", per: str = "per seed ") -> str:
-    """The quality target against ``base`` over ``rows`` (evaluations of one policy each):
-    paired RL − base [CI] and p95 per row, and whether RL wins on every row."""
-    ds = [paired_vs(r, "rl", base) for r in rows]
-    p95 = [(_tt(r["stats"], "rl", "p95"), _tt(r["stats"], base, "p95")) for r in rows]
-    mean_ok = all(d["ci_high"] < 0 for d in ds)
-    p95_ok = all(a < b for a, b in p95)
-    return (f"{head}vs {base}: paired RL − {base} {per}" + "; ".join(
-                f"{d['mean']:+.3f} [{d['ci_low']:+.3f}, {d['ci_high']:+.3f}]" for d in ds)
-            + f"; p95 RL/{base} " + ", ".join(f"{a:.3f}/{b:.3f}" for a, b in p95)
-            + f". Beats on mean: **{'yes' if mean_ok else 'no'}**; on p95: "
-            f"**{'yes' if p95_ok else 'no'}**.")
+def target_verdicts(scenario: str, rows: Sequence[Mapping],
+                    paired: PairedFn = paired_vs) -> list[Verdict]:
+    """The quality target against each of ``TUNED_BASELINES``, in that order."""
+    return [target_verdict(scenario, rows, base, [Interval.of(paired(r, "rl", base))
+                                                  for r in rows])
+            for base in TUNED_BASELINES]
+
+
+# ----------------------------------------------------------------------------- verdicts (markdown)
+def _yes_no(ok: bool) -> str:
+    return f"**{'yes' if ok else 'no'}**"
+
+
+def _floats(xs, fmt: str) -> str:
+    return ", ".join(format(x, fmt) for x in xs)
+
+
+def verdict_md(v: Verdict) -> str:
+    """One paragraph of the report's claims section."""
+    n, c = v.numbers, v.components
+    head = f"**({v.claim}) {v.statement}** Criterion: {v.criterion}"
+    if v.claim == "1":
+        return (f"{head} Per seed: " + "; ".join(
+                    f"{d.md(' min')} ({p:+.2f}%)" for d, p in zip(n["delta"], n["pct"],
+                                                               strict=True))
+                + f". **{'Holds' if v.holds else 'Does not hold'}.**")
+    if v.claim in ("2", "3"):
+        return (f"{head} Per seed Δ: " + "; ".join(d.md() for d in n["delta"])
+                + f"; outliers RL {list(n['outliers_rl'])} vs static "
+                f"{list(n['outliers_static'])}. Beats static: {_yes_no(c['beats'])}; fewer "
+                f"outliers: {_yes_no(c['fewer_outliers'])}.")
+    if v.claim == "dispatch":
+        outcome = ("RL is better" if c["rl_better"] else
+                   "dispatch is better" if c["dispatch_better"] else "no clear winner")
+        return (f"**(beyond the paper) {v.statement}** Paired RL − dispatch per seed: "
+                + "; ".join(d.md() for d in n["delta"])
+                + f". **{outcome}** (95% CI on every seed).")
+    if v.claim == "4":
+        return (f"{head} Per seed: share above Λ* RL {_floats(n['share_rl'], '.1%')} vs "
+                f"static_rest {_floats(n['share_static_rest'], '.1%')}; median folder time RL "
+                f"{_floats(n['folder_time_rl'], '.3f')} vs static_rest "
+                f"{_floats(n['folder_time_static_rest'], '.3f')} min; return (eq. 3) RL "
+                f"{_floats(n['return_rl'], '.1f')} vs static_rest "
+                f"{_floats(n['return_static_rest'], '.1f')}. Less stress: "
+                f"{_yes_no(c['less_stress'])}; longer folders: {_yes_no(c['longer_folders'])}.")
+    raise ValueError(f"verdict_md: claim {v.claim!r} is not a paper claim; expected one of "
+                     "'1', '2', '3', '4', 'dispatch' (targets: target_md)")
+
+
+def target_md(v: Verdict, head: str = "- ", per: str = "per seed ") -> str:
+    """One line of the tuned section: the quality target against ``v.baseline``."""
+    base, n = v.baseline, v.numbers
+    return (f"{head}vs {base}: paired RL − {base} {per}" + "; ".join(d.md() for d in n["delta"])
+            + f"; p95 RL/{base} " + ", ".join(
+                f"{a:.3f}/{b:.3f}" for a, b in zip(n["p95_rl"], n["p95_baseline"], strict=True))
+            + f". Beats on mean: {_yes_no(v.components['beats_mean'])}; on p95: "
+            f"{_yes_no(v.components['beats_p95'])}.")
+
+
+def claims_text(evals: dict[str, list[dict]], paired: PairedFn = paired_vs) -> list[str]:
+    out = ["## The paper's claims, answered with these numbers", ""]
+    for v in paper_verdicts(evals, paired):
+        out += [verdict_md(v), ""]
+    return out
 
 
 def tuned_text(tuned: dict[str, list[dict]], ensembles: dict[str, dict] | None = None,
-               seeds=()) -> list[str]:
+               seeds=(), paired: PairedFn = paired_vs) -> list[str]:
     """The quality target, answered by the ``+experiment=tuned`` policies (every seed), and by
     their seed ensemble (``ensembles[scenario]``: greedy on the mean Q of all seeds)."""
     out = ["## Tuned RL (beyond the paper): the quality target", "",
@@ -219,7 +363,7 @@ def tuned_text(tuned: dict[str, list[dict]], ensembles: dict[str, dict] | None =
         out += [f"### {scen}", "", rows[0]["table"], "",
                 f"Tuned RL across seeds — mean {_seed_summary(rows, 'rl', 'mean')}; p95 "
                 f"{_seed_summary(rows, 'rl', 'p95')}.", ""]
-        out += [_target_line(rows, base) for base in TUNED_BASELINES]
+        out += [target_md(v) for v in target_verdicts(scen, rows, paired)]
         gaps = [r["stats"]["rl"]["vs_clairvoyant"] for r in rows if "vs_clairvoyant" in
                 r["stats"]["rl"]]
         if gaps:
@@ -231,7 +375,7 @@ def tuned_text(tuned: dict[str, list[dict]], ensembles: dict[str, dict] | None =
                     f"the mean Q-values of seeds {', '.join(map(str, seeds))}, evaluate "
                     f"`checkpoint=[run_a,run_b,...]`): mean {_tt(ens['stats'], 'rl'):.3f}, p95 "
                     f"{_tt(ens['stats'], 'rl', 'p95'):.3f}",
-                    *(_target_line([ens], base, "  - ", per="") for base in TUNED_BASELINES)]
+                    *(target_md(v, "  - ", per="") for v in target_verdicts(scen, [ens], paired))]
         out.append("")
     return out
 
@@ -273,11 +417,9 @@ def write_report(out: Path, work: Path, evals: dict[str, list[dict]],
             for base in ("static_saa", "dispatch", "dispatch_greedy"):
                 if base not in first["stats"]:
                     continue
-                ds = [paired_vs(r, "rl", base) for r in rows]
+                ds = [Interval.of(paired_vs(r, "rl", base)) for r in rows]
                 lines.append(f"- RL − {base}, paired over the same folders, mean [95% bootstrap "
-                             "CI] per seed: " + "; ".join(
-                                 f"{d['mean']:+.3f} [{d['ci_low']:+.3f}, {d['ci_high']:+.3f}]"
-                                 for d in ds))
+                             "CI] per seed: " + "; ".join(d.md() for d in ds))
             if "clairvoyant" in first["stats"]:
                 gaps = [r["stats"]["rl"]["vs_clairvoyant"] for r in rows]
                 lines.append("- RL gap to clairvoyant (per seed): " + ", ".join(
