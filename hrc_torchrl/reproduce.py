@@ -23,6 +23,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import platform
 import shutil
 import subprocess
@@ -43,6 +44,17 @@ TUNED = ["+experiment=tuned"]
 # textbook rule the evaluation issue gives as its example of a dispatching rule
 TUNED_BASELINES = ("static", "static_saa", "dispatch", "dispatch_greedy")
 SIMILAR_PCT = 1.0  # claim 1: "RL ≈ static" means |mean paired difference| < 1% of static's mean
+REPO_ROOT = Path(__file__).resolve().parents[1]  # the checkout that holds the package
+
+
+def report_path(path: Path) -> str:
+    """``path`` as the report names it: relative to the repository root when it lies inside it,
+    else relative to the current directory, so that a report never holds the absolute paths of
+    the machine it was generated on."""
+    path = Path(path).resolve()
+    if path.is_relative_to(REPO_ROOT):
+        return path.relative_to(REPO_ROOT).as_posix()
+    return Path(os.path.relpath(path, Path.cwd())).as_posix()
 
 
 def _run(cmd: list[str], log) -> float:
@@ -395,7 +407,7 @@ def write_report(out: Path, work: Path, evals: dict[str, list[dict]],
              "scheduler from the evaluation seed of `conf/evaluate.yaml` (common random numbers: "
              "every scheduler and every seed's policy sees the same folders)",
              "- wall time: " + ", ".join(f"{k} {v / 60:.1f} min" for k, v in wall.items()),
-             f"- raw outputs: `{work}` (training run dirs with metrics.csv / checkpoints, "
+             f"- raw outputs: `{report_path(work)}` (training run dirs with metrics.csv / checkpoints, "
              "evaluation dirs with results.json / episodes.csv)", "",
              "- training: the defaults of `conf/config.yaml` (docs/model.md Table II: 2×[32, ReLU], lr "
              "1e-3, batch 128, replay 1e5, γ = 1, τ = 1e-3; 6000 episodes in setup 1, 500 in "
