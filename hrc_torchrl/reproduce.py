@@ -9,7 +9,7 @@ Steps (each one a command whose outputs stay under ``--work``):
    ``reward=task_duration`` (the paper's literal eq. 2) and ``reward.shaping=makespan``;
 3. the ``+experiment=tuned`` multirun on the same two scenarios (beyond the paper: extended
    observation + potential-based shaping + 8x the budget, ``conf/experiment/tuned.yaml``), which
-   answers the quality target (RL vs static, static_saa and dispatch on mean and p95);
+   answers the quality target (RL vs ``TUNED_BASELINES`` on mean and p95);
 4. ``hrc_torchrl.evaluate`` of every trained policy against every applicable baseline on the
    same evaluation folders (common random numbers, ``eval_seed`` disjoint from training seeds),
    and, with two or more seeds, of the tuned policies' seed ensemble (greedy on their mean Q);
@@ -40,8 +40,8 @@ ABLATION_SCENARIOS = ("high_variance", "bimodal")
 ABLATIONS = {"obs_extended": ["env.obs_mode=extended"], "reward_task_duration":
              ["reward=task_duration"], "reward_shaping": ["reward.shaping=makespan"]}
 TUNED = ["+experiment=tuned"]
-# the quality target's opponents; `dispatch` is our re-planning rule, `dispatch_greedy` the
-# textbook rule the evaluation issue gives as its example of a dispatching rule
+# the quality target's opponents; `dispatch` re-plans the split of the common tasks at every
+# decision, `dispatch_greedy` is the textbook dispatching rule (exclusive tasks first, longest first)
 TUNED_BASELINES = ("static", "static_saa", "dispatch", "dispatch_greedy")
 SIMILAR_PCT = 1.0  # claim 1: "RL ≈ static" means |mean paired difference| < 1% of static's mean
 REPO_ROOT = Path(__file__).resolve().parents[1]  # the checkout that holds the package
@@ -157,9 +157,10 @@ class Verdict:
       against ``baseline``);
     - ``statement``, ``criterion``: the claim and the test it is held to, in words;
     - ``numbers``: named tuples with one entry per evaluation (per seed, in seed order), in
-      minutes unless named otherwise (``pct``: % of static's mean; ``share_*``: fraction of
-      decision steps; ``return_*``: eq. 3 return); the one scalar is claim 1's
-      ``static_mean``, static's mean total time averaged over seeds;
+      minutes unless named otherwise (``delta``: :class:`Interval` of RL − ``baseline``;
+      ``pct``: % of static's mean; ``outliers_*``: counts; ``share_*``: fraction of decision
+      steps; ``return_*``: eq. 3 return); the one scalar is claim 1's ``static_mean``, static's
+      mean total time averaged over seeds;
     - ``components``: each part of the criterion (it holds on every seed or not);
     - ``holds``: whether the statement is true: every component for claims 1–4 and the target,
       ``rl_better`` for ``"dispatch"`` (whose components are the two one-sided outcomes).
