@@ -41,7 +41,8 @@ ABLATIONS = {"obs_extended": ["env.obs_mode=extended"], "reward_task_duration":
              ["reward=task_duration"], "reward_shaping": ["reward.shaping=makespan"]}
 TUNED = ["+experiment=tuned"]
 # the quality target's opponents; `dispatch` re-plans the split of the common tasks at every
-# decision, `dispatch_greedy` is the textbook dispatching rule (exclusive tasks first, longest first)
+# decision, `dispatch_greedy` is the textbook dispatching rule (exclusive tasks first, longest
+# first)
 TUNED_BASELINES = ("static", "static_saa", "dispatch", "dispatch_greedy")
 SIMILAR_PCT = 1.0  # claim 1: "RL ≈ static" means |mean paired difference| < 1% of static's mean
 REPO_ROOT = Path(__file__).resolve().parents[1]  # the checkout that holds the package
@@ -141,7 +142,7 @@ class Interval:
 
     @classmethod
     def of(cls, d: Mapping) -> Interval:
-        """From a ``paired_difference`` dict (``vs_static`` of results.json, or :func:`paired_vs`)."""
+        """From a ``paired_difference`` dict (``vs_static`` in results.json, :func:`paired_vs`)."""
         return cls(float(d["mean"]), float(d["ci_low"]), float(d["ci_high"]))
 
     def md(self, unit: str = "") -> str:
@@ -408,10 +409,10 @@ def write_report(out: Path, work: Path, evals: dict[str, list[dict]],
              "scheduler from the evaluation seed of `conf/evaluate.yaml` (common random numbers: "
              "every scheduler and every seed's policy sees the same folders)",
              "- wall time: " + ", ".join(f"{k} {v / 60:.1f} min" for k, v in wall.items()),
-             f"- raw outputs: `{report_path(work)}` (training run dirs with metrics.csv / checkpoints, "
-             "evaluation dirs with results.json / episodes.csv)", "",
-             "- training: the defaults of `conf/config.yaml` (docs/model.md Table II: 2×[32, ReLU], lr "
-             "1e-3, batch 128, replay 1e5, γ = 1, τ = 1e-3; 6000 episodes in setup 1, 500 in "
+             f"- raw outputs: `{report_path(work)}` (training run dirs with metrics.csv / "
+             "checkpoints, evaluation dirs with results.json / episodes.csv)", "",
+             "- training: the defaults of `conf/config.yaml` (docs/model.md Table II: 2×[32, "
+             "ReLU], lr 1e-3, batch 128, replay 1e5, γ = 1, τ = 1e-3; 6000 episodes in setup 1, 500 in "
              "setup 2; `optim.updates_per_frame=0.25`, `env.num_envs=32`, paper observation)"
              + (f" with `{' '.join(train_overrides)}`" if train_overrides else ""),
              "- `rl` is each training run's `checkpoints/best.pt`: the greedy policy with the best "

@@ -266,9 +266,9 @@ def test_verdicts_are_data_and_the_claims_markdown_is_rendered_from_them(tmp_pat
     assert reproduce.claims_text(evals) == [
         "## The paper's claims, answered with these numbers", "",
         *[line for v in verdicts for line in (reproduce.verdict_md(v), "")]]
+    tuned = golden_evals(tmp_path)[1]["high_variance"]
     with pytest.raises(ValueError, match="claim 'target' is not a paper claim"):
-        reproduce.verdict_md(reproduce.target_verdicts("high_variance",
-                                                       golden_evals(tmp_path)[1]["high_variance"])[0])
+        reproduce.verdict_md(reproduce.target_verdicts("high_variance", tuned)[0])
 
 
 # the report for golden_evals() as the f-string renderer that preceded the Verdict objects wrote it
