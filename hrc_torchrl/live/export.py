@@ -30,6 +30,7 @@ and only then writes the model and the sidecar, each through a temporary file an
 from __future__ import annotations
 
 import contextlib
+import copy
 import hashlib
 import io
 import logging
@@ -174,14 +175,19 @@ def record_states(cfg: DictConfig, num_states: int, *, seed: int = 0, num_envs: 
 
 
 # ---------------------------------------------------------------------------- serialization
-def _serialize(policy: MaskedGreedyPolicy, fmt: str, obs_dim: int, num_actions: int) -> bytes:
+def serialize_policy(policy: MaskedGreedyPolicy, fmt: str, obs_dim: int, num_actions: int
+                     ) -> bytes:
+    """``policy`` as the bytes of an ONNX model (opset :data:`ONNX_OPSET`, dynamic batch, no
+    external data) or of a traced TorchScript module, for inputs ``[B, obs_dim]`` and
+    ``[B, num_actions]``."""
     example = (torch.zeros(2, obs_dim), torch.ones(2, num_actions, dtype=torch.bool))
+    policy = copy.deepcopy(policy).eval().requires_grad_(False)  # outputs without autograd
     if fmt == "torchscript":
-        with warnings.catch_warnings():
-            warnings.simplefilter("ignore")
+        with warnings.catch_warnings():  # torch 2.13 deprecates TorchScript; it still works
+            warnings.simplefilter("ignore", DeprecationWarning)
             traced = torch.jit.trace(policy, example, check_trace=False)
-        buf = io.BytesIO()
-        torch.jit.save(traced, buf)
+            buf = io.BytesIO()
+            torch.jit.save(traced, buf)
         return buf.getvalue()
     batch = torch.export.Dim("batch")
     onnx_logger = logging.getLogger("torch.onnx")
@@ -228,7 +234,9 @@ def load_runner(model: bytes | str | Path, fmt: str, *, threads: int = 1) -> tup
             return q, action
 
         return run_onnx, f"onnxruntime {ort.__version__} (CPUExecutionProvider)"
-    module = torch.jit.load(io.BytesIO(model), map_location="cpu")
+    with warnings.catch_warnings():  # torch 2.13 deprecates TorchScript in favour of torch.export
+        warnings.simplefilter("ignore", DeprecationWarning)
+        module = torch.jit.load(io.BytesIO(model), map_location="cpu")
     module.eval()
 
     def run_torchscript(obs: np.ndarray, mask: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -518,7 +526,7 @@ def export_policy(checkpoint: str | Path | Sequence[str | Path], fmt: str,
     t0 = time.perf_counter()
     policy = MaskedGreedyPolicy(loaded.net).eval()
     try:
-        model = _serialize(policy, fmt, env.obs_dim, env.A)
+        model = serialize_policy(policy, fmt, env.obs_dim, env.A)
     except Exception as exc:
         raise ExportError(f"format={fmt}: the network ({'/'.join(_network_kinds(loaded.net))}) "
                           f"could not be exported ({type(exc).__name__}: "
