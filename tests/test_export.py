@@ -80,8 +80,12 @@ def recorded_states(scenario: str, obs_mode: str, n: int, seed: int = 123
 
 
 def _onnx_run(path: Path):
+    import onnx
     import onnxruntime as ort
 
+    proto = onnx.load(str(path))
+    onnx.checker.check_model(proto, full_check=True)
+    assert {(o.domain, o.version) for o in proto.opset_import} == {("", ex.ONNX_OPSET)}
     session = ort.InferenceSession(str(path), providers=["CPUExecutionProvider"])
     assert [i.name for i in session.get_inputs()] == ["observation", "action_mask"]
     assert [o.name for o in session.get_outputs()] == ["q_values", "action"]
@@ -293,3 +297,24 @@ def test_a_model_that_disagrees_is_not_written(run_dir, tmp_path, capsys, monkey
 def test_unknown_network_is_refused():
     with pytest.raises(ex.ExportError, match="cannot export a Q-network of type Linear"):
         ex._network_kinds(torch.nn.Linear(3, 4))
+
+
+def test_docs_example_builds_the_env_observation_and_runs(run_dir, exported, monkeypatch, capsys):
+    """The onnxruntime example of docs/export.md, run next to the exported file: it must build
+    the env's own first observation and mask, and print the checkpoint actor's choice."""
+    text = (REPO / "docs" / "export.md").read_text()
+    code = text.split("## Running the ONNX file with onnxruntime alone")[1]
+    code = code.split("```python\n")[1].split("```")[0]
+    monkeypatch.chdir(exported["onnx"][0].parent)
+    ns: dict = {}
+    exec(compile(code, "docs/export.md", "exec"), ns)
+    actor, cfg = load_policy(run_dir)
+    assert cfg.env.obs_mode == "paper"
+    td = make_env(cfg.scenario.name, num_envs=1, seed=0, obs_mode="paper").reset()
+    assert td["agent"].item() == 0  # the cobot decides first
+    assert torch.equal(torch.from_numpy(ns["obs"]), td["observation"])
+    assert torch.equal(torch.from_numpy(ns["mask"]), td["action_mask"])
+    with torch.no_grad():
+        want = actor(td.select("observation", "action_mask"))["action"].item()
+    task_id = ns["side"]["actions"]["meanings"][want]["task_id"]
+    assert f"cobot: start task {task_id} (Q = " in capsys.readouterr().out
