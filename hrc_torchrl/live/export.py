@@ -86,7 +86,7 @@ class MaskedGreedyPolicy(nn.Module):
     def forward(self, observation: torch.Tensor, action_mask: torch.Tensor
                 ) -> tuple[torch.Tensor, torch.Tensor]:
         q = self.net(observation)
-        q = torch.where(action_mask, q, torch.full_like(q, MASKED_Q))
+        q = torch.where(action_mask, q, MASKED_Q)
         return q, torch.argmax(q, dim=-1)
 
 
@@ -439,7 +439,7 @@ def build_sidecar(loaded: LoadedPolicy, env, fmt: str, model_file: str, model: b
         "network": {"kind": _network_kinds(loaded.net),
                     "config": OmegaConf.to_container(cfg.network, resolve=True)},
         "source": {"checkpoints": [
-            {"file": str(p), "sha256": _sha256(p.read_bytes()), "frames": h["frames"]}
+            {"file": str(p.resolve()), "sha256": _sha256(p.read_bytes()), "frames": h["frames"]}
             for p, h in zip(loaded.checkpoints, loaded.headers, strict=True)]},
         "verification": verification.as_dict(),
         "exported_by": f"hrc_torchrl {hrc_torchrl.__version__}, torch {torch.__version__}",
