@@ -7,12 +7,14 @@ import math
 import pytest
 import torch
 
+from hrc_torchrl.errors import ConfigError
 from hrc_torchrl.problem.assembly import Assembly
 from hrc_torchrl.problem.operator_models import (
     BimodalTimeModel,
     GaussianTimeModel,
     LognormalTimeModel,
     OperatorTimeBank,
+    PopulationTimeModel,
     make_operator_model,
 )
 
@@ -197,6 +199,7 @@ MODELS = {
     "bimodal": {"kind": "bimodal", "sigma": 0.05, "mixture_task": 14, "mixture_prob": 0.1,
                 "mixture_shift": 1.0, "mixture_sigma": 0.05},
     "lognormal": {"kind": "lognormal"},
+    "population": {"kind": "population"},
 }
 
 
@@ -270,3 +273,175 @@ def test_time_bank_rejects_invalid_times(folder: Assembly, bad: float) -> None:
     with pytest.raises(ValueError, match="4|time"):
         env = HRCSchedulingEnv(folder, OperatorTimeBank(folder, times), num_envs=2, seed=0)
         env.reset()  # never stepped: stepping would hang on NaN
+
+
+# ---- population ---------------------------------------------------------------------------------
+POP = {"kind": "population"}
+POP_NO_LEARNING = {"kind": "population", "learning_slope": 0.0}
+
+
+def _log_residual(model, x: torch.Tensor) -> torch.Tensor:
+    """log d - (log m_k - s_k^2/2): the sum of the random effects, [..., K]."""
+    op = list(model.assembly.operator_tasks)
+    return x[..., op].double().log() - model._mu
+
+
+def test_population_mean_matches_expected_times_and_nominal(folder: Assembly) -> None:
+    """E[d] = m_k exp((sd_o^2 + sd_f^2)/2) E[exp L(f)]; with no effects and no learning E[d] is
+    the nominal mean exactly (m_k is the mean, not the median)."""
+    op = list(folder.operator_tasks)
+    nominal = torch.tensor(folder.operator_means(), dtype=torch.float64)[op]
+    flat = make_operator_model(folder, {**POP_NO_LEARNING, "sd_operator": 0.0, "sd_folder": 0.0})
+    x = flat.sample((N,), _gen(20))[:, op].double()
+    # se of the mean of a lognormal with log-sd 0.13: about 0.13 m / sqrt(N)
+    assert torch.allclose(x.mean(0), nominal, rtol=5 * 0.131 / math.sqrt(N), atol=0)
+    assert torch.allclose(flat.expected_times()[op].double(), nominal, rtol=1e-6)
+    model = make_operator_model(folder, POP)
+    x = model.sample((N,), _gen(21))[:, op].double()
+    expected = model.expected_times()[op].double()
+    factor = math.exp((0.1 ** 2 + 0.08 ** 2) / 2) * model.mean_learning_factor(0)
+    assert torch.allclose(expected, nominal * factor, rtol=1e-6)
+    sd_total = math.sqrt(0.1 ** 2 + 0.08 ** 2 + 0.13 ** 2 + 0.05 ** 2)  # + learning spread
+    assert torch.allclose(x.mean(0), expected, rtol=5 * sd_total / math.sqrt(N), atol=0)
+    # the closed-form learning factor against a quadrature over f ~ U[0, 20]
+    f = torch.linspace(0, 20, 200_001, dtype=torch.float64)
+    assert model.mean_learning_factor(3) == pytest.approx(
+        float(model.learning(f + 3).exp().mean()), rel=1e-6)
+
+
+def test_population_variance_components_and_within_folder_correlation(folder: Assembly) -> None:
+    """Log-residuals: var = sd_o^2 + sd_f^2 + s^2; cov(two tasks, same folder) = sd_o^2 + sd_f^2;
+    cov(same task, two folders of one operator) = sd_o^2. Tolerances ~5 standard errors."""
+    model = make_operator_model(folder, POP_NO_LEARNING)
+    r = _log_residual(model, model.sample((20_000, 4), _gen(22)))  # [E, I, K]
+    so2, sf2, s2 = 0.1 ** 2, 0.08 ** 2, 0.13 ** 2
+    assert float(r.var()) == pytest.approx(so2 + sf2 + s2, rel=0.02)
+    a, b = r[:, :, 0].flatten(), r[:, :, 3].flatten()  # tasks 1 and 4, same folder
+    assert float(torch.cov(torch.stack([a, b]))[0, 1]) == pytest.approx(so2 + sf2, abs=0.0012)
+    corr = float(torch.corrcoef(torch.stack([a, b]))[0, 1])
+    assert corr == pytest.approx(model.within_folder_correlation(), abs=0.02)
+    assert model.within_folder_correlation() == pytest.approx(0.4925, abs=1e-4)
+    assert model.within_folder_correlation(same_operator=True) == pytest.approx(0.2747, abs=1e-4)
+    c0, c1 = r[:, 0, 0], r[:, 1, 0]  # task 1 in folders 0 and 1 of the same operator
+    assert float(torch.cov(torch.stack([c0, c1]))[0, 1]) == pytest.approx(so2, abs=0.0015)
+    # the components one by one: operator means, folder means within an operator, task noise
+    folder_mean = r.mean(-1)  # [E, I]: u + v + mean z s
+    within = r - folder_mean[..., None]
+    k = r.shape[-1]
+    assert float(within.var()) == pytest.approx(s2 * (k - 1) / k, rel=0.02)
+    op_mean = folder_mean.mean(1)  # u + mean v + ...
+    assert float(op_mean.var()) == pytest.approx(so2 + sf2 / 4 + s2 / (4 * k), rel=0.05)
+
+
+def test_population_learning_curve_and_slope(folder: Assembly) -> None:
+    """No operator/folder effects, experience 0: mean log-time follows L(i) = log(floor +
+    (1 - floor) exp(-rate i)), whose slope at 0 is learning_slope (-0.01 per folder)."""
+    model = make_operator_model(folder, {**POP, "sd_operator": 0.0, "sd_folder": 0.0,
+                                         "experience": [0, 0]})
+    assert model.rate == pytest.approx(0.04)
+    r = _log_residual(model, model.sample((5000, 40), _gen(23)))  # [E, I, K]
+    curve = r.mean((0, 2))  # [I]
+    i = torch.arange(40, dtype=torch.float64)
+    se = 0.13 / math.sqrt(5000 * r.shape[-1])
+    assert torch.allclose(curve, model.learning(i), atol=5 * se)
+    assert float(model.learning(torch.tensor(1e-6))) / 1e-6 == pytest.approx(-0.01, rel=1e-4)
+    assert float(model.learning(torch.tensor(1e6))) == pytest.approx(math.log(0.75))
+    # least-squares slope of the mean log-time over the first 5 folders: about 1 % per folder
+    i5, c5 = i[:5] - i[:5].mean(), curve[:5] - curve[:5].mean()
+    slope = float((i5 * c5).sum() / (i5 ** 2).sum())
+    assert slope == pytest.approx(-0.0097, abs=0.001)
+
+
+def test_population_experience_drawn_per_episode(folder: Assembly) -> None:
+    """With no noise at all, d[e, i] = m exp(L(f_e + i)): one f_e per row, uniform on the range,
+    shared by the row's folders."""
+    model = make_operator_model(folder, {**POP, "sd_operator": 0.0, "sd_folder": 0.0,
+                                         "task_log_sd": 0.0, "experience": [5, 15]})
+    r = _log_residual(model, model.sample((4000, 3), _gen(24)))
+    assert torch.allclose(r, r[..., :1].expand_as(r), atol=1e-6)  # one level per folder
+    # invert L: f + i = -log((exp(r) - floor) / (1 - floor)) / rate
+    n = -torch.log((r[..., 0].exp() - 0.75) / 0.25) / model.rate  # [E, I]
+    assert torch.allclose(n[:, 1] - n[:, 0], torch.ones(4000, dtype=torch.float64), atol=1e-3)
+    f = n[:, 0]
+    assert float(f.min()) >= 5 - 1e-3 and float(f.max()) <= 15 + 1e-3
+    assert float(f.mean()) == pytest.approx(10, abs=0.15)
+    assert float(f.std()) == pytest.approx(10 / math.sqrt(12), rel=0.05)
+
+
+def test_population_operator_effect_shared_by_an_episode_row(folder: Assembly) -> None:
+    """Only the operator effect: every folder and task of a row shares u_e; rows differ."""
+    model = make_operator_model(folder, {**POP_NO_LEARNING, "sd_folder": 0.0, "task_log_sd": 0.0})
+    r = _log_residual(model, model.sample((2000, 5), _gen(25)))
+    assert torch.allclose(r, r[:, :1, :1].expand_as(r), atol=1e-6)
+    assert float(r[:, 0, 0].std()) == pytest.approx(0.1, rel=0.05)
+
+
+def test_population_per_task_parameters(folder: Assembly) -> None:
+    cfg = {**POP_NO_LEARNING, "sd_operator": 0.0, "sd_folder": 0.0,
+           "task_means": {4: 2.0, "8": 0.5}, "task_log_sd": {4: 0.3}}
+    model = make_operator_model(folder, cfg)
+    x = model.sample((N,), _gen(26)).double()
+    i4, i8, i1 = folder.index_of(4), folder.index_of(8), folder.index_of(1)
+    assert float(x[:, i4].mean()) == pytest.approx(2.0, rel=5 * 0.31 / math.sqrt(N))
+    assert float(x[:, i4].log().std()) == pytest.approx(0.3, rel=0.01)
+    assert float(x[:, i8].mean()) == pytest.approx(0.5, rel=5 * 0.13 / math.sqrt(N))
+    assert float(x[:, i1].log().std()) == pytest.approx(0.13, rel=0.01)
+    again = make_operator_model(folder, model.to_cfg())
+    assert torch.equal(again.sample((50, 2), _gen(1)).nan_to_num(),
+                       model.sample((50, 2), _gen(1)).nan_to_num())
+
+
+def test_population_common_random_numbers_across_parameters(folder: Assembly) -> None:
+    """The generator is consumed identically whatever the parameters: a larger operator sd
+    moves the same draws further (monotone in each element)."""
+    a = make_operator_model(folder, {**POP, "sd_operator": 0.05}).sample((100, 3), _gen(27))
+    b = make_operator_model(folder, {**POP, "sd_operator": 0.20}).sample((100, 3), _gen(27))
+    op = list(folder.operator_tasks)
+    ratio = (b[..., op] / a[..., op]).log()  # = 3 u_small (the same u draw, scaled)
+    assert torch.allclose(ratio, ratio[:, :1, :1].expand_as(ratio), atol=1e-5)
+
+
+def test_population_refuses_more_than_two_batch_dims(folder: Assembly) -> None:
+    with pytest.raises(ValueError, match="episodes"):
+        make_operator_model(folder, POP).sample((2, 3, 4), _gen(0))
+
+
+@pytest.mark.parametrize("cfg,key,value", [
+    ({"sd_operator": -0.1}, "scenario.operator_model.sd_operator", "-0.1"),
+    ({"sd_operator": "0.1"}, "scenario.operator_model.sd_operator", "'0.1'"),
+    ({"sd_folder": math.inf}, "scenario.operator_model.sd_folder", "inf"),
+    ({"sd_folder": 5.0}, "scenario.operator_model.sd_folder", "5.0"),
+    ({"task_log_sd": -0.13}, "scenario.operator_model.task_log_sd", "-0.13"),
+    ({"task_log_sd": {4: math.nan}}, "scenario.operator_model.task_log_sd.4", "nan"),
+    ({"task_log_sd": {11: 0.1}}, "scenario.operator_model.task_log_sd.11", "cannot do task 11"),
+    ({"task_means": {99: 0.5}}, "scenario.operator_model.task_means", "99"),
+    ({"task_means": {4: 0.0}}, "scenario.operator_model.task_means.4", "0.0"),
+    ({"task_means": [0.5]}, "scenario.operator_model.task_means", "[0.5]"),
+    ({"learning_slope": 0.01}, "scenario.operator_model.learning_slope", "0.01"),
+    ({"learning_slope": -0.9}, "scenario.operator_model.learning_slope", "-0.9"),
+    ({"learning_floor": 0.0}, "scenario.operator_model.learning_floor", "0.0"),
+    ({"learning_floor": 1.0}, "scenario.operator_model.learning_floor", "< 1"),
+    ({"learning_floor": 1.5}, "scenario.operator_model.learning_floor", "1.5"),
+    ({"experience": [10, 5]}, "scenario.operator_model.experience", "low <= high"),
+    ({"experience": 3}, "scenario.operator_model.experience", "3"),
+    ({"experience": [-1, 5]}, "scenario.operator_model.experience[0]", "-1"),
+    ({"fatigue": -0.5}, "scenario.operator_model.fatigue", "-0.5"),
+    ({"sigma": 0.2}, "scenario.operator_model", "sigma"),
+])
+def test_population_bad_parameters_refused(folder: Assembly, cfg: dict, key: str,
+                                           value: str) -> None:
+    with pytest.raises(ConfigError) as info:
+        make_operator_model(folder, {**POP, **cfg})
+    msg = str(info.value)
+    assert "\n" not in msg and msg.startswith(key + ":") and value in msg, msg
+
+
+def test_population_defaults_and_fatigue_carried(folder: Assembly) -> None:
+    model = make_operator_model(folder, {**POP, "fatigue": 0.5, "learning_slope": 0.0,
+                                         "learning_floor": 1.0})
+    assert isinstance(model, PopulationTimeModel)
+    assert model.fatigue == 0.5 and model.rate == 0.0
+    d = make_operator_model(folder, POP)
+    assert (d.sd_operator, d.sd_folder, d.learning_slope, d.learning_floor, d.experience,
+            d.fatigue) == (0.1, 0.08, -0.01, 0.75, (0.0, 20.0), 0.0)
+    assert torch.allclose(d.task_log_sd, torch.full_like(d.task_log_sd, 0.13))

@@ -14,18 +14,28 @@ Models:
   ``(1-p) N(mean, mixture_sigma) + p N(mean + shift, mixture_sigma)`` (each component truncated at
   ``truncate_frac * mean``).
 - ``lognormal``: per-task lognormal matching the measured mean and sd (``measured`` scenario).
+- ``population``: hierarchical log-normal of a population of operators (:class:`PopulationTimeModel`,
+  docs/populations.md): an operator effect per episode, a folder (day) effect per iteration,
+  learning across folders towards a floor and a task-level log-sd.
 - :class:`OperatorTimeBank`: replays pre-sampled times (common random numbers in evaluation).
 """
 
 from __future__ import annotations
 
 import math
-from collections.abc import Mapping
+from collections.abc import Mapping, Sequence
 from typing import Any
 
 import torch
 
-from hrc_torchrl.errors import MAX_MINUTES, ConfigError, check_number, short_repr
+from hrc_torchrl.errors import (
+    MAX_MINUTES,
+    MIN_MINUTES,
+    ConfigError,
+    check_minutes,
+    check_number,
+    short_repr,
+)
 from hrc_torchrl.problem.assembly import Assembly
 
 
@@ -189,7 +199,210 @@ class OperatorTimeBank(OperatorTimeModel):
         return out
 
 
-MODEL_KINDS = ("gaussian", "bimodal", "lognormal")
+# ---- population -----------------------------------------------------------------------------------
+POPULATION_DEFAULTS: dict[str, Any] = {
+    "task_means": None,       # {task id: minutes}; unlisted tasks: the assembly's operator_mean
+    "task_log_sd": 0.13,      # common task-level log-sd, or {task id: log-sd} (unlisted: 0.13)
+    "sd_operator": 0.10,      # log-sd of the operator effect u (one operator per episode)
+    "sd_folder": 0.08,        # log-sd of the folder (day) effect v (one per iteration)
+    "learning_slope": -0.01,  # d log(time) / d folder at experience 0 (about 1 % faster per folder)
+    "learning_floor": 0.75,   # time after unlimited practice, as a fraction of the time at 0
+    "experience": [0.0, 20.0],  # starting experience f (folders), uniform on this range
+    "fatigue": 0.0,           # exp(fatigue * stress) factor, applied by the env at assignment
+}
+MAX_LOG_SD = 1.0          # a factor e per sd: far beyond any recorded spread
+MAX_EXPERIENCE = 1e4      # folders
+MAX_FATIGUE = 10.0
+
+
+class PopulationTimeModel(OperatorTimeModel):
+    """Hierarchical log-normal durations of a population of operators (docs/populations.md).
+
+    For episode row ``e`` (``shape[0]``: one operator per episode), iteration ``i`` (``shape[1]``:
+    the folders of the episode, in order) and operator task ``k``::
+
+        log d[e, i, k] = log m_k - s_k^2 / 2 + u_e + v[e, i] + L(f_e + i) + s_k z[e, i, k]
+        u_e ~ N(0, sd_operator^2)     v[e, i] ~ N(0, sd_folder^2)     z ~ N(0, 1)
+        f_e ~ U[experience[0], experience[1]]
+        L(n) = log(floor + (1 - floor) exp(-rate n)),   rate = -learning_slope / (1 - floor)
+
+    ``m_k`` (``task_means``, minutes) is the **mean** duration of an average operator (``u = 0``)
+    on an average day (``v = 0``) at experience 0 (``L = 0``); its median is
+    ``m_k exp(-s_k^2 / 2)``. ``L`` starts at 0 with slope ``learning_slope`` per folder and tends
+    to ``log(floor)``. Within one folder the log-durations of two tasks have correlation
+    ``(sd_operator^2 + sd_folder^2) / (sd_operator^2 + sd_folder^2 + s_k s_l)`` across the
+    population (0.49 with the defaults) and ``sd_folder^2 / (sd_folder^2 + s_k s_l)`` for one
+    operator (0.27).
+
+    The generator is consumed in a fixed order whatever the parameter values (``u`` ``[E]``, ``f``
+    ``[E]``, ``v`` ``[E, I]``, ``z`` ``[E, I, K]``), so models that differ only in their parameters
+    see common random numbers. Samples are clamped to ``[MIN_MINUTES, MAX_MINUTES]`` (never active
+    at realistic parameters). ``fatigue`` is carried, not applied: an environment that models it
+    multiplies a duration by ``exp(fatigue * stress)`` at assignment time.
+    """
+
+    def __init__(self, assembly: Assembly, *, task_means: torch.Tensor, task_log_sd: torch.Tensor,
+                 sd_operator: float, sd_folder: float, learning_slope: float,
+                 learning_floor: float, experience: tuple[float, float], fatigue: float = 0.0,
+                 device="cpu"):
+        super().__init__(assembly, device)
+        k = len(assembly.operator_tasks)
+        if task_means.shape != (k,) or task_log_sd.shape != (k,):
+            raise ValueError(f"PopulationTimeModel: task_means and task_log_sd must have shape "
+                             f"[{k}] (operator tasks), got {tuple(task_means.shape)} and "
+                             f"{tuple(task_log_sd.shape)}")
+        self.task_means = task_means.to(torch.float64)
+        self.task_log_sd = task_log_sd.to(torch.float64)
+        self.sd_operator, self.sd_folder = float(sd_operator), float(sd_folder)
+        self.learning_slope, self.learning_floor = float(learning_slope), float(learning_floor)
+        self.experience = (float(experience[0]), float(experience[1]))
+        self.fatigue = float(fatigue)
+        self.rate = (-self.learning_slope / (1.0 - self.learning_floor)
+                     if self.learning_slope < 0 else 0.0)
+        self._mu = torch.log(self.task_means) - 0.5 * self.task_log_sd ** 2
+
+    # ---- construction ----------------------------------------------------------------------
+    @classmethod
+    def from_cfg(cls, assembly: Assembly, cfg: Mapping[str, Any], device="cpu"
+                 ) -> PopulationTimeModel:
+        """Validate ``scenario.operator_model`` (``kind: population``); every bad value raises a
+        :class:`ConfigError` naming ``scenario.operator_model.<key>``."""
+        w = "scenario.operator_model"
+        unknown = [k for k in cfg if k != "kind" and k not in POPULATION_DEFAULTS]
+        if unknown:
+            raise ConfigError(f"{w}: unknown key(s) {short_repr(sorted(map(str, unknown)))} for "
+                              f"kind population; expected {sorted(POPULATION_DEFAULTS)}")
+        c = {**POPULATION_DEFAULTS, **{k: v for k, v in cfg.items() if k != "kind"}}
+        op = assembly.operator_tasks
+        nominal = [assembly.tasks[i].operator_mean for i in op]
+        means = _per_task(assembly, f"{w}.task_means", c["task_means"], nominal,
+                          lambda where, v: check_minutes(where, v))
+        sd = c["task_log_sd"]
+        if isinstance(sd, Mapping) or sd is None:
+            common = [POPULATION_DEFAULTS["task_log_sd"]] * len(op)
+        else:
+            common = [check_number(f"{w}.task_log_sd", sd, nonneg=True, maximum=MAX_LOG_SD)] * len(op)
+            sd = None
+        sds = _per_task(assembly, f"{w}.task_log_sd", sd, common,
+                        lambda where, v: check_number(where, v, nonneg=True, maximum=MAX_LOG_SD))
+        sd_op = check_number(f"{w}.sd_operator", c["sd_operator"], nonneg=True, maximum=MAX_LOG_SD)
+        sd_f = check_number(f"{w}.sd_folder", c["sd_folder"], nonneg=True, maximum=MAX_LOG_SD)
+        slope = check_number(f"{w}.learning_slope", c["learning_slope"], maximum=0.0)
+        if slope < -0.5:
+            raise ConfigError(f"{w}.learning_slope: expected a log-slope per folder in [-0.5, 0], "
+                              f"got {c['learning_slope']!r}")
+        floor = check_number(f"{w}.learning_floor", c["learning_floor"], positive=True,
+                             maximum=1.0)
+        if slope < 0 and floor >= 1.0:
+            raise ConfigError(f"{w}.learning_floor: expected a floor < 1 when learning_slope < 0 "
+                              f"(learning needs room to improve), got {c['learning_floor']!r}")
+        exp_range = c["experience"]
+        if (isinstance(exp_range, (str, bytes)) or not isinstance(exp_range, Sequence)
+                or len(exp_range) != 2):
+            raise ConfigError(f"{w}.experience: expected a [low, high] range of folders, got "
+                              f"{short_repr(exp_range)}")
+        lo = check_number(f"{w}.experience[0]", exp_range[0], nonneg=True, maximum=MAX_EXPERIENCE)
+        hi = check_number(f"{w}.experience[1]", exp_range[1], nonneg=True, maximum=MAX_EXPERIENCE)
+        if hi < lo:
+            raise ConfigError(f"{w}.experience: expected low <= high, got {short_repr(exp_range)}")
+        fatigue = check_number(f"{w}.fatigue", c["fatigue"], nonneg=True, maximum=MAX_FATIGUE)
+        return cls(assembly, task_means=torch.tensor(means, dtype=torch.float64),
+                   task_log_sd=torch.tensor(sds, dtype=torch.float64), sd_operator=sd_op,
+                   sd_folder=sd_f, learning_slope=slope, learning_floor=floor,
+                   experience=(lo, hi), fatigue=fatigue, device=device)
+
+    def to_cfg(self) -> dict[str, Any]:
+        """The plain ``operator_model`` block that :meth:`from_cfg` reads back to this model."""
+        ids = [self.assembly.tasks[i].id for i in self.assembly.operator_tasks]
+        return {"kind": "population",
+                "task_means": {t: float(m) for t, m in zip(ids, self.task_means.tolist(),
+                                                           strict=True)},
+                "task_log_sd": {t: float(s) for t, s in zip(ids, self.task_log_sd.tolist(),
+                                                            strict=True)},
+                "sd_operator": self.sd_operator, "sd_folder": self.sd_folder,
+                "learning_slope": self.learning_slope, "learning_floor": self.learning_floor,
+                "experience": list(self.experience), "fatigue": self.fatigue}
+
+    # ---- the model -------------------------------------------------------------------------
+    def learning(self, n: torch.Tensor) -> torch.Tensor:
+        """``L(n)`` (log scale) at experience ``n`` folders (any shape, float64)."""
+        if self.rate == 0.0:
+            return torch.zeros_like(n, dtype=torch.float64)
+        f = self.learning_floor
+        return torch.log(f + (1.0 - f) * torch.exp(-self.rate * n.to(torch.float64)))
+
+    def _sample_valid(self, shape, generator):
+        if len(shape) > 2:
+            raise ValueError(f"PopulationTimeModel samples shapes (), (episodes,) or (episodes, "
+                             f"iterations), got {tuple(shape)}")
+        e, i = (tuple(shape) + (1, 1))[:2] if shape else (1, 1)
+        k, dev, f64 = self._mu.shape[0], self.device, torch.float64
+        u = torch.randn((e,), generator=generator, device=dev, dtype=f64) * self.sd_operator
+        lo, hi = self.experience
+        f = lo + (hi - lo) * torch.rand((e,), generator=generator, device=dev, dtype=f64)
+        v = torch.randn((e, i), generator=generator, device=dev, dtype=f64) * self.sd_folder
+        z = torch.randn((e, i, k), generator=generator, device=dev, dtype=f64)
+        n = f[:, None] + torch.arange(i, device=dev, dtype=f64)
+        level = u[:, None] + v + self.learning(n)  # [E, I]
+        log_d = self._mu.to(dev) + level[..., None] + self.task_log_sd.to(dev) * z
+        d = torch.exp(log_d).clamp(min=MIN_MINUTES, max=MAX_MINUTES)
+        return d.reshape(*shape, k)
+
+    def mean_learning_factor(self, iteration: int = 0) -> float:
+        """``E[exp L(f + iteration)]`` over ``f ~ U[experience]``, in closed form."""
+        lo, hi = self.experience
+        if self.rate == 0.0:
+            return 1.0
+        r, fl = self.rate, self.learning_floor
+        width = hi - lo
+        m = (math.exp(-r * lo) * -math.expm1(-r * width) / (r * width) if width > 0
+             else math.exp(-r * lo))
+        return fl + (1.0 - fl) * math.exp(-r * iteration) * m
+
+    def expected_times(self, iteration: int = 0) -> torch.Tensor:
+        """The true expectation ``[T]`` float32 (minutes, NaN where the operator cannot work) of
+        the durations of iteration ``iteration`` of an episode:
+        ``m_k exp((sd_operator^2 + sd_folder^2) / 2) E[exp L(f + iteration)]``."""
+        scale = math.exp(0.5 * (self.sd_operator ** 2 + self.sd_folder ** 2)) \
+            * self.mean_learning_factor(iteration)
+        out = torch.full((self.assembly.num_tasks,), math.nan, dtype=torch.float64)
+        out[self.op_idx] = self.task_means * scale
+        return out.to(torch.float32)
+
+    def within_folder_correlation(self, *, same_operator: bool = False) -> float:
+        """Correlation of two tasks' log-durations in one folder, at the mean task-level variance
+        (learning spread excluded): across the population, or for one operator (``u`` fixed)."""
+        s2 = float((self.task_log_sd ** 2).mean())
+        shared = self.sd_folder ** 2 + (0.0 if same_operator else self.sd_operator ** 2)
+        return shared / (shared + s2) if shared + s2 > 0 else 0.0
+
+
+def _per_task(assembly: Assembly, where: str, value: Any, default: list[float], check
+              ) -> list[float]:
+    """Per-operator-task values: ``default`` overridden by ``value`` (None or a mapping
+    ``{task id: number}``; keys may be ints or their decimal strings, as Hydra gives them)."""
+    out = list(default)
+    if value is None:
+        return out
+    if not isinstance(value, Mapping):
+        raise ConfigError(f"{where}: expected a mapping {{task id: value}}, got "
+                          f"{short_repr(value)}")
+    pos = {assembly.tasks[i].id: j for j, i in enumerate(assembly.operator_tasks)}
+    for key, v in value.items():
+        tid = key
+        if isinstance(key, str) and key.strip().isdigit():
+            tid = int(key)
+        if not isinstance(tid, int) or isinstance(tid, bool) or tid not in assembly.task_ids:
+            raise ConfigError(f"{where}: unknown task id {short_repr(key)}; known ids: "
+                              f"{list(assembly.task_ids)}")
+        if tid not in pos:
+            raise ConfigError(f"{where}.{tid}: the operator cannot do task {tid}; expected an "
+                              "operator task")
+        out[pos[tid]] = check(f"{where}.{tid}", v)
+    return out
+
+
+MODEL_KINDS = ("gaussian", "bimodal", "lognormal", "population")
 
 
 def make_operator_model(assembly: Assembly, cfg: Mapping[str, Any],
@@ -207,6 +420,8 @@ def make_operator_model(assembly: Assembly, cfg: Mapping[str, Any],
                           f"{short_repr(kind)}")
     if kind == "lognormal":
         return LognormalTimeModel(assembly, device=device)
+    if kind == "population":
+        return PopulationTimeModel.from_cfg(assembly, cfg, device=device)
     sigma = check_number("operator_model.sigma", cfg.get("sigma"), nonneg=True,
                          maximum=MAX_MINUTES)
     mode = cfg.get("sigma_mode", "absolute")
