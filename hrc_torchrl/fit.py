@@ -1,0 +1,451 @@
+"""Fit the operator population model (``kind: population``) to recorded task executions.
+
+``python -m hrc_torchrl.fit <recorded.csv> [assembly=<name|path>] [out=<file.yaml>]
+[figure=<file.png>] [floor=0.75] [bootstrap=200] [seed=0]``
+
+Reads a recordings CSV (:mod:`hrc_torchrl.problem.recordings`), estimates the parameters of
+:class:`~hrc_torchrl.problem.operator_models.PopulationTimeModel` from the operator's executions,
+prints a fit report, and writes the ``operator_model`` block (YAML) and a per-task residual QQ
+plot (PNG, next to the YAML unless ``figure=`` says otherwise). Bad input: one line on stderr,
+exit status 2, nothing written.
+
+Estimator (sequential method of moments on the log-durations ``y = log d``; docs/populations.md):
+
+1. Two-way fixed effects ``y = a_k + c[e, f] + eps`` (task ``k``, folder cell ``(e, f)`` of
+   operator ``e``) by alternating projections (exact least squares, incomplete folders allowed).
+2. Task-level log-sd ``s_k^2``: the mean squared within-folder residual of task ``k``, scaled
+   by ``N / (N - C - K + 1)`` (the degrees of freedom the fixed effects used).
+3. Learning: within-operator least squares of the cell effects on ``L(f; slope, floor)`` with
+   the floor held fixed (a slope is identified from a few tens of folders, a floor hardly):
+   ``slope`` minimises ``sum (c - L(f) - b_e)^2`` with ``b_e`` the operator's mean (a grid on
+   ``[-0.5, 0]``, then golden-section refinement); the folder
+   index of the recordings is taken as the experience (``f_e = 0`` at an operator's first
+   recorded folder).
+4. Folder (day) variance: the residual variance of the cell effects after step 3 (degrees of
+   freedom ``C - E - 1``) minus the mean sampling variance of a cell effect,
+   ``sum_k s_k^2 / n_c^2``.
+5. Operator variance: the variance of the operator intercepts ``b_e`` minus their mean sampling
+   variance ``(sd_folder^2 + w) / F_e``.
+6. Task means ``m_k = exp(a_k + mean(b) + s_k^2 / 2)`` (the model's ``m_k`` is a mean).
+
+Variance estimates below 0 are reported as 0. Uncertainty: a nonparametric bootstrap over
+operators (operators resampled with replacement, the whole estimator re-run), 95 % percentile
+intervals.
+"""
+
+from __future__ import annotations
+
+import io
+import math
+import sys
+import time
+from collections.abc import Sequence
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import yaml
+
+from hrc_torchrl.errors import AssemblyError, ConfigError, check_int, check_number
+from hrc_torchrl.files import write_bytes, write_text
+from hrc_torchrl.problem.assembly import Assembly, load_assembly
+from hrc_torchrl.problem.operator_models import POPULATION_DEFAULTS, make_operator_model
+from hrc_torchrl.problem.recordings import RecordingError, Recordings, load_recordings
+
+USAGE = ("usage: python -m hrc_torchrl.fit <recorded.csv> [assembly=<name|path>] "
+         "[out=<file.yaml>] [figure=<file.png>] [floor=0.75] [bootstrap=200] [seed=0]")
+KEYS = ("assembly", "out", "figure", "floor", "bootstrap", "seed")
+MIN_TASK_ROWS = 3  # below this a task's log-sd is the pooled one
+
+
+class FitError(ValueError):
+    """The recordings cannot identify the model (too few operators, folders or rows)."""
+
+
+@dataclass
+class PopulationFit:
+    """Point estimates (log scale unless minutes), bootstrap intervals and residuals.
+
+    ``task_ids`` are the operator tasks with recorded executions (``K`` of them); arrays over
+    tasks have shape ``[K]``. ``intervals`` maps a parameter name (``sd_operator``, ``sd_folder``,
+    ``learning_slope``, ``linear_slope``) to its 95 % interval; ``task_mean_ci`` /
+    ``task_log_sd_ci`` are ``[K, 2]``. ``residual`` ``[N]`` (within-folder residuals of step 1)
+    and ``residual_task`` ``[N]`` (position in ``task_ids``) feed the QQ plot.
+    """
+
+    assembly: Assembly
+    task_ids: list[int]
+    task_rows: np.ndarray
+    task_means: np.ndarray
+    task_log_sd: np.ndarray
+    sd_operator: float
+    sd_folder: float
+    learning_slope: float
+    learning_floor: float
+    linear_slope: float
+    experience: tuple[float, float]
+    rows: int
+    operators: int
+    folders: int
+    residual: np.ndarray
+    residual_task: np.ndarray
+    bootstrap: int = 0
+    intervals: dict[str, tuple[float, float]] = field(default_factory=dict)
+    task_mean_ci: np.ndarray | None = None
+    task_log_sd_ci: np.ndarray | None = None
+    seconds: float = 0.0
+
+    def to_cfg(self) -> dict[str, Any]:
+        """The ``operator_model`` block (``kind: population``); tasks without recordings are left
+        out and so keep the assembly's nominal mean and the default log-sd."""
+        return {
+            "kind": "population",
+            "task_means": {t: _round(m) for t, m in zip(self.task_ids, self.task_means,
+                                                        strict=True)},
+            "task_log_sd": {t: _round(s) for t, s in zip(self.task_ids, self.task_log_sd,
+                                                         strict=True)},
+            "sd_operator": _round(self.sd_operator),
+            "sd_folder": _round(self.sd_folder),
+            "learning_slope": _round(self.learning_slope),
+            "learning_floor": _round(self.learning_floor),
+            "experience": [float(self.experience[0]), float(self.experience[1])],
+            "fatigue": 0.0,
+        }
+
+    def within_folder_correlation(self) -> tuple[float, float]:
+        """(across the population, for one operator) at the mean task-level variance."""
+        s2 = float(np.mean(self.task_log_sd ** 2))
+        so2, sf2 = self.sd_operator ** 2, self.sd_folder ** 2
+        return (so2 + sf2) / (so2 + sf2 + s2), sf2 / (sf2 + s2)
+
+
+def _round(x: float) -> float:
+    return float(f"{float(x):.6g}")
+
+
+# ---- the estimator ------------------------------------------------------------------------------
+def _learning(n: np.ndarray, slope: float, floor: float) -> np.ndarray:
+    if slope >= 0.0:
+        return np.zeros_like(n, dtype=np.float64)
+    rate = -slope / (1.0 - floor)
+    return np.log(floor + (1.0 - floor) * np.exp(-rate * n))
+
+
+def _minimise_slope(fun, lo: float = -0.5) -> float:
+    """Minimiser of ``fun`` on ``[lo, 0]``: a log-spaced grid (the profile need not be unimodal:
+    a steep curve is a step after folder 0, which can make a second, flat valley), then a
+    golden-section search between the best grid point's neighbours."""
+    grid = np.concatenate([[0.0], -np.geomspace(1e-4, -lo, 48)])
+    vals = [fun(float(x)) for x in grid]
+    j = int(np.argmin(vals))
+    a, b = float(grid[min(j + 1, grid.shape[0] - 1)]), float(grid[max(j - 1, 0)])
+    g = (math.sqrt(5.0) - 1.0) / 2.0
+    c, d = b - g * (b - a), a + g * (b - a)
+    fc, fd = fun(c), fun(d)
+    while b - a > 1e-7:
+        if fc < fd:
+            b, d, fd = d, c, fc
+            c = b - g * (b - a)
+            fc = fun(c)
+        else:
+            a, c, fc = c, d, fd
+            d = a + g * (b - a)
+            fd = fun(d)
+    x = (a + b) / 2.0
+    return x if fun(x) <= vals[j] else float(grid[j])
+
+
+def _estimate(y: np.ndarray, k: np.ndarray, cell: np.ndarray, cell_op: np.ndarray,
+              cell_f: np.ndarray, n_tasks: int, n_ops: int, floor: float,
+              start: np.ndarray | None = None) -> dict[str, Any]:
+    """Steps 1-6 of the module docstring on rows ``y`` (log minutes) with task ``k``, cell
+    ``cell``; cells have operator ``cell_op`` and folder index ``cell_f``."""
+    n, n_cells = y.shape[0], cell_op.shape[0]
+    nk_raw = np.bincount(k, minlength=n_tasks).astype(np.float64)
+    nk = np.maximum(nk_raw, 1.0)  # a task absent from a bootstrap sample: no rows use it
+    nc = np.bincount(cell, minlength=n_cells).astype(np.float64)
+    a = np.bincount(k, y, n_tasks) / nk if start is None else start.copy()
+    c = np.zeros(n_cells)
+    for _ in range(1000):
+        c = np.bincount(cell, y - a[k], n_cells) / nc
+        a_new = np.bincount(k, y - c[cell], n_tasks) / nk
+        done = np.abs(a_new - a).max() < 1e-12
+        a = a_new
+        if done:
+            break
+    c = np.bincount(cell, y - a[k], n_cells) / nc
+    eps = y - a[k] - c[cell]
+    df = n - n_cells - int((nk_raw > 0).sum()) + 1
+    if df <= 0:
+        raise FitError(f"too few rows: {n} executions in {n_cells} folders of {n_tasks} tasks "
+                       "leave no within-folder degrees of freedom")
+    s2_task = np.bincount(k, eps * eps, n_tasks) / nk * (n / df)
+    pooled = float((eps * eps).sum() / df)
+    s2 = np.where(nk_raw >= MIN_TASK_ROWS, s2_task, pooled)
+    w = np.bincount(cell, s2[k], n_cells) / nc ** 2  # sampling variance of each cell effect
+    ne = np.bincount(cell_op, minlength=n_ops).astype(np.float64)
+
+    def within(slope: float) -> tuple[np.ndarray, np.ndarray]:
+        z = c - _learning(cell_f, slope, floor)
+        b = np.bincount(cell_op, z, n_ops) / ne
+        return z - b[cell_op], b
+
+    def ss(slope: float) -> float:
+        r, _ = within(slope)
+        return float(r @ r)
+
+    slope = _minimise_slope(ss) if floor < 1.0 else 0.0
+    r, b = within(slope)
+    dfc = n_cells - n_ops - 1
+    if dfc <= 0:
+        raise FitError(f"too few folders: {n_cells} folders of {n_ops} operators leave no "
+                       "degrees of freedom for the folder variance (need more than one folder "
+                       "per operator)")
+    sf2 = max(0.0, float(r @ r) / dfc - float(w.mean()))
+    w_op = np.bincount(cell_op, w, n_ops) / ne
+    so2 = max(0.0, float(np.var(b, ddof=1)) - float(np.mean((sf2 + w_op) / ne)))
+    fc = cell_f - (np.bincount(cell_op, cell_f, n_ops) / ne)[cell_op]
+    zc = c - (np.bincount(cell_op, c, n_ops) / ne)[cell_op]
+    linear = float(fc @ zc / (fc @ fc)) if fc @ fc > 0 else 0.0
+    mu = a + float(b.mean())
+    return {"a": a, "task_means": np.exp(mu + s2 / 2.0), "task_log_sd": np.sqrt(s2),
+            "sd_operator": math.sqrt(so2), "sd_folder": math.sqrt(sf2), "learning_slope": slope,
+            "linear_slope": linear, "eps": eps}
+
+
+def fit_population(rec: Recordings, *, floor: float = POPULATION_DEFAULTS["learning_floor"],
+                   bootstrap: int = 200, seed: int = 0) -> PopulationFit:
+    """Estimate the population model from the operator's executions in ``rec`` (cobot rows are
+    ignored). ``floor``: the learning floor, held fixed; ``bootstrap``: resamples over operators
+    for the 95 % intervals (0: none); ``seed``: the bootstrap's numpy generator."""
+    t0 = time.perf_counter()
+    m = rec.operator_rows()
+    if not m.any():
+        raise FitError(f"{rec.source}: no operator executions to fit")
+    y = np.log(rec.duration[m])
+    op, fol, task = rec.operator[m], rec.folder[m], rec.task[m]
+    tasks_present, k = np.unique(task, return_inverse=True)
+    ops_present, e = np.unique(op, return_inverse=True)
+    n_ops, n_tasks = ops_present.shape[0], tasks_present.shape[0]
+    if n_ops < 2:
+        raise FitError(f"{rec.source}: {n_ops} operator with operator executions; the operator "
+                       "variance needs at least 2")
+    f_max = int(fol.max()) + 1
+    cell_key, cell = np.unique(e * f_max + fol, return_inverse=True)
+    cell_op, cell_f = cell_key // f_max, (cell_key % f_max).astype(np.float64)
+    est = _estimate(y, k, cell, cell_op, cell_f, n_tasks, n_ops, floor)
+
+    ids = [rec.assembly.tasks[int(i)].id for i in tasks_present]
+    fit = PopulationFit(
+        assembly=rec.assembly, task_ids=ids, task_rows=np.bincount(k, minlength=n_tasks),
+        task_means=est["task_means"], task_log_sd=est["task_log_sd"],
+        sd_operator=est["sd_operator"], sd_folder=est["sd_folder"],
+        learning_slope=est["learning_slope"], learning_floor=floor,
+        linear_slope=est["linear_slope"], experience=(0.0, float(f_max)), rows=int(y.shape[0]),
+        operators=n_ops, folders=int(cell_key.shape[0]), residual=est["eps"], residual_task=k,
+        bootstrap=int(bootstrap))
+    if bootstrap > 0:
+        _bootstrap(fit, y, k, e, fol, n_tasks, n_ops, f_max, floor, est["a"], bootstrap, seed)
+    fit.seconds = time.perf_counter() - t0
+    return fit
+
+
+def _bootstrap(fit: PopulationFit, y, k, e, fol, n_tasks, n_ops, f_max, floor, a0, reps, seed
+               ) -> None:
+    rng = np.random.default_rng(seed)
+    order = np.argsort(e, kind="stable")
+    bounds = np.searchsorted(e[order], np.arange(n_ops + 1))
+    rows_of = [order[bounds[j]:bounds[j + 1]] for j in range(n_ops)]
+    names = ("sd_operator", "sd_folder", "learning_slope", "linear_slope")
+    scal = {n: [] for n in names}
+    means, sds = [], []
+    for _ in range(reps):
+        pick = rng.integers(0, n_ops, n_ops)
+        idx = np.concatenate([rows_of[j] for j in pick])
+        new_e = np.repeat(np.arange(n_ops), [rows_of[j].shape[0] for j in pick])
+        kb = k[idx]
+        present = np.bincount(kb, minlength=n_tasks) > 0
+        key, cell = np.unique(new_e * f_max + fol[idx], return_inverse=True)
+        try:
+            est = _estimate(y[idx], kb, cell, key // f_max, (key % f_max).astype(np.float64),
+                            n_tasks, n_ops, floor, start=np.where(present, a0, 0.0))
+        except FitError:
+            continue
+        for n in names:
+            scal[n].append(est[n])
+        means.append(np.where(present, est["task_means"], np.nan))
+        sds.append(np.where(present, est["task_log_sd"], np.nan))
+    if not means:
+        return
+    with np.errstate(all="ignore"):
+        fit.intervals = {n: (float(np.percentile(v, 2.5)), float(np.percentile(v, 97.5)))
+                         for n, v in scal.items()}
+        fit.task_mean_ci = np.nanpercentile(np.array(means), [2.5, 97.5], axis=0).T
+        fit.task_log_sd_ci = np.nanpercentile(np.array(sds), [2.5, 97.5], axis=0).T
+    fit.bootstrap = len(means)
+
+
+# ---- report, YAML, figure -----------------------------------------------------------------------
+def format_report(fit: PopulationFit, source: str) -> str:
+    asm = fit.assembly
+    iv = fit.intervals
+
+    def ci(name: str) -> str:
+        return f"[{iv[name][0]:+.4f}, {iv[name][1]:+.4f}]" if name in iv else "(no bootstrap)"
+
+    corr_pop, corr_op = fit.within_folder_correlation()
+    lines = [
+        f"population fit of {source} on assembly {asm.name!r} ({asm.content_hash()}): "
+        f"{fit.rows} operator executions, {fit.operators} operators, {fit.folders} folders, "
+        f"{len(fit.task_ids)} tasks; {fit.seconds:.2f} s",
+        "estimator: task and folder fixed effects on log-durations, learning by within-operator "
+        f"least squares (floor {fit.learning_floor:g} fixed), variance components by method of "
+        f"moments; 95 % intervals: bootstrap over operators (B = {fit.bootstrap})",
+        "",
+        f"{'parameter':<16}{'estimate':>10}  95 % interval",
+        f"{'sd_operator':<16}{fit.sd_operator:>+10.4f}  {ci('sd_operator')}",
+        f"{'sd_folder':<16}{fit.sd_folder:>+10.4f}  {ci('sd_folder')}",
+        f"{'learning_slope':<16}{fit.learning_slope:>+10.4f}  {ci('learning_slope')}  "
+        "(log-time per folder at experience 0)",
+        f"{'linear slope':<16}{fit.linear_slope:>+10.4f}  {ci('linear_slope')}  "
+        "(straight line over the recorded folders, for reference)",
+        f"within-folder correlation of log-durations: {corr_pop:.2f} across operators, "
+        f"{corr_op:.2f} for one operator",
+        "",
+        f"{'task':>4} {'rows':>5} {'mean_min':>9} {'95 % interval':>17} {'nominal':>8} "
+        f"{'log_sd':>7} {'95 % interval':>15}",
+    ]
+    for j, tid in enumerate(fit.task_ids):
+        t = asm.tasks[asm.index_of(tid)]
+        mci = (f"[{fit.task_mean_ci[j, 0]:.3f}, {fit.task_mean_ci[j, 1]:.3f}]"
+               if fit.task_mean_ci is not None else "")
+        sci = (f"[{fit.task_log_sd_ci[j, 0]:.3f}, {fit.task_log_sd_ci[j, 1]:.3f}]"
+               if fit.task_log_sd_ci is not None else "")
+        lines.append(f"{tid:>4} {int(fit.task_rows[j]):>5} {fit.task_means[j]:>9.3f} {mci:>17} "
+                     f"{t.operator_mean:>8.3f} {fit.task_log_sd[j]:>7.3f} {sci:>15}")
+    missing = [asm.tasks[i].id for i in asm.operator_tasks
+               if asm.tasks[i].id not in fit.task_ids]
+    if missing:
+        lines.append(f"tasks without operator executions (nominal mean, default log-sd kept): "
+                     f"{missing}")
+    return "\n".join(lines)
+
+
+def fit_yaml(fit: PopulationFit, source: str) -> str:
+    """The ``operator_model`` block as YAML text, with the fit's provenance and intervals as
+    comments."""
+    iv = fit.intervals
+    head = [
+        f"# Population model fitted by `python -m hrc_torchrl.fit` from {source}",
+        f"# assembly {fit.assembly.name!r} ({fit.assembly.content_hash()}); {fit.rows} operator "
+        f"executions, {fit.operators} operators, {fit.folders} folders",
+        f"# learning_floor held fixed; experience = the recorded folder range [0, "
+        f"{fit.experience[1]:g}]",
+    ]
+    for n in ("sd_operator", "sd_folder", "learning_slope"):
+        if n in iv:
+            head.append(f"# {n}: 95 % bootstrap interval over operators [{iv[n][0]:.4g}, "
+                        f"{iv[n][1]:.4g}] (B = {fit.bootstrap})")
+    body = yaml.safe_dump(fit.to_cfg(), sort_keys=False, default_flow_style=None, width=100)
+    return "\n".join(head) + "\n" + body
+
+
+def qq_figure_png(fit: PopulationFit, title: str) -> bytes:
+    """Normal QQ plot of the within-folder log-residuals of each task (standardised), PNG."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    from scipy.stats import norm
+
+    n_tasks = len(fit.task_ids)
+    cols = min(5, n_tasks)
+    rows = math.ceil(n_tasks / cols)
+    fig, axes = plt.subplots(rows, cols, figsize=(2.4 * cols, 2.3 * rows), squeeze=False,
+                             sharex=True, sharey=True)
+    for j, tid in enumerate(fit.task_ids):
+        ax = axes[j // cols][j % cols]
+        r = np.sort(fit.residual[fit.residual_task == j])
+        sd = r.std()
+        z = r / sd if sd > 0 else r
+        q = norm.ppf((np.arange(1, r.shape[0] + 1) - 0.5) / r.shape[0])
+        ax.plot(q, z, ".", ms=2)
+        ax.plot([-3.5, 3.5], [-3.5, 3.5], "k-", lw=0.6)
+        ax.set_title(f"task {tid} (n={r.shape[0]})", fontsize=8)
+        ax.tick_params(labelsize=7)
+    for j in range(n_tasks, rows * cols):
+        axes[j // cols][j % cols].axis("off")
+    fig.supxlabel("normal quantile", fontsize=8)
+    fig.supylabel("standardised within-folder log-residual", fontsize=8)
+    fig.suptitle(title, fontsize=9)
+    fig.tight_layout()
+    buf = io.BytesIO()
+    fig.savefig(buf, format="png", dpi=110)
+    plt.close(fig)
+    return buf.getvalue()
+
+
+# ---- command line -------------------------------------------------------------------------------
+def _parse(argv: Sequence[str]) -> tuple[Path, dict[str, str]]:
+    if not argv or argv[0] in ("-h", "--help"):
+        raise ConfigError(USAGE)
+    csv_path, opts = None, {}
+    for a in argv:
+        if "=" not in a:
+            if csv_path is not None:
+                raise ConfigError(f"{a!r}: a second recordings file; {USAGE}")
+            csv_path = Path(a)
+            continue
+        key, _, value = a.partition("=")
+        if key not in KEYS:
+            raise ConfigError(f"{key}: unknown option; expected one of {list(KEYS)}")
+        opts[key] = value
+    if csv_path is None:
+        raise ConfigError(f"no recordings file given; {USAGE}")
+    return csv_path, opts
+
+
+def _num(key: str, s: str, kind=float) -> Any:
+    try:
+        v = kind(s)
+    except ValueError:
+        raise ConfigError(f"{key}: expected {'an integer' if kind is int else 'a number'}, got "
+                          f"{s!r}") from None
+    return v
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    argv = list(sys.argv[1:] if argv is None else argv)
+    try:
+        csv_path, opts = _parse(argv)
+        floor = check_number("floor", _num("floor", opts.get(
+            "floor", str(POPULATION_DEFAULTS["learning_floor"]))), positive=True, maximum=1.0)
+        reps = check_int("bootstrap", _num("bootstrap", opts.get("bootstrap", "200"), int),
+                         minimum=0, maximum=100_000)
+        seed = check_int("seed", _num("seed", opts.get("seed", "0"), int), minimum=0,
+                         maximum=2**63 - 1)
+        out = Path(opts.get("out") or f"{csv_path.stem}_population.yaml")
+        if out.suffix not in (".yaml", ".yml"):
+            raise ConfigError(f"out: expected a .yaml file, got {str(out)!r}")
+        figure = Path(opts.get("figure") or out.with_name(f"{out.stem}_qq.png"))
+        if figure.suffix != ".png":
+            raise ConfigError(f"figure: expected a .png file, got {str(figure)!r}")
+        assembly = load_assembly(opts.get("assembly") or "folder")
+        rec = load_recordings(csv_path, assembly)
+        fit = fit_population(rec, floor=floor, bootstrap=reps, seed=seed)
+        text = fit_yaml(fit, csv_path.name)
+        make_operator_model(assembly, yaml.safe_load(text))  # what is written loads back
+        png = qq_figure_png(fit, f"{csv_path.name}: within-folder log-residuals per task")
+    except (ConfigError, AssemblyError, RecordingError, FitError) as exc:
+        print(f"error: {exc}", file=sys.stderr)
+        return 2
+    print(format_report(fit, csv_path.name))
+    write_text(out, text)
+    write_bytes(figure, png)
+    print(f"\nwrote {out} and {figure}")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
