@@ -1,0 +1,173 @@
+"""python -m hrc_torchrl.fit: data drawn from known parameters are fitted back within stated
+tolerances; the written block loads as the scenario's operator model; bad input exits 2 with one
+line and writes nothing."""
+
+from __future__ import annotations
+
+import math
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+import yaml
+
+from hrc_torchrl.fit import FitError, fit_population, main
+from hrc_torchrl.problem.assembly import Assembly
+from hrc_torchrl.problem.operator_models import PopulationTimeModel, make_operator_model
+from hrc_torchrl.problem.recordings import recordings_from_times, write_recordings
+
+ROOT = Path(__file__).resolve().parents[1]
+EXAMPLE = ROOT / "examples" / "recorded_synthetic.csv"
+
+
+def _truth(asm: Assembly) -> dict:
+    """Known parameters, away from the defaults: per-task means 1.1 x nominal and log-sds
+    0.10..0.16, a larger operator and a smaller folder spread, a steeper learning slope."""
+    ids = [asm.tasks[i].id for i in asm.operator_tasks]
+    return {"kind": "population", "experience": [0, 0], "sd_operator": 0.12, "sd_folder": 0.06,
+            "learning_slope": -0.015, "learning_floor": 0.75,
+            "task_means": {t: 1.1 * asm.tasks[asm.index_of(t)].operator_mean for t in ids},
+            "task_log_sd": {t: 0.10 + 0.005 * j for j, t in enumerate(ids)}}
+
+
+def _draw(asm: Assembly, cfg: dict, operators: int, folders: int, seed: int, missing=0.1):
+    model = make_operator_model(asm, cfg)
+    gen = torch.Generator().manual_seed(seed)
+    t = model.sample((operators, folders), gen).double()
+    t[torch.rand(t.shape, generator=gen, dtype=torch.float64) < missing] = math.nan
+    return recordings_from_times(asm, t)
+
+
+def test_round_trip_recovers_known_parameters(folder_assembly: Assembly) -> None:
+    """24 operators x 15 folders, 10 % missing (~4200 rows). Tolerances are ~3 sampling sd of
+    each estimator (measured over 20 seeds at 40 x 20: sd_operator 0.013, sd_folder 0.003,
+    slope 0.0009, mean log-sd 0.0008, mean level 1.3 %), scaled to this size."""
+    truth = _truth(folder_assembly)
+    rec = _draw(folder_assembly, truth, 24, 15, seed=7)
+    assert 4000 < rec.num_rows < 4400
+    fit = fit_population(rec, bootstrap=100, seed=0)
+    assert fit.sd_operator == pytest.approx(0.12, abs=0.045)
+    assert fit.sd_folder == pytest.approx(0.06, abs=0.012)
+    assert fit.learning_slope == pytest.approx(-0.015, abs=0.004)
+    ids = fit.task_ids
+    assert ids == [folder_assembly.tasks[i].id for i in folder_assembly.operator_tasks]
+    sd_true = np.array([truth["task_log_sd"][t] for t in ids])
+    mean_true = np.array([truth["task_means"][t] for t in ids])
+    np.testing.assert_allclose(fit.task_log_sd, sd_true, atol=0.02)
+    # the task means share the operator-level error (~ sd_operator / sqrt(24) ~ 2.5 %)
+    np.testing.assert_allclose(fit.task_means, mean_true, rtol=0.08)
+    ratio = fit.task_means / mean_true
+    assert float(ratio.std()) < 0.02  # the task-specific part is much smaller
+    for name, true in (("sd_operator", 0.12), ("sd_folder", 0.06), ("learning_slope", -0.015)):
+        lo, hi = fit.intervals[name]
+        assert lo <= true <= hi, (name, lo, hi)
+    assert (fit.task_log_sd_ci[:, 0] <= fit.task_log_sd).all()
+    assert (fit.task_log_sd <= fit.task_log_sd_ci[:, 1]).all()
+    # the block loads back as the model, with the fitted values
+    model = make_operator_model(folder_assembly, fit.to_cfg())
+    assert isinstance(model, PopulationTimeModel)
+    assert model.sd_folder == pytest.approx(fit.sd_folder, rel=1e-5)
+    assert model.experience == (0.0, 15.0)
+
+
+def test_no_learning_and_no_operator_spread_fit_to_zero(folder_assembly: Assembly) -> None:
+    cfg = {"kind": "population", "experience": [0, 0], "learning_slope": 0.0,
+           "sd_operator": 0.0}
+    fit = fit_population(_draw(folder_assembly, cfg, 20, 10, seed=3), bootstrap=0)
+    assert fit.learning_slope == pytest.approx(0.0, abs=0.003)
+    assert fit.sd_operator < 0.03
+    assert fit.sd_folder == pytest.approx(0.08, abs=0.012)
+    assert fit.intervals == {} and fit.task_mean_ci is None
+
+
+def test_fit_is_fast_on_10k_rows(folder_assembly: Assembly) -> None:
+    rec = _draw(folder_assembly, {"kind": "population", "experience": [0, 0]}, 40, 20, seed=1,
+                missing=0.0)
+    assert rec.num_rows == 10_400
+    t0 = time.perf_counter()
+    fit = fit_population(rec, bootstrap=200)
+    seconds = time.perf_counter() - t0
+    assert fit.bootstrap == 200
+    assert seconds < 30, seconds  # ~1 s on one core; generous for a busy machine
+
+
+def test_too_little_data_is_refused(folder_assembly: Assembly) -> None:
+    with pytest.raises(FitError, match="at least 2"):
+        fit_population(_draw(folder_assembly, {"kind": "population"}, 1, 10, seed=0))
+    with pytest.raises(FitError, match="more than one folder"):
+        fit_population(_draw(folder_assembly, {"kind": "population"}, 5, 1, seed=0))
+
+
+def test_cli_writes_yaml_and_figure(tmp_path: Path, capsys, folder_assembly: Assembly) -> None:
+    out = tmp_path / "fitted.yaml"
+    rc = main([str(EXAMPLE), "assembly=folder", f"out={out}", "bootstrap=50"])
+    assert rc == 0
+    report = capsys.readouterr().out
+    assert "sd_operator" in report and "learning_slope" in report and "95 % interval" in report
+    assert f"wrote {out}" in report
+    block = yaml.safe_load(out.read_text())
+    assert block["kind"] == "population" and set(block["task_means"]) == {
+        folder_assembly.tasks[i].id for i in folder_assembly.operator_tasks}
+    make_operator_model(folder_assembly, block)
+    png = tmp_path / "fitted_qq.png"
+    assert png.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n" and png.stat().st_size > 10_000
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["fitted.yaml", "fitted_qq.png"]
+
+
+def _bad_csv(tmp_path: Path, text: str) -> str:
+    p = tmp_path / "in" / "bad.csv"
+    p.parent.mkdir(exist_ok=True)
+    p.write_text(text)
+    return str(p)
+
+
+@pytest.mark.parametrize("make_args,what", [
+    (lambda d: [], "usage"),
+    (lambda d: [str(d / "missing.csv")], "file not found"),
+    (lambda d: [str(EXAMPLE), "assembly=nope"], "unknown assembly 'nope'"),
+    (lambda d: [str(EXAMPLE), "asembly=folder"], "asembly: unknown option"),
+    (lambda d: [str(EXAMPLE), "out=fit.txt"], "out: expected a .yaml file"),
+    (lambda d: [str(EXAMPLE), "figure=fit.pdf"], "figure: expected a .png file"),
+    (lambda d: [str(EXAMPLE), "floor=abc"], "floor: expected a number, got 'abc'"),
+    (lambda d: [str(EXAMPLE), "floor=0"], "floor: expected a positive number"),
+    (lambda d: [str(EXAMPLE), "bootstrap=-1"], "bootstrap: expected an integer in [0, 100000]"),
+    (lambda d: [str(EXAMPLE), str(EXAMPLE)], "a second recordings file"),
+    (lambda d: [_bad_csv(d, "operator,folder,task,duration_min\nA,0,1,30\nA,0,2,41\n")],
+     "looks like seconds"),
+    (lambda d: [_bad_csv(d, "operator,folder,task,duration_min\nA,0,1,0.5\nA,1,1,0.5\n")],
+     "at least 2"),
+    (lambda d: [_bad_csv(d, "operator,folder,task,duration_min\nA,0,1,0.5\nA,0,99,0.5\n")],
+     "line 3, column task: unknown task id 99"),
+])
+def test_cli_bad_input_exit_2_one_line_nothing_written(tmp_path: Path, capsys, monkeypatch,
+                                                       make_args, what: str) -> None:
+    monkeypatch.chdir(tmp_path)
+    args = make_args(tmp_path)
+    before = sorted(p.name for p in tmp_path.rglob("*"))
+    assert main(args) == 2
+    cap = capsys.readouterr()
+    assert cap.out == ""
+    lines = cap.err.splitlines()
+    assert len(lines) == 1 and lines[0].startswith("error: ") and what in lines[0], cap.err
+    assert sorted(p.name for p in tmp_path.rglob("*")) == before
+
+
+def test_written_example_matches_the_shipped_fitted_block(tmp_path: Path) -> None:
+    """conf/population/fitted_synthetic.yaml is the output of the documented command."""
+    out = tmp_path / "fitted_synthetic.yaml"
+    assert main([str(EXAMPLE), f"out={out}"]) == 0
+    shipped = ROOT / "conf" / "population" / "fitted_synthetic.yaml"
+    assert yaml.safe_load(out.read_text()) == yaml.safe_load(shipped.read_text())
+
+
+def test_writer_and_fit_agree_on_a_file(tmp_path: Path, folder_assembly: Assembly) -> None:
+    from hrc_torchrl.problem.recordings import load_recordings
+
+    rec = _draw(folder_assembly, {"kind": "population", "experience": [0, 0]}, 6, 8, seed=5)
+    path = write_recordings(tmp_path / "r.csv", rec)
+    a = fit_population(rec, bootstrap=0)
+    b = fit_population(load_recordings(path, folder_assembly), bootstrap=0)
+    assert b.sd_folder == pytest.approx(a.sd_folder, abs=1e-5)  # 6-decimal durations
+    np.testing.assert_allclose(b.task_means, a.task_means, rtol=1e-5)
