@@ -388,7 +388,7 @@ def qq_figure_png(fit: PopulationFit, title: str) -> bytes:
 
 # ---- command line -------------------------------------------------------------------------------
 def _parse(argv: Sequence[str]) -> tuple[Path, dict[str, str]]:
-    if not argv or argv[0] in ("-h", "--help"):
+    if not argv:
         raise ConfigError(USAGE)
     csv_path, opts = None, {}
     for a in argv:
@@ -417,6 +417,9 @@ def _num(key: str, s: str, kind=float) -> Any:
 
 def main(argv: Sequence[str] | None = None) -> int:
     argv = list(sys.argv[1:] if argv is None else argv)
+    if any(a in ("-h", "--help") for a in argv):
+        print(f"{USAGE}\n\n{__doc__.split(chr(10), 1)[0]}")
+        return 0
     try:
         csv_path, opts = _parse(argv)
         floor = check_number("floor", _num("floor", opts.get(
@@ -440,9 +443,17 @@ def main(argv: Sequence[str] | None = None) -> int:
     except (ConfigError, AssemblyError, RecordingError, FitError) as exc:
         print(f"error: {exc}", file=sys.stderr)
         return 2
+    try:
+        write_bytes(figure, png)
+        try:
+            write_text(out, text)
+        except OSError:
+            figure.unlink(missing_ok=True)
+            raise
+    except OSError as exc:
+        print(f"error: cannot write {exc.filename or out}: {exc.strerror or exc}", file=sys.stderr)
+        return 2
     print(format_report(fit, csv_path.name))
-    write_text(out, text)
-    write_bytes(figure, png)
     print(f"\nwrote {out} and {figure}")
     return 0
 

@@ -116,6 +116,18 @@ def test_cli_writes_yaml_and_figure(tmp_path: Path, capsys, folder_assembly: Ass
     assert sorted(p.name for p in tmp_path.iterdir()) == ["fitted.yaml", "fitted_qq.png"]
 
 
+def test_cli_help_and_unwritable_output(tmp_path: Path, capsys) -> None:
+    assert main(["--help"]) == 0
+    assert capsys.readouterr().out.startswith("usage: python -m hrc_torchrl.fit")
+    blocker = tmp_path / "file"
+    blocker.write_text("x")
+    assert main([str(EXAMPLE), f"out={blocker}/fit.yaml", f"figure={tmp_path}/qq.png",
+                 "bootstrap=0"]) == 2
+    err = capsys.readouterr().err.splitlines()
+    assert len(err) == 1 and err[0].startswith("error: cannot write"), err
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["file"]  # the figure was taken back
+
+
 def _bad_csv(tmp_path: Path, text: str) -> str:
     p = tmp_path / "in" / "bad.csv"
     p.parent.mkdir(exist_ok=True)

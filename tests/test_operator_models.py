@@ -436,6 +436,31 @@ def test_population_bad_parameters_refused(folder: Assembly, cfg: dict, key: str
     assert "\n" not in msg and msg.startswith(key + ":") and value in msg, msg
 
 
+def test_population_nan_layout_and_positive_times(folder: Assembly) -> None:
+    x = make_operator_model(folder, POP).sample((300, 4), _gen(28))
+    can = torch.tensor([t.operator_ok for t in folder.tasks])
+    assert torch.isnan(x[..., ~can]).all()
+    assert torch.isfinite(x[..., can]).all() and (x[..., can] > 0).all()
+
+
+def test_population_scenarios_compose(folder: Assembly) -> None:
+    """scenario=population / shift take the population group's block; another block is one
+    override away; the batched env draws [n, iterations, T] from it."""
+    from hrc_torchrl.config import compose_config, make_env_from_cfg, problem_from_cfg
+
+    p = problem_from_cfg(compose_config(["scenario=population"]))
+    assert isinstance(p.operator_model, PopulationTimeModel) and p.iterations == 1
+    assert p.operator_model.sd_operator == 0.1
+    p = problem_from_cfg(compose_config(
+        ["scenario=population", "population@scenario.operator_model=fitted_synthetic"]))
+    assert p.operator_model.sd_operator != 0.1 and p.operator_model.experience == (0.0, 20.0)
+    env = make_env_from_cfg(compose_config(["scenario=shift"]), num_envs=3)
+    env.reset()
+    assert env.op_times.shape == (3, 10, folder.num_tasks)
+    assert torch.equal(torch.isnan(env.op_times[0, 0]),
+                       torch.tensor([not t.operator_ok for t in folder.tasks]))
+
+
 def test_population_defaults_and_fatigue_carried(folder: Assembly) -> None:
     model = make_operator_model(folder, {**POP, "fatigue": 0.5, "learning_slope": 0.0,
                                          "learning_floor": 1.0})

@@ -53,7 +53,7 @@ class RecordingError(ValueError):
     """A recorded-executions file is invalid; the message names the line and the column."""
 
 
-@dataclass(frozen=True)
+@dataclass(frozen=True, eq=False)
 class Recordings:
     """Validated task executions, one entry per row in file order (``N`` rows).
 
