@@ -117,7 +117,11 @@ class PopulationFit:
         """(across the population, for one operator) at the mean task-level variance."""
         s2 = float(np.mean(self.task_log_sd ** 2))
         so2, sf2 = self.sd_operator ** 2, self.sd_folder ** 2
-        return (so2 + sf2) / (so2 + sf2 + s2), sf2 / (sf2 + s2)
+        return (_ratio(so2 + sf2, so2 + sf2 + s2), _ratio(sf2, sf2 + s2))
+
+
+def _ratio(a: float, b: float) -> float:
+    return a / b if b > 0 else 0.0
 
 
 def _round(x: float) -> float:

@@ -15,6 +15,7 @@ from hrc_torchrl.problem.operator_models import (
     LognormalTimeModel,
     OperatorTimeBank,
     PopulationTimeModel,
+    expected_durations,
     make_operator_model,
 )
 
@@ -303,6 +304,9 @@ def test_population_mean_matches_expected_times_and_nominal(folder: Assembly) ->
     assert torch.allclose(expected, nominal * factor, rtol=1e-6)
     sd_total = math.sqrt(0.1 ** 2 + 0.08 ** 2 + 0.13 ** 2 + 0.05 ** 2)  # + learning spread
     assert torch.allclose(x.mean(0), expected, rtol=5 * sd_total / math.sqrt(N), atol=0)
+    # what the dispatch rules and the makespan estimate use agrees (20 000 draws of its own)
+    mc = torch.tensor(expected_durations(model), dtype=torch.float64)[op]
+    assert torch.allclose(mc, expected, rtol=5 * sd_total / math.sqrt(20_000), atol=0)
     # the closed-form learning factor against a quadrature over f ~ U[0, 20]
     f = torch.linspace(0, 20, 200_001, dtype=torch.float64)
     assert model.mean_learning_factor(3) == pytest.approx(

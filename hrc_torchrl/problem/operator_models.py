@@ -239,6 +239,10 @@ class PopulationTimeModel(OperatorTimeModel):
     see common random numbers. Samples are clamped to ``[MIN_MINUTES, MAX_MINUTES]`` (never active
     at realistic parameters). ``fatigue`` is carried, not applied: an environment that models it
     multiplies a duration by ``exp(fatigue * stress)`` at assignment time.
+
+    Build it with :meth:`from_cfg` (``make_operator_model``), which validates every parameter;
+    the constructor takes already-validated values (``task_means``/``task_log_sd``: ``[K]`` over
+    the operator tasks, in ``assembly.operator_tasks`` order).
     """
 
     def __init__(self, assembly: Assembly, *, task_means: torch.Tensor, task_log_sd: torch.Tensor,
