@@ -95,6 +95,10 @@ class PopulationFit:
     task_mean_ci: np.ndarray | None = None
     task_log_sd_ci: np.ndarray | None = None
     seconds: float = 0.0
+    operator_ids: tuple[str, ...] = ()
+    operator_pace: np.ndarray | None = None
+    operator_folders: np.ndarray | None = None
+    operator_slope: np.ndarray | None = None
 
     def to_cfg(self) -> dict[str, Any]:
         """The ``operator_model`` block (``kind: population``); tasks without recordings are left
@@ -215,7 +219,15 @@ def _estimate(y: np.ndarray, k: np.ndarray, cell: np.ndarray, cell_op: np.ndarra
     mu = a + float(b.mean())
     return {"a": a, "task_means": np.exp(mu + s2 / 2.0), "task_log_sd": np.sqrt(s2),
             "sd_operator": math.sqrt(so2), "sd_folder": math.sqrt(sf2), "learning_slope": slope,
-            "linear_slope": linear, "eps": eps}
+            "linear_slope": linear, "eps": eps, "b": b,
+            "operator_slopes": _ratios(np.bincount(cell_op, fc * zc, n_ops),
+                                       np.bincount(cell_op, fc * fc, n_ops))}
+
+
+def _ratios(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    out = np.full(a.shape, np.nan)
+    np.divide(a, b, out=out, where=b > 0)
+    return out
 
 
 def fit_population(rec: Recordings, *, floor: float = POPULATION_DEFAULTS["learning_floor"],
@@ -248,7 +260,10 @@ def fit_population(rec: Recordings, *, floor: float = POPULATION_DEFAULTS["learn
         learning_slope=est["learning_slope"], learning_floor=floor,
         linear_slope=est["linear_slope"], experience=(0.0, float(f_max)), rows=int(y.shape[0]),
         operators=n_ops, folders=int(cell_key.shape[0]), residual=est["eps"], residual_task=k,
-        bootstrap=int(bootstrap))
+        bootstrap=int(bootstrap), operator_ids=tuple(rec.operators[int(j)] for j in ops_present),
+        operator_pace=np.exp(est["b"] - est["b"].mean()),
+        operator_folders=np.bincount(cell_op, minlength=n_ops),
+        operator_slope=est["operator_slopes"])
     if bootstrap > 0:
         _bootstrap(fit, y, k, e, fol, n_tasks, n_ops, f_max, floor, est["a"], bootstrap, seed)
     fit.seconds = time.perf_counter() - t0
@@ -328,6 +343,15 @@ def format_report(fit: PopulationFit, source: str) -> str:
                if fit.task_log_sd_ci is not None else "")
         lines.append(f"{tid:>4} {int(fit.task_rows[j]):>5} {fit.task_means[j]:>9.3f} {mci:>17} "
                      f"{t.operator_mean:>8.3f} {fit.task_log_sd[j]:>7.3f} {sci:>15}")
+    if fit.operator_pace is not None:
+        pace, slope = fit.operator_pace, fit.operator_slope
+        lines += ["", f"operators: pace (time / the average operator's, at experience 0) "
+                      f"{pace.min():.2f}-{pace.max():.2f}; straight-line slope per folder "
+                      f"{np.nanmin(slope):+.4f} to {np.nanmax(slope):+.4f} (raw, not shrunk)"]
+        if len(pace) <= 20:
+            lines.append(f"{'operator':>16} {'folders':>7} {'pace':>6} {'slope':>8}")
+            lines += [f"{name[:16]:>16} {int(nf):>7} {p:>6.3f} {sl:>+8.4f}" for name, nf, p, sl
+                      in zip(fit.operator_ids, fit.operator_folders, pace, slope, strict=True)]
     missing = [asm.tasks[i].id for i in asm.operator_tasks
                if asm.tasks[i].id not in fit.task_ids]
     if missing:

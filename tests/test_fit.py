@@ -183,3 +183,24 @@ def test_writer_and_fit_agree_on_a_file(tmp_path: Path, folder_assembly: Assembl
     b = fit_population(load_recordings(path, folder_assembly), bootstrap=0)
     assert b.sd_folder == pytest.approx(a.sd_folder, abs=1e-5)  # 6-decimal durations
     np.testing.assert_allclose(b.task_means, a.task_means, rtol=1e-5)
+
+
+def test_operator_paces_and_slopes_in_the_report(folder_assembly: Assembly, capsys) -> None:
+    """Operator B takes exactly 1.2 x operator A's time on every entry, C 0.9 x: the fitted paces
+    keep those ratios exactly, and the straight-line slopes are each operator's own."""
+    base = make_operator_model(folder_assembly, {"kind": "population", "experience": [0, 0]}
+                               ).sample((1, 12), torch.Generator().manual_seed(9)).double()
+    times = torch.cat([base, 1.2 * base, 0.9 * base])
+    fit = fit_population(recordings_from_times(folder_assembly, times, operators=["A", "B", "C"]),
+                         bootstrap=0)
+    assert fit.operator_ids == ("A", "B", "C")
+    pace = fit.operator_pace
+    assert pace[1] / pace[0] == pytest.approx(1.2, rel=1e-9)
+    assert pace[2] / pace[0] == pytest.approx(0.9, rel=1e-9)
+    assert float(np.exp(np.log(pace).mean())) == pytest.approx(1.0, rel=1e-9)
+    assert fit.operator_slope == pytest.approx(np.full(3, fit.operator_slope[0]), rel=1e-9)
+    assert fit.operator_folders.tolist() == [12, 12, 12]
+    from hrc_torchrl.fit import format_report
+
+    report = format_report(fit, "x.csv")
+    assert "pace" in report and "\n               B      12  1.1" in report
