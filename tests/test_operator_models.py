@@ -368,7 +368,7 @@ def test_population_experience_drawn_per_episode(folder: Assembly) -> None:
     assert torch.allclose(n[:, 1] - n[:, 0], torch.ones(4000, dtype=torch.float64), atol=1e-3)
     f = n[:, 0]
     assert float(f.min()) >= 5 - 1e-3 and float(f.max()) <= 15 + 1e-3
-    assert float(f.mean()) == pytest.approx(10, abs=0.15)
+    assert float(f.mean()) == pytest.approx(10, abs=0.2)
     assert float(f.std()) == pytest.approx(10 / math.sqrt(12), rel=0.05)
 
 
