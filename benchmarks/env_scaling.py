@@ -20,6 +20,7 @@ import torch
 
 from hrc_torchrl.problem.assembly import Assembly
 from hrc_torchrl.problem.operator_models import GaussianTimeModel
+from hrc_torchrl.problem.problem import Problem
 from hrc_torchrl.sim import HRCSchedulingEnv
 
 
@@ -43,7 +44,7 @@ def generated_assembly(num_tasks: int, precedence: float, seed: int) -> Assembly
 
 
 def measure(asm: Assembly, n: int, steps: int, warmup: int, device: str) -> float:
-    env = HRCSchedulingEnv(asm, GaussianTimeModel(asm, sigma=0.05), num_envs=n, seed=0,
+    env = HRCSchedulingEnv(Problem(asm, GaussianTimeModel(asm, sigma=0.05)), num_envs=n, seed=0,
                            device=device)
     td = env.reset()
     for _ in range(warmup):

@@ -40,7 +40,7 @@ from torchrl.envs.gym_like import default_info_dict_reader
 
 from hrc_torchrl.config import make_env
 from hrc_torchrl.sim.batched_env import uniform_valid
-from hrc_torchrl.sim.gym_env import FolderAssemblyEnv
+from hrc_torchrl.sim.gym_env import make_folder_env
 
 
 class Budget:
@@ -92,7 +92,7 @@ def bench_torchrl(env: EnvBase, budget: Budget, warmup: int = 3) -> tuple[int, f
 
 def gym_wrapped(scenario: str) -> GymWrapper:
     """``GymWrapper`` around ``FolderAssemblyEnv`` that reads ``info["action_mask"]``."""
-    base = FolderAssemblyEnv(scenario)
+    base = make_folder_env(scenario)
     env = GymWrapper(base, categorical_action_encoding=True)
     env.set_info_dict_reader(default_info_dict_reader(
         ["action_mask"], spec=[Binary(base.A, shape=(base.A,), dtype=torch.bool)]))
@@ -107,7 +107,7 @@ def serial_gym_wrapped(scenario: str, n: int) -> SerialEnv:
 def bench_sync_vector(scenario: str, n: int, budget: Budget,
                       warmup: int = 3) -> tuple[float, tuple[int, float, int]]:
     t0 = time.perf_counter()
-    venv = gym.vector.SyncVectorEnv([functools.partial(FolderAssemblyEnv, scenario)] * n,
+    venv = gym.vector.SyncVectorEnv([functools.partial(make_folder_env, scenario)] * n,
                                     autoreset_mode=gym.vector.AutoresetMode.SAME_STEP)
     _, info = venv.reset(seed=0)
     setup = time.perf_counter() - t0
@@ -128,7 +128,7 @@ def bench_sync_vector(scenario: str, n: int, budget: Budget,
 
 def bench_plain(scenario: str, budget: Budget) -> tuple[float, tuple[int, float, int]]:
     t0 = time.perf_counter()
-    env = FolderAssemblyEnv(scenario)
+    env = make_folder_env(scenario)
     _, info = env.reset(seed=0)
     setup = time.perf_counter() - t0
     rand = random.Random(0).random

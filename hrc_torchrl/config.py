@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import numbers
 from collections.abc import Mapping
 from pathlib import Path
@@ -19,8 +20,8 @@ from hrc_torchrl.problem.operator_models import (
     make_operator_model,
 )
 from hrc_torchrl.problem.problem import Problem
-from hrc_torchrl.problem.settings import OBS_MODES
-from hrc_torchrl.sim import HRCSchedulingEnv, RewardConfig, StressConfig
+from hrc_torchrl.problem.settings import OBS_MODES, RewardConfig, StressConfig
+from hrc_torchrl.sim import HRCSchedulingEnv
 
 SCENARIOS = ("low_variance", "high_variance", "bimodal", "stress", "measured")
 # num_envs * iterations * tasks: the size of the operator-time table (4 bytes per entry), the
@@ -192,12 +193,10 @@ def make_env_from_cfg(
             f"num_envs={n} x scenario.iterations={iterations} x {T} tasks needs "
             f"{entries:.3g} state entries, more than {MAX_ENV_ENTRIES} (2**31); use fewer "
             "parallel envs (env.num_envs, train.eval_episodes, ...) or fewer iterations")
-    model = operator_model or problem.operator_model
-    means = list(problem.expected_means) if problem.expected_means is not None else None
-    return HRCSchedulingEnv(
-        problem.assembly, model, num_envs=n, iterations=iterations, stress=stress,
-        reward=problem.reward, obs_mode=problem.obs_mode, allow_idle=allow_idle,
-        log_schedule=log, device=dev, seed=seed, expected_means=means)
+    if operator_model is not None:
+        problem = dataclasses.replace(problem, operator_model=operator_model)
+    return HRCSchedulingEnv(problem, num_envs=n, seed=seed, device=dev, log_schedule=log,
+                            allow_idle=allow_idle)
 
 
 def make_env(

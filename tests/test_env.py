@@ -16,6 +16,7 @@ from torchrl.envs.utils import step_mdp
 from hrc_torchrl.config import SCENARIOS, make_env
 from hrc_torchrl.problem.assembly import COBOT, OPERATOR, Assembly
 from hrc_torchrl.problem.operator_models import GaussianTimeModel, OperatorTimeBank
+from hrc_torchrl.problem.problem import Problem
 from hrc_torchrl.schedulers.solver import execute_orders, nominal_schedule
 from hrc_torchrl.sim import HRCSchedulingEnv, RewardConfig, StressConfig
 
@@ -43,9 +44,12 @@ PREC3 = {"name": "prec3", "tasks": [
 
 
 def tiny_env(data: dict = TINY4, num_envs: int = 1, **kw: Any) -> HRCSchedulingEnv:
+    """Nominal times (sigma 0); ``kw``: the env's keywords and the Problem's fields."""
     asm = Assembly.from_dict(data)
-    kw.setdefault("seed", 0)
-    return HRCSchedulingEnv(asm, GaussianTimeModel(asm, sigma=0.0), num_envs=num_envs, **kw)
+    env_kw = {k: kw.pop(k) for k in ("seed", "log_schedule", "allow_idle", "device") if k in kw}
+    env_kw.setdefault("seed", 0)
+    return HRCSchedulingEnv(Problem(asm, GaussianTimeModel(asm, sigma=0.0), **kw),
+                            num_envs=num_envs, **env_kw)
 
 
 def act(env: HRCSchedulingEnv, td: TensorDictBase, actions) -> TensorDictBase:
@@ -445,7 +449,7 @@ def follow_lists(env: HRCSchedulingEnv, orders) -> tuple[TensorDictBase, float]:
 def test_nominal_static_schedule_gives_6_055(folder_assembly: Assembly) -> None:
     sched = nominal_schedule(folder_assembly)
     assert sched.makespan == pytest.approx(6.055, abs=1e-9)
-    env = HRCSchedulingEnv(folder_assembly, GaussianTimeModel(folder_assembly, sigma=0.0),
+    env = HRCSchedulingEnv(Problem(folder_assembly, GaussianTimeModel(folder_assembly, sigma=0.0)),
                            allow_idle=True, log_schedule=True, seed=0)
     td, ret = follow_lists(env, sched.orders)
     assert float(td["episode", "total_time"][0]) == pytest.approx(6.055, abs=1e-5)
@@ -913,7 +917,7 @@ def test_operator_times_hidden_and_bank_used() -> None:
     times[:, 0, 0] = torch.tensor([0.5, 0.25, 1.0])  # task 1, per episode
     times[:, 0, 2] = 1.0
     times[:, 0, 3] = 0.25
-    env = HRCSchedulingEnv(asm, OperatorTimeBank(asm, times), num_envs=3, seed=0)
+    env = HRCSchedulingEnv(Problem(asm, OperatorTimeBank(asm, times)), num_envs=3, seed=0)
     td = env.reset()
     obs0 = td["observation"]
     assert torch.equal(obs0[0], obs0[1]) and torch.equal(obs0[1], obs0[2])  # times hidden

@@ -16,16 +16,15 @@ from torchrl.data import Binary
 from torchrl.envs import ActionMask, GymWrapper, TransformedEnv, check_env_specs
 from torchrl.envs.gym_like import default_info_dict_reader
 
-from hrc_torchrl.config import SCENARIOS, compose_config, make_env
+from hrc_torchrl.config import SCENARIOS, compose_config, make_env, problem_from_cfg
 from hrc_torchrl.problem.assembly import Assembly
 from hrc_torchrl.problem.operator_models import GaussianTimeModel
+from hrc_torchrl.problem.problem import Problem
 from hrc_torchrl.sim import HRCSchedulingEnv, StressConfig
-from hrc_torchrl.sim.gym_env import ENV_ID, FolderAssemblyEnv, register_envs
+from hrc_torchrl.sim.gym_env import ENV_ID, FolderAssemblyEnv, make_folder_env, register_envs
 
 STATS = ("total_time", "iteration_times", "iteration_stress", "num_rests", "num_steps",
          "steps_above_threshold", "episode_return")
-# check_env warns about every Box bound at infinity: the time entries (minutes) are unbounded.
-INF_BOUND_WARNING = "maximum value is infinity"
 
 
 Policy = Callable[[np.ndarray, np.random.Generator], int]
@@ -79,7 +78,7 @@ def lockstep(batched: HRCSchedulingEnv, env: FolderAssemblyEnv, seed: int, polic
 @pytest.mark.parametrize("obs_mode", ["paper", "extended"])
 @pytest.mark.parametrize("scenario", SCENARIOS)
 def test_same_trajectory_as_batched_env(scenario: str, obs_mode: str) -> None:
-    env = FolderAssemblyEnv(scenario, obs_mode=obs_mode)
+    env = make_folder_env(scenario, obs_mode=obs_mode)
     batched = make_env(scenario, num_envs=1, seed=0, obs_mode=obs_mode)
     runs = ((0, "lowest"), (1, "highest"), (2, "random"), (3, "random"))
     for seed, name in runs[:3] if scenario == "stress" else runs:  # stress: 300 steps an episode
@@ -101,15 +100,15 @@ def test_same_trajectory_as_batched_env(scenario: str, obs_mode: str) -> None:
 ])
 def test_same_trajectory_stress_variants(overrides: list[str], reward: str | None,
                                          policy: str) -> None:
-    env = FolderAssemblyEnv("stress", reward=reward, obs_mode="extended", overrides=overrides)
+    env = make_folder_env("stress", reward=reward, obs_mode="extended", overrides=overrides)
     batched = make_env("stress", num_envs=1, seed=4, reward=reward, obs_mode="extended",
                        overrides=overrides)
     lockstep(batched, env, 4, POLICIES[policy], episodes=1)
 
 
 def test_same_trajectory_with_precedence_and_ties() -> None:
-    """A tiny assembly with a precedence pair, two folders with rests: ``from_env`` twins any
-    batched env. sigma=0 with binary-fraction times makes cobot and operator finish together."""
+    """A tiny assembly with a precedence pair, two folders with rests: both envs of one Problem
+    are twins. sigma=0 with binary-fraction times makes cobot and operator finish together."""
     asm = Assembly.from_dict({"name": "prec4", "tasks": [
         {"id": 1, "agents": ["cobot"], "cobot_time": 0.5},
         {"id": 2, "agents": ["operator"], "operator_mean": 0.5},
@@ -118,15 +117,15 @@ def test_same_trajectory_with_precedence_and_ties() -> None:
     ], "precedence": [[1, 2], [1, 4]]})
     for sigma in (0.0, 0.1):
         for seed, name in ((0, "lowest"), (1, "highest"), (2, "random")):
-            batched = HRCSchedulingEnv(asm, GaussianTimeModel(asm, sigma=sigma), iterations=3,
-                                       stress=StressConfig(enabled=True, rate=0.3), seed=seed,
-                                       obs_mode="extended")
-            lockstep(batched, FolderAssemblyEnv.from_env(batched), seed, POLICIES[name])
+            problem = Problem(asm, GaussianTimeModel(asm, sigma=sigma), iterations=3,
+                              stress=StressConfig(enabled=True, rate=0.3), obs_mode="extended")
+            batched = HRCSchedulingEnv(problem, seed=seed)
+            lockstep(batched, FolderAssemblyEnv(problem), seed, POLICIES[name])
 
 
 def test_from_cfg_matches_scenario_constructor() -> None:
     cfg = compose_config(["scenario=bimodal", "env.obs_mode=extended"])
-    a, b = FolderAssemblyEnv.from_cfg(cfg), FolderAssemblyEnv("bimodal", obs_mode="extended")
+    a, b = FolderAssemblyEnv.from_cfg(cfg), make_folder_env("bimodal", obs_mode="extended")
     np.testing.assert_array_equal(a.reset(seed=7)[0], b.reset(seed=7)[0])
     np.testing.assert_array_equal(a.operator_times, b.operator_times)
 
@@ -135,14 +134,16 @@ def test_from_cfg_matches_scenario_constructor() -> None:
 @pytest.mark.parametrize("obs_mode", ["paper", "extended"])
 @pytest.mark.parametrize("scenario", SCENARIOS)
 def test_gymnasium_check_env(scenario: str, obs_mode: str) -> None:
-    # check_env steps with unmasked action_space.sample() draws, drawn before the reset they are
-    # applied after; "resample" turns a forbidden one into a valid one (the default raises).
-    env = gym.make(ENV_ID, scenario=scenario, obs_mode=obs_mode, invalid_action="resample")
+    # check_env steps with unmasked action_space.sample() draws: with the default
+    # invalid_action="terminate" a forbidden one ends the episode (flagged in info). The
+    # observation space is bounded: no warning at all, none about infinite bounds.
+    env = gym.make(ENV_ID, scenario=scenario, obs_mode=obs_mode)
     with warnings.catch_warnings(record=True) as caught:
         warnings.simplefilter("always")
         check_env(env.unwrapped)
-    others = [str(w.message) for w in caught if INF_BOUND_WARNING not in str(w.message)]
-    assert not others, others
+    assert not [str(w.message) for w in caught], [str(w.message) for w in caught]
+    space = env.observation_space
+    assert np.isfinite(space.high).all() and (space.low == 0).all()
     assert env.observation_space.shape == ((70,) if obs_mode == "paper" else (75,))
     assert env.observation_space.dtype == np.float32
     assert env.action_space == gym.spaces.Discrete(21)
@@ -164,7 +165,7 @@ def test_registered_and_make_passes_kwargs() -> None:
 
 
 def test_reset_seed_reproducible_and_same_times_as_batched_env() -> None:
-    env = FolderAssemblyEnv("high_variance")
+    env = make_folder_env("high_variance")
     o1, _ = env.reset(seed=11)
     t1 = env.operator_times
     t2 = (env.reset(), env.operator_times)[1]  # unseeded: the next episode of the same stream
@@ -180,13 +181,13 @@ def test_reset_seed_reproducible_and_same_times_as_batched_env() -> None:
     batched.reset()
     np.testing.assert_array_equal(t2, batched.op_times[0].numpy())
     # two fresh unseeded envs differ (seeded from entropy), each reproducible by its seed
-    a, b = FolderAssemblyEnv("high_variance"), FolderAssemblyEnv("high_variance")
+    a, b = make_folder_env("high_variance"), make_folder_env("high_variance")
     a.reset(), b.reset()
     assert not np.array_equal(a.operator_times, b.operator_times, equal_nan=True)
 
 
 def test_action_masks_fresh_and_equal_to_info() -> None:
-    env = FolderAssemblyEnv("stress")
+    env = make_folder_env("stress")
     obs, info = env.reset(seed=3)
     rng = np.random.default_rng(3)
     for _ in range(100):
@@ -202,7 +203,7 @@ def test_action_masks_fresh_and_equal_to_info() -> None:
 
 
 def test_invalid_action_raises_and_leaves_state_unchanged() -> None:
-    env = FolderAssemblyEnv("stress")
+    env = make_folder_env("stress", invalid_action="raise")
     obs, info = env.reset(seed=0)
     mask = info["action_mask"]
     assert not mask[0] and not mask[1]  # no rest mid-folder; task 1 is operator-only
@@ -224,7 +225,7 @@ def test_invalid_action_raises_and_leaves_state_unchanged() -> None:
 
 
 def test_terminated_episode_takes_only_the_noop() -> None:
-    env = FolderAssemblyEnv("low_variance")
+    env = make_folder_env("low_variance", invalid_action="raise")
     _, info = env.reset(seed=0)
     terminated = False
     while not terminated:
@@ -236,11 +237,70 @@ def test_terminated_episode_takes_only_the_noop() -> None:
     assert info2["total_time"] == info["total_time"]
     with pytest.raises(ValueError, match="terminated"):
         env.step(7)
+    env.invalid_action = "terminate"  # there, any other action ends the episode flagged
+    obs3, r, term3, _, info3 = env.step(7)
+    assert (r, term3, info3["invalid_action"], info3["action"]) == (0.0, True, True, 7)
+    np.testing.assert_array_equal(obs3, obs)
+
+
+def _state(env: FolderAssemblyEnv) -> dict:
+    """Every piece of an episode's state (copies)."""
+    return {k: (v.copy() if isinstance(v, np.ndarray) else list(v) if isinstance(v, list) else v)
+            for k, v in vars(env).items() if k.startswith("_") and k not in ("_np_random",)
+            and not callable(v)}
+
+
+def _assert_same(a: dict, b: dict) -> None:
+    assert a.keys() == b.keys()
+    for k in a:
+        if isinstance(a[k], np.ndarray):
+            np.testing.assert_array_equal(a[k], b[k], err_msg=k)
+        elif not isinstance(a[k], torch.Generator):
+            assert a[k] == b[k] or (a[k] != a[k] and b[k] != b[k]), k
+
+
+@pytest.mark.parametrize("bad", [0, 1, 21, -1, 10**6])
+def test_invalid_action_terminates_flagged_and_changes_nothing(bad: int) -> None:
+    """The default ``invalid_action="terminate"``: reward 0, terminated, the flag and the action
+    in ``info``, the state untouched; the episode is over until ``reset``."""
+    env = make_folder_env("stress")
+    assert env.invalid_action == "terminate"
+    obs, info = env.reset(seed=0)
+    for a in (7, 8):  # a few valid steps first: a state with a task in progress
+        obs, _, _, _, info = env.step(a)
+    assert bad not in set(np.flatnonzero(info["action_mask"]).tolist())
+    before = _state(env)
+    obs2, r, terminated, truncated, info2 = env.step(bad)
+    assert (r, terminated, truncated) == (0.0, True, False)
+    assert type(r) is float
+    assert info2["invalid_action"] is True and info2["action"] == bad
+    assert set(info2) == {"action_mask", "invalid_action", "action"}  # no episode statistics
+    np.testing.assert_array_equal(obs2, obs)
+    np.testing.assert_array_equal(info2["action_mask"], info["action_mask"])
+    after = _state(env)
+    after.pop("_ended_invalid"), before.pop("_ended_invalid")
+    after.pop("_last_invalid"), before.pop("_last_invalid", None)
+    _assert_same(before, after)
+    with pytest.raises(gym.error.ResetNeeded, match="forbidden action"):
+        env.step(int(np.flatnonzero(info["action_mask"])[0]))
+    # a reset starts a normal episode, the same as a fresh env's
+    np.testing.assert_array_equal(env.reset(seed=0)[0], make_folder_env("stress").reset(seed=0)[0])
+    assert not env.step(7)[2]
+    with pytest.raises(TypeError):  # not an integer: an error in every mode
+        env.step(1.5)
+
+
+def test_stable_baselines3_check_env() -> None:
+    sb3_checker = pytest.importorskip("stable_baselines3.common.env_checker")
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always")
+        sb3_checker.check_env(make_folder_env("stress"), warn=True)
+    assert not [str(w.message) for w in caught], [str(w.message) for w in caught]
 
 
 def test_resample_mode_replaces_forbidden_actions_deterministically() -> None:
     def run(seed: int) -> list[float]:
-        env = FolderAssemblyEnv("high_variance", invalid_action="resample")
+        env = make_folder_env("high_variance", invalid_action="resample")
         env.reset(seed=seed)
         rewards, terminated = [], False
         while not terminated:
@@ -255,21 +315,26 @@ def test_resample_mode_replaces_forbidden_actions_deterministically() -> None:
 def test_bad_constructor_arguments() -> None:
     from hrc_torchrl.errors import ConfigError
 
-    with pytest.raises(ConfigError, match="invalid_action"):
-        FolderAssemblyEnv(invalid_action="ignore")
+    with pytest.raises(ConfigError, match=r"invalid_action: expected one of \['terminate', "
+                       r"'raise', 'resample'\], got 'ignore'"):
+        make_folder_env(invalid_action="ignore")
     with pytest.raises(ConfigError, match="render_mode"):
-        FolderAssemblyEnv(render_mode="human")
+        make_folder_env(render_mode="human")
     with pytest.raises(ConfigError, match="scenario"):
-        FolderAssemblyEnv("nope")
-    with pytest.raises(ConfigError, match="allow_idle"):
-        FolderAssemblyEnv.from_env(make_env("low_variance", allow_idle=True))
+        make_folder_env("nope")
+    with pytest.raises(TypeError, match="expected a hrc_torchrl.problem.problem.Problem"):
+        FolderAssemblyEnv(make_env("low_variance"))
+    problem = problem_from_cfg(compose_config(["scenario=low_variance"]))
+    problem.operator_model.to("meta")  # (a fresh problem: the cached ones are shared)
+    with pytest.raises(ConfigError, match="operator model is on meta"):
+        FolderAssemblyEnv(problem)
     with pytest.raises(gym.error.ResetNeeded):
-        FolderAssemblyEnv("low_variance").step(7)
+        make_folder_env("low_variance").step(7)
 
 
 def test_sync_vector_env_autoreset() -> None:
     n = 4
-    venv = gym.vector.SyncVectorEnv([lambda: FolderAssemblyEnv("low_variance")] * n)
+    venv = gym.vector.SyncVectorEnv([lambda: make_folder_env("low_variance")] * n)
     _, info = venv.reset(seed=list(range(n)))
     rng = np.random.default_rng(0)
     finished = 0
@@ -298,7 +363,7 @@ def torchrl_env(env: FolderAssemblyEnv) -> TransformedEnv:
 
 @pytest.mark.parametrize("scenario,obs_mode", [("high_variance", "paper"), ("stress", "extended")])
 def test_torchrl_gym_wrapper_check_env_specs(scenario: str, obs_mode: str) -> None:
-    env = torchrl_env(FolderAssemblyEnv(scenario, obs_mode=obs_mode))
+    env = torchrl_env(make_folder_env(scenario, obs_mode=obs_mode))
     check_env_specs(env, seed=0)
     roll = env.rollout(400, break_when_any_done=True)
     assert bool(roll["next", "terminated"][-1])

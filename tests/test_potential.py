@@ -13,8 +13,9 @@ from hrc_torchrl.config import compose_config, make_env, make_env_from_cfg
 from hrc_torchrl.errors import ConfigError
 from hrc_torchrl.problem.assembly import Assembly
 from hrc_torchrl.problem.operator_models import GaussianTimeModel
+from hrc_torchrl.problem.problem import Problem
 from hrc_torchrl.sim import HRCSchedulingEnv, RewardConfig
-from hrc_torchrl.sim.gym_env import FolderAssemblyEnv
+from hrc_torchrl.sim.gym_env import make_folder_env
 from hrc_torchrl.sim.makespan_estimate import MakespanPotential
 
 
@@ -105,9 +106,9 @@ def test_shaping_and_planning_are_validated_and_refused_where_unsupported():
     with pytest.raises(ConfigError, match="reward.shaping"):
         RewardConfig.from_cfg({"shaping": "potential"})
     with pytest.raises(ConfigError, match="obs_mode"):
-        FolderAssemblyEnv("high_variance", obs_mode="planning")
+        make_folder_env("high_variance", obs_mode="planning")
     with pytest.raises(ConfigError, match="shaping"):
-        FolderAssemblyEnv("high_variance", overrides=["reward.shaping=makespan"])
+        make_folder_env("high_variance", overrides=["reward.shaping=makespan"])
     env = make_env("high_variance", num_envs=1)
     with pytest.raises(ValueError, match="operator_means"):
         MakespanPotential(env, [0.5] * 3)
@@ -116,8 +117,8 @@ def test_shaping_and_planning_are_validated_and_refused_where_unsupported():
         for i in range(1, 15)]})
     model = GaussianTimeModel(many, sigma=0.1)
     with pytest.raises(ConfigError, match="14 common tasks exceed max_common=12"):
-        HRCSchedulingEnv(many, model, obs_mode="planning")
-    HRCSchedulingEnv(many, model)  # fine without the estimate
+        HRCSchedulingEnv(Problem(many, model, obs_mode="planning"))
+    HRCSchedulingEnv(Problem(many, model))  # fine without the estimate
 
 
 def test_planning_observation_width_and_estimate_from_the_true_expectation():

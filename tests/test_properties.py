@@ -19,6 +19,7 @@ from hypothesis import strategies as st
 
 from hrc_torchrl.problem.assembly import Assembly
 from hrc_torchrl.problem.operator_models import GaussianTimeModel
+from hrc_torchrl.problem.problem import Problem
 from hrc_torchrl.schedulers.solver import clairvoyant_makespans
 from hrc_torchrl.sim import HRCSchedulingEnv, RewardConfig, StressConfig
 
@@ -49,10 +50,10 @@ def assemblies(draw) -> Assembly:
 
 def run_random(asm: Assembly, *, num_envs: int, iterations: int, stress: bool, seed: int,
                sigma: float = 0.1):
-    env = HRCSchedulingEnv(
-        asm, GaussianTimeModel(asm, sigma=sigma), num_envs=num_envs, iterations=iterations,
-        stress=StressConfig(enabled=stress, rate=0.05, max_consecutive_rests=3),
-        reward=RewardConfig(kind="elapsed"), log_schedule=True, seed=seed)
+    problem = Problem(asm, GaussianTimeModel(asm, sigma=sigma), iterations=iterations,
+                      stress=StressConfig(enabled=stress, rate=0.05, max_consecutive_rests=3),
+                      reward=RewardConfig(kind="elapsed"))
+    env = HRCSchedulingEnv(problem, num_envs=num_envs, log_schedule=True, seed=seed)
     td = env.reset()
     times = env.op_times.clone()
     returns = torch.zeros(num_envs, dtype=torch.float64)

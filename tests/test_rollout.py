@@ -22,6 +22,7 @@ from hrc_torchrl.evaluation.runner import (
 )
 from hrc_torchrl.problem.assembly import OPERATOR
 from hrc_torchrl.problem.operator_models import expected_durations
+from hrc_torchrl.problem.problem import Problem
 from hrc_torchrl.schedulers import Clairvoyant, DispatchScheduler
 from hrc_torchrl.schedulers.lookahead import RolloutScheduler
 from hrc_torchrl.sim import HRCSchedulingEnv
@@ -70,7 +71,7 @@ def test_copy_with_hidden_state_replays_dispatch_exactly() -> None:
     ref = _dispatch_to_end(make_eval_env(cfg, rule, times), means, None)
     steps = 0
     while not bool(env.terminated.all()):
-        sim = HRCSchedulingEnv(env.assembly, model, num_envs=env.num_envs, seed=0)
+        sim = HRCSchedulingEnv(Problem(env.assembly, model), num_envs=env.num_envs, seed=0)
         sim.copy_state_from(env, torch.arange(env.num_envs), hidden=True)
         first = _action_td(rule.act(td), env)
         out = sim.step(first.clone())["next"]
@@ -82,13 +83,14 @@ def test_copy_with_hidden_state_replays_dispatch_exactly() -> None:
 
 def test_copy_state_from_checks_its_arguments(folder_assembly) -> None:
     cfg, model, _, _ = _setup()
-    src = HRCSchedulingEnv(folder_assembly, model, num_envs=4, seed=0)
+    src = HRCSchedulingEnv(Problem(folder_assembly, model), num_envs=4, seed=0)
     src.reset()
     with pytest.raises(ValueError, match="iterations"):
-        HRCSchedulingEnv(folder_assembly, model, num_envs=4, iterations=2).copy_state_from(
+        HRCSchedulingEnv(Problem(folder_assembly, model, iterations=2),
+                         num_envs=4).copy_state_from(
             src, torch.arange(4))
     with pytest.raises(ValueError, match=r"index of shape \(3,\)"):
-        HRCSchedulingEnv(folder_assembly, model, num_envs=4).copy_state_from(
+        HRCSchedulingEnv(Problem(folder_assembly, model), num_envs=4).copy_state_from(
             src, torch.arange(3))
 
 
@@ -202,7 +204,7 @@ def test_rollout_arguments_and_setup(folder_assembly) -> None:
                       ({"seed": "x"}, "rollout.seed")):
         with pytest.raises(ValueError, match=match):
             RolloutScheduler(model, **kw)
-    env = HRCSchedulingEnv(folder_assembly, model, num_envs=2, iterations=3)
+    env = HRCSchedulingEnv(Problem(folder_assembly, model, iterations=3), num_envs=2)
     with pytest.raises(ValueError, match="setup 1 only"):
         RolloutScheduler(model).reset(env)
 

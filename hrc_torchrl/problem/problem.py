@@ -10,6 +10,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
+from hrc_torchrl.errors import ConfigError, short_repr
 from hrc_torchrl.problem.assembly import Assembly
 from hrc_torchrl.problem.operator_models import OperatorTimeModel
 from hrc_torchrl.problem.settings import OBS_MODES, RewardConfig, StressConfig
@@ -26,9 +27,13 @@ class Problem:
     - ``stress``, ``reward``: the rules' settings; ``obs_mode``: ``paper`` | ``extended`` |
       ``planning``;
     - ``expected_means``: the operator's expected duration per task (minutes, length ``T``) for
-      the certainty-equivalent makespan estimate (shaping, planning observation), or None when
-      neither is used;
+      the certainty-equivalent makespan estimate (shaping, planning observation), or None: the
+      operator model's nominal means;
     - ``scenario``: the scenario's name (reporting only).
+
+    An invalid ``iterations`` or ``obs_mode`` raises :class:`~hrc_torchrl.errors.ConfigError`.
+    Build a variant with :func:`dataclasses.replace` (e.g. another ``operator_model``: a bank of
+    evaluation folders).
     """
 
     assembly: Assembly
@@ -41,7 +46,35 @@ class Problem:
     scenario: str = "custom"
 
     def __post_init__(self) -> None:
-        if self.obs_mode not in OBS_MODES:
-            raise ValueError(f"obs_mode: expected one of {list(OBS_MODES)}, got {self.obs_mode!r}")
-        if self.iterations < 1:
-            raise ValueError(f"iterations: expected a positive integer, got {self.iterations!r}")
+        if not isinstance(self.obs_mode, str) or self.obs_mode not in OBS_MODES:
+            raise ConfigError(f"obs_mode: expected one of {list(OBS_MODES)}, got "
+                              f"{short_repr(self.obs_mode)}")
+        if (not isinstance(self.iterations, int) or isinstance(self.iterations, bool)
+                or self.iterations < 1):
+            raise ConfigError(f"iterations: expected a positive integer, got "
+                              f"{short_repr(self.iterations)}")
+        if self.expected_means is not None and len(self.expected_means) != self.assembly.num_tasks:
+            raise ConfigError(f"expected_means: expected {self.assembly.num_tasks} entries (one "
+                              f"per task), got {len(self.expected_means)}")
+
+    @property
+    def obs_layout(self) -> dict[str, slice]:
+        """Field name -> slice of the observation vector, in order (docs/model.md Table I; the
+        ``extended`` and ``planning`` fields follow). Widths: ``cobot_done`` Tc,
+        ``operator_done`` To, ``cobot_busy`` Tc+1, ``operator_busy`` To+1, ``cobot_times`` Tc,
+        ``stress`` 1, ``agent`` 2; extended: ``busy_elapsed`` 2, ``iteration_clock`` 1,
+        ``iteration_index`` 1, ``at_boundary`` 1; planning: ``candidate_regret`` T,
+        ``minutes_left`` 1."""
+        asm = self.assembly
+        tc, to = len(asm.cobot_tasks), len(asm.operator_tasks)
+        widths = {"cobot_done": tc, "operator_done": to, "cobot_busy": tc + 1,
+                  "operator_busy": to + 1, "cobot_times": tc, "stress": 1, "agent": 2}
+        if self.obs_mode in ("extended", "planning"):
+            widths.update(busy_elapsed=2, iteration_clock=1, iteration_index=1, at_boundary=1)
+        if self.obs_mode == "planning":
+            widths.update(candidate_regret=asm.num_tasks, minutes_left=1)
+        layout, start = {}, 0
+        for name, w in widths.items():
+            layout[name] = slice(start, start + w)
+            start += w
+        return layout

@@ -41,6 +41,7 @@ from tensordict import TensorDict, TensorDictBase
 from hrc_torchrl.evaluation.runner import run_to_termination
 from hrc_torchrl.problem.assembly import COBOT, OPERATOR
 from hrc_torchrl.problem.operator_models import OperatorTimeModel
+from hrc_torchrl.problem.problem import Problem
 from hrc_torchrl.schedulers import DispatchScheduler, Scheduler
 from hrc_torchrl.sim import HRCSchedulingEnv
 
@@ -190,8 +191,8 @@ class RolloutScheduler(Scheduler):
         """A simulation env of ``size`` envs (cached per size) and the rule bound to it."""
         if size not in self._sims:
             env = self.env
-            sim = HRCSchedulingEnv(env.assembly, self.model, num_envs=size, iterations=1,
-                                   stress=env.stress_cfg, device=env.device, seed=0)
+            problem = Problem(env.assembly, self.model, iterations=1, stress=env.stress_cfg)
+            sim = HRCSchedulingEnv(problem, num_envs=size, device=env.device, seed=0)
             rule = DispatchScheduler(operator_means=self.operator_means, name="dispatch")
             rule.reset(sim)
             self._sims[size] = (sim, rule)

@@ -17,9 +17,9 @@ from torchrl.data import Binary, Categorical, Composite, Unbounded
 from torchrl.envs import EnvBase
 
 from hrc_torchrl.errors import ConfigError
-from hrc_torchrl.problem.assembly import AGENT_NAMES, COBOT, OPERATOR, Assembly
-from hrc_torchrl.problem.operator_models import OperatorTimeModel
-from hrc_torchrl.problem.settings import OBS_MODES, RewardConfig, StressConfig
+from hrc_torchrl.problem.assembly import AGENT_NAMES, COBOT, OPERATOR
+from hrc_torchrl.problem.problem import Problem
+from hrc_torchrl.sim import rules
 from hrc_torchrl.sim.makespan_estimate import MakespanPotential
 
 _INF = math.inf
@@ -45,6 +45,10 @@ def uniform_valid(mask: torch.Tensor, u: torch.Tensor) -> torch.Tensor:
 class HRCSchedulingEnv(EnvBase):
     """Two agents (cobot, operator) assemble ``iterations`` folders; the policy assigns tasks.
 
+    Built from a :class:`~hrc_torchrl.problem.problem.Problem` (assembly, operator time model,
+    ``iterations``, stress, reward, ``obs_mode``; :func:`hrc_torchrl.config.problem_from_cfg`
+    builds it from the configs) and the batch: ``num_envs``, ``seed``, ``device``,
+    ``log_schedule`` (keep a per-env schedule, :meth:`schedule`), ``allow_idle`` (see Action).
     Let ``T`` = number of tasks, ``Tc``/``To`` = tasks the cobot/operator may do, ``I`` =
     iterations per episode, ``N`` = ``num_envs``. All times are in **minutes**.
 
@@ -95,12 +99,13 @@ class HRCSchedulingEnv(EnvBase):
     action 0 elsewhere means "stay idle until the next task completes". A forbidden action raises
     ``ValueError`` and leaves the state unchanged.
 
-    Reward ``[N, 1]`` (γ = 1): see :class:`~hrc_torchrl.problem.settings.RewardConfig`. With ``elapsed``
+    Reward ``[N, 1]`` (γ = 1): see :class:`~hrc_torchrl.problem.settings.RewardConfig` (the rules:
+    :mod:`hrc_torchrl.sim.rules`, shared with the Gymnasium env). With ``elapsed``
     the undiscounted return is exactly ``-total_time``. With ``reward.shaping="makespan"`` every
     reward also gets Φ(s') - Φ(s), Φ = -minutes_left, so the return is
     ``-total_time + minutes_left(s_0)``. The estimate (shaping, planning observation) is built on
-    ``expected_means`` (the operator's expected durations ``[T]``; default: the operator model's
-    nominal means; the factory passes the scenario model's true expectation).
+    ``problem.expected_means`` (the operator's expected durations ``[T]``; None: the operator
+    model's nominal means; ``problem_from_cfg`` sets the scenario model's true expectation).
 
     Termination: ``terminated = done = True`` when the last task of the last iteration completes;
     ``truncated`` is always False.
@@ -119,56 +124,49 @@ class HRCSchedulingEnv(EnvBase):
 
     def __init__(
         self,
-        assembly: Assembly,
-        operator_model: OperatorTimeModel,
+        problem: Problem,
         *,
         num_envs: int = 1,
-        iterations: int = 1,
-        stress: StressConfig | None = None,
-        reward: RewardConfig | None = None,
-        obs_mode: str = "paper",
-        allow_idle: bool = False,
-        log_schedule: bool = False,
-        device: torch.device | str = "cpu",
         seed: int | None = None,
-        expected_means: list[float] | None = None,
+        device: torch.device | str = "cpu",
+        log_schedule: bool = False,
+        allow_idle: bool = False,
     ):
-        if not isinstance(num_envs, int) or num_envs < 1:
+        if not isinstance(problem, Problem):
+            raise TypeError(f"HRCSchedulingEnv: expected a hrc_torchrl.problem.problem.Problem "
+                            f"(see config.problem_from_cfg), got {type(problem).__name__}")
+        if not isinstance(num_envs, int) or isinstance(num_envs, bool) or num_envs < 1:
             raise ConfigError(f"num_envs: expected a positive integer, got {num_envs!r}")
-        if not isinstance(iterations, int) or iterations < 1:
-            raise ConfigError(f"iterations: expected a positive integer, got {iterations!r}")
-        if obs_mode not in OBS_MODES:
-            raise ConfigError(f"obs_mode: expected one of {list(OBS_MODES)}, got {obs_mode!r}")
         device = torch.device(device)
         if device.type == "cuda" and not torch.cuda.is_available():
             raise ConfigError(f"device: {str(device)!r} requested but CUDA is not available")
         super().__init__(device=device, batch_size=torch.Size([num_envs]))
-        self.assembly = assembly
-        self.operator_model = operator_model.to(device)
-        self.num_envs, self.iterations = num_envs, iterations
-        self.stress_cfg = stress or StressConfig()
-        self.reward_cfg = reward or RewardConfig()
-        self.obs_mode, self.allow_idle, self.log_schedule = obs_mode, allow_idle, log_schedule
-        self._build_static(assembly)
+        self.problem = problem
+        self.assembly = problem.assembly
+        self.operator_model = problem.operator_model.to(device)
+        self.num_envs, self.iterations = num_envs, problem.iterations
+        self.stress_cfg, self.reward_cfg = problem.stress, problem.reward
+        self.obs_mode, self.allow_idle, self.log_schedule = problem.obs_mode, allow_idle, log_schedule
+        self._build_static(problem)
         self._make_specs()
         self._alloc_state()
         self.shaping = self.reward_cfg.shaping == "makespan"
         self.estimate = None  # certainty-equivalent makespan estimate, when something needs it
         if self.shaping or self.obs_mode == "planning":
-            means = expected_means if expected_means is not None else \
+            means = list(problem.expected_means) if problem.expected_means is not None else \
                 self.operator_model.expected_times().tolist()
             try:
                 self.estimate = MakespanPotential(self, means)
             except ValueError as exc:
                 raise ConfigError(f"reward.shaping={self.reward_cfg.shaping!r} / obs_mode="
-                                  f"{obs_mode!r} need the makespan estimate: {exc}") from None
+                                  f"{self.obs_mode!r} need the makespan estimate: {exc}") from None
         self.rng = torch.Generator(device=device)
         self._set_seed(seed if seed is not None else int(torch.empty((), dtype=torch.int64)
                                                           .random_().item()))
 
     # ------------------------------------------------------------------ construction
-    def _build_static(self, asm: Assembly) -> None:
-        dev = self.device
+    def _build_static(self, problem: Problem) -> None:
+        dev, asm = self.device, problem.assembly
         T = asm.num_tasks
         self.T, self.A = T, T + 1
         cobot_ok = torch.tensor([t.cobot_ok for t in asm.tasks], device=dev)
@@ -200,18 +198,8 @@ class HRCSchedulingEnv(EnvBase):
         for a, b in asm.precedence:
             pred[b, a] = 1.0
         self._pred = pred
-        widths = {"cobot_done": self.Tc, "operator_done": self.To, "cobot_busy": self.Tc + 1,
-                  "operator_busy": self.To + 1, "cobot_times": self.Tc, "stress": 1, "agent": 2}
-        if self.obs_mode in ("extended", "planning"):
-            widths.update(busy_elapsed=2, iteration_clock=1, iteration_index=1, at_boundary=1)
-        if self.obs_mode == "planning":
-            widths.update(candidate_regret=T, minutes_left=1)
-        self.obs_layout: dict[str, slice] = {}
-        start = 0
-        for name, w in widths.items():
-            self.obs_layout[name] = slice(start, start + w)
-            start += w
-        self.obs_dim = start
+        self.obs_layout: dict[str, slice] = problem.obs_layout
+        self.obs_dim = max(sl.stop for sl in self.obs_layout.values())
 
     def _make_specs(self) -> None:
         N, n_iter, dev = self.num_envs, self.iterations, self.device
@@ -330,10 +318,11 @@ class HRCSchedulingEnv(EnvBase):
         self.busy_start[ti, ta] = self.clock[is_task]
         self.busy_end[ti, ta] = self.clock[is_task] + dur[is_task]
         self.in_progress[ti, k[is_task]] = True
-        stressed = is_task & ((agent == OPERATOR) | (self.stress_cfg.source == "both"))
         if self.stress_cfg.enabled:
-            self.stress = torch.where(stressed, (self.stress + self.stress_cfg.rate * dur)
-                                      .clamp(max=1.0), self.stress)
+            stressed = is_task & rules.work_stresses(agent, self.stress_cfg)
+            self.stress = torch.where(stressed, rules.stress_after_work(self.stress, dur,
+                                                                        self.stress_cfg),
+                                      self.stress)
         self.consecutive_rests = torch.where(is_task, 0, self.consecutive_rests)
         # -- rest (boundary) or idle (open-loop baselines)
         if bool(is_rest.any()):
@@ -343,13 +332,16 @@ class HRCSchedulingEnv(EnvBase):
         counted = is_task | is_rest
         self.num_steps += counted.long()
         if self.stress_cfg.enabled:
-            above = counted & (self.stress >= self.stress_cfg.threshold)
+            above = counted & rules.above_threshold(self.stress, self.stress_cfg)
             self.steps_above += above.long()
         if self.log_schedule:
             self._write_log(counted, action, agent, dur, is_rest)
         stress_after = self.stress.clone()
         self._advance()
-        reward = self._reward(self.clock - clock_before, dur, is_rest, stress_after)
+        reward = rules.step_reward(self.reward_cfg, elapsed=self.clock - clock_before,
+                                   duration=dur, rest=is_rest,
+                                   rest_minutes=self.stress_cfg.rest_minutes,
+                                   stress_after=stress_after).unsqueeze(-1)
         if self.shaping:
             phi = -self._left.float()
             reward = reward + (phi - self._phi).unsqueeze(-1)
@@ -362,11 +354,7 @@ class HRCSchedulingEnv(EnvBase):
     def _apply_rest(self, is_rest: torch.Tensor) -> None:
         cfg = self.stress_cfg
         self.clock = torch.where(is_rest, self.clock + cfg.rest_minutes, self.clock)
-        if cfg.rest_mode == "scale":
-            rested = self.stress * (1.0 - cfg.eta)
-        else:
-            rested = (self.stress - cfg.eta).clamp(min=0.0)
-        self.stress = torch.where(is_rest, rested, self.stress)
+        self.stress = torch.where(is_rest, rules.stress_after_rest(self.stress, cfg), self.stress)
         self.consecutive_rests += is_rest.long()
         self.num_rests += is_rest.long()
 
@@ -411,10 +399,7 @@ class HRCSchedulingEnv(EnvBase):
         avail = self._available()
         avail_mask = avail & torch.index_select(self.feasible, 0, self.agent)
         live = ~self.terminated
-        rest_ok = torch.zeros_like(live)
-        if self.stress_cfg.rest_enabled:
-            rest_ok = self.at_boundary & (
-                self.consecutive_rests < self.stress_cfg.max_consecutive_rests)
+        rest_ok = rules.rest_allowed(self.at_boundary, self.consecutive_rests, self.stress_cfg)
         if self.allow_idle:
             other = 1 - self.agent
             other_busy = self.busy[ar, other] >= 0
@@ -445,18 +430,6 @@ class HRCSchedulingEnv(EnvBase):
             self.iter_start = torch.where(nxt, self.clock, self.iter_start)
             if self.stress_cfg.rest_enabled:
                 self.at_boundary |= nxt
-
-    def _reward(self, elapsed, dur, is_rest, stress_after) -> torch.Tensor:
-        cfg = self.reward_cfg
-        base_kind = cfg.base if cfg.kind == "stress" else cfg.kind
-        if base_kind == "elapsed":
-            r = -elapsed
-        else:
-            r = -torch.where(is_rest, torch.full_like(dur, self.stress_cfg.rest_minutes), dur)
-        if cfg.kind == "stress":
-            excess = stress_after - cfg.threshold
-            r = r - cfg.beta * excess * (stress_after >= cfg.threshold)
-        return r.unsqueeze(-1)
 
     def _check_action(self, action: torch.Tensor | None) -> torch.Tensor:
         if action is None:

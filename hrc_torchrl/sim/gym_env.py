@@ -1,93 +1,123 @@
 """The Gymnasium face of the simulator: :class:`FolderAssemblyEnv`, one episode at a time.
 
-It owns a plain Python/NumPy re-implementation of the dynamics of
+It owns a plain Python/NumPy implementation of the dynamics of
 :class:`~hrc_torchrl.sim.HRCSchedulingEnv` (docs/model.md §3–§5) for Gymnasium users (sb3 / sb3-contrib
 ``MaskablePPO``, ``SyncVectorEnv``, any ``gymnasium.make`` consumer), and its registration under
-``"hrc_torchrl/FolderAssembly-v0"``. It does not parse configs: the problem (assembly, operator
-time model, stress and reward settings, observation layout) is taken from a batched env built by
-:func:`hrc_torchrl.config.make_env` / :func:`~hrc_torchrl.config.make_env_from_cfg`, so both envs
-read the same Hydra configs in one place.
+``"hrc_torchrl/FolderAssembly-v0"``. It does not parse configs: it takes the same
+:class:`~hrc_torchrl.problem.problem.Problem` as the batched env (built by
+:func:`hrc_torchrl.config.problem_from_cfg`; :func:`make_folder_env`, the registered entry point,
+builds it from a scenario name), and the stress, rest and reward rules are the batched env's
+(:mod:`hrc_torchrl.sim.rules`).
 
 The step path uses no torch: state lives in Python scalars and small preallocated NumPy arrays,
 updated in place, event by event. Clocks, stress and rewards are ``numpy.float32`` scalars so that
 every rounding is the batched env's float32 rounding: with the same operator times and the same
 actions, both envs give bit-identical observations, masks and rewards (ties between events
-included). Operator times are sampled at reset with the scenario's
+included). Operator times are sampled at reset with the problem's
 :class:`~hrc_torchrl.problem.operator_models.OperatorTimeModel` and a ``torch.Generator``, exactly as the
 batched env samples them for ``num_envs=1``.
 """
 
 from __future__ import annotations
 
+import dataclasses
 import functools
 import math
 import operator
-from typing import Any, NamedTuple
+from typing import Any
 
 import gymnasium as gym
 import numpy as np
 import torch
 from gymnasium import spaces
 
-from hrc_torchrl.errors import ConfigError
-from hrc_torchrl.problem.assembly import COBOT, OPERATOR, Assembly
+from hrc_torchrl.errors import MAX_MINUTES, ConfigError, short_repr
+from hrc_torchrl.problem.assembly import COBOT, OPERATOR
 from hrc_torchrl.problem.operator_models import OperatorTimeModel
-from hrc_torchrl.sim import HRCSchedulingEnv, RewardConfig, StressConfig
+from hrc_torchrl.problem.problem import Problem
+from hrc_torchrl.sim import rules
 
 ENV_ID = "hrc_torchrl/FolderAssembly-v0"
-INVALID_ACTION_MODES = ("raise", "resample")
+INVALID_ACTION_MODES = ("terminate", "raise", "resample")
 
 _F32 = np.float32
 _ZERO, _ONE, _INF = _F32(0.0), _F32(1.0), _F32(math.inf)
+# the largest finite float32: the bound of the observation's elapsed-time fields (sampled
+# durations have unbounded tails; the simulator keeps every time finite)
+_F32_MAX = float(np.finfo(np.float32).max)
 
 
-class _Problem(NamedTuple):
-    """What a batched env was built with, minus the batch: everything the dynamics depend on."""
-
-    assembly: Assembly
-    operator_model: OperatorTimeModel
-    iterations: int
-    stress: StressConfig
-    reward: RewardConfig
-    obs_mode: str
-    obs_layout: dict[str, slice]
-
-    @classmethod
-    def of(cls, env: HRCSchedulingEnv) -> _Problem:
-        if env.device.type != "cpu":
-            raise ConfigError(f"FolderAssemblyEnv: the batched env is on {env.device}; build it on "
-                              "cpu (operator times are drawn with a CPU torch.Generator)")
-        if env.allow_idle:
-            raise ConfigError("FolderAssemblyEnv: allow_idle=True (open-loop baselines) is not "
-                              "supported; build the batched env with allow_idle=False")
-        if env.obs_mode not in ("paper", "extended"):
-            raise ConfigError(f"FolderAssemblyEnv: obs_mode {env.obs_mode!r} is not supported; "
-                              "expected 'paper' or 'extended' (the planning features live in "
-                              "the batched env only)")
-        if env.reward_cfg.shaping != "none":
-            raise ConfigError(f"FolderAssemblyEnv: reward.shaping={env.reward_cfg.shaping!r} is "
-                              "not supported; expected 'none' (shaping lives in the batched env)")
-        return cls(env.assembly, env.operator_model, env.iterations, env.stress_cfg,
-                   env.reward_cfg, env.obs_mode, dict(env.obs_layout))
+def _check_problem(p: Problem) -> Problem:
+    if not isinstance(p, Problem):
+        raise TypeError(f"FolderAssemblyEnv: expected a hrc_torchrl.problem.problem.Problem (see "
+                        f"config.problem_from_cfg, or make_folder_env), got {type(p).__name__}")
+    if p.operator_model.device.type != "cpu":
+        raise ConfigError(f"FolderAssemblyEnv: the operator model is on {p.operator_model.device}; "
+                          "build the problem on cpu (operator times are drawn with a CPU "
+                          "torch.Generator)")
+    if p.obs_mode not in ("paper", "extended"):
+        raise ConfigError(f"FolderAssemblyEnv: obs_mode {p.obs_mode!r} is not supported; "
+                          "expected 'paper' or 'extended' (the planning features live in "
+                          "the batched env only)")
+    if p.reward.shaping != "none":
+        raise ConfigError(f"FolderAssemblyEnv: reward.shaping={p.reward.shaping!r} is "
+                          "not supported; expected 'none' (shaping lives in the batched env)")
+    return p
 
 
 @functools.lru_cache(maxsize=32)
-def _problem_for(scenario: str, reward: str | None, obs_mode: str,
-                 overrides: tuple[str, ...]) -> _Problem:
+def _scenario_problem(scenario: str, reward: str | None, obs_mode: str,
+                      overrides: tuple[str, ...]) -> Problem:
     # Composing Hydra configs takes tens of ms; a vector of thousands of envs shares one result.
     # Every part is immutable or stateless (operator models keep no state between samples).
-    from hrc_torchrl.config import make_env
+    from hrc_torchrl.config import compose_config, problem_from_cfg
 
-    env = make_env(scenario, num_envs=1, seed=0, device="cpu", reward=reward,
-                   overrides=list(overrides), obs_mode=obs_mode)
-    return _Problem.of(env)
+    cfg = compose_config([f"scenario={scenario}", f"reward={reward or 'auto'}", *overrides])
+    return problem_from_cfg(cfg, obs_mode=obs_mode, device="cpu")
+
+
+def make_folder_env(
+    scenario: str = "high_variance",
+    reward: str | None = None,
+    obs_mode: str = "paper",
+    overrides: list[str] | tuple[str, ...] | None = None,
+    *,
+    operator_model: OperatorTimeModel | None = None,
+    invalid_action: str = "terminate",
+    render_mode: str | None = None,
+) -> FolderAssemblyEnv:
+    """:class:`FolderAssemblyEnv` of a named scenario from ``conf/`` (the registered entry point:
+    ``gymnasium.make("hrc_torchrl/FolderAssembly-v0", scenario=..., ...)`` passes these).
+
+    Args:
+        scenario: a ``conf/scenario`` name (``low_variance``, ``high_variance``, ``bimodal``,
+            ``stress``, ``measured``).
+        reward: a ``conf/reward`` name; ``None`` = the scenario's default (``reward=auto``).
+        obs_mode: ``"paper"`` or ``"extended"``.
+        overrides: raw Hydra overrides, e.g. ``["scenario.stress.eta=0.2"]``.
+        operator_model: replaces the scenario's operator time model (e.g. an
+            :class:`~hrc_torchrl.problem.operator_models.OperatorTimeBank` for common random
+            numbers).
+        invalid_action, render_mode: as :class:`FolderAssemblyEnv`.
+    """
+    if not isinstance(obs_mode, str):
+        raise ConfigError(f"obs_mode: expected 'paper' or 'extended', got {short_repr(obs_mode)}")
+    if overrides is not None and not isinstance(overrides, list | tuple):
+        raise ConfigError(f"overrides: expected a list of 'key=value' strings, got "
+                          f"{short_repr(overrides)}")
+    problem = _scenario_problem(scenario, reward, obs_mode, tuple(overrides or ()))
+    if operator_model is not None:
+        problem = dataclasses.replace(problem, operator_model=operator_model)
+    return FolderAssemblyEnv(problem, invalid_action=invalid_action, render_mode=render_mode)
 
 
 class FolderAssemblyEnv(gym.Env):
     """Two agents (cobot, operator) assemble ``I`` folders; each step assigns one task.
 
     The same process as :class:`~hrc_torchrl.sim.HRCSchedulingEnv` with ``num_envs=1`` (docs/model.md
-    §3–§5), as a single-episode ``gymnasium.Env``. Let ``T`` = number of tasks (20 for the
+    §3–§5), as a single-episode ``gymnasium.Env``, built from the same
+    :class:`~hrc_torchrl.problem.problem.Problem` (``FolderAssemblyEnv(problem)``; from a scenario
+    name: :func:`make_folder_env` or ``gymnasium.make``). Let ``T`` = number of tasks (20 for the
     default folder), ``Tc``/``To`` = tasks the cobot/operator may do (13/13), ``I`` = folders per
     episode (1; 15 in the ``stress`` scenario). All times are in **minutes**.
 
@@ -108,13 +138,13 @@ class FolderAssemblyEnv(gym.Env):
     operator_done    (To,)    {0, 1}  1 if the operator completed that task in this folder
     cobot_busy       (Tc+1,)  {0, 1}  one-hot of the cobot's task in progress; last = none
     operator_busy    (To+1,)  {0, 1}  one-hot of the operator's task in progress; last = none
-    cobot_times      (Tc,)    [0, ∞)  the cobot's fixed task times, minutes
+    cobot_times      (Tc,)    [0, M]  the cobot's fixed task times, minutes
     stress           (1,)     [0, 1]  the operator's stress Λ (0 without the stress model)
     agent            (2,)     {0, 1}  one-hot of the agent decided for: (cobot, operator)
     *extended only:*
-    busy_elapsed     (2,)     [0, ∞)  minutes each agent has spent on its task in progress
+    busy_elapsed     (2,)     [0, F]  minutes each agent has spent on its task in progress
                                       (0 when idle): (cobot, operator)
-    iteration_clock  (1,)     [0, ∞)  minutes since the current folder's first assignment
+    iteration_clock  (1,)     [0, F]  minutes since the current folder's first assignment
                                       (at a boundary: since the previous folder ended, i.e.
                                       the minutes rested so far)
     iteration_index  (1,)     [0, 1)  index of the current folder / I (at a boundary: of the
@@ -122,7 +152,10 @@ class FolderAssemblyEnv(gym.Env):
     at_boundary      (1,)     {0, 1}  1 between two folders (stress setup: rest allowed)
     ================ ======== ======= =======================================================
 
-    The operator's sampled durations are not observed (but in the stress setup Λ jumps by λ·Δ
+    ``observation_space`` holds these ranges: ``M`` = ``errors.MAX_MINUTES`` (the largest valid
+    task time), ``F`` = the largest finite float32 (sampled durations have unbounded tails, so the
+    elapsed-time fields are bounded only by what the simulator keeps finite). The operator's
+    sampled durations are not observed (but in the stress setup Λ jumps by λ·Δ
     when an operator task of duration Δ is assigned, so Δ can be read off ``stress``). Task order within a field is increasing
     task id (``assembly.cobot_tasks`` / ``assembly.operator_tasks``).
 
@@ -131,11 +164,19 @@ class FolderAssemblyEnv(gym.Env):
     or max(0, Λ-η) with ``rest_mode=subtract``), valid only with the stress model, at a folder boundary, at most ``max_consecutive_rests`` (10)
     in a row. Valid actions: :meth:`action_masks` (bool ``(T+1,)``, the sb3-contrib
     ``MaskablePPO`` convention) and ``info["action_mask"]`` (the same). A non-terminal state always
-    has a valid action. An action the mask forbids raises ``ValueError`` and leaves the state
-    unchanged (``invalid_action="raise"``, the default, like the batched env); with
-    ``invalid_action="resample"`` it is replaced by a valid action drawn uniformly with
-    :attr:`np_random` (for tools that sample the raw ``action_space``, such as Gymnasium's
-    ``check_env``).
+    has a valid action. An action the mask forbids (``invalid_action``):
+
+    - ``"terminate"`` (default; the convention of Jumanji's envs, so that Gymnasium's and
+      Stable-Baselines3's ``check_env``, which step unmasked ``action_space`` samples, pass): the
+      state is left unchanged, the reward is 0.0, ``terminated=True`` and ``info`` holds
+      ``"invalid_action": True`` and ``"action"`` (the forbidden action) besides
+      ``"action_mask"``; the episode is over (``step`` before ``reset`` raises
+      ``gymnasium.error.ResetNeeded``). A learner that ignores the mask sees short, zero-reward
+      episodes and the flag, never a silently corrected action;
+    - ``"raise"``: ``ValueError``, the state unchanged (the batched env's behaviour);
+    - ``"resample"``: replaced by a valid action drawn uniformly with :attr:`np_random`.
+
+    An action that is not an integer raises ``TypeError`` in every mode.
 
     Reward (float, γ = 1), config group ``reward``: ``elapsed`` (default outside the stress
     scenario): ``-(minutes the clock advanced during the step)``, so the return is exactly
@@ -150,7 +191,7 @@ class FolderAssemblyEnv(gym.Env):
     ``(I,)``, Λ when each folder ended), ``num_rests``, ``num_steps`` (decision steps, tasks and
     rests), ``steps_above_threshold`` (steps after which Λ ≥ Λ*; 0 without stress), and
     ``episode_return`` (float). Stepping a terminated episode with action 0 is a no-op with reward
-    0 (the batched env's placeholder); any other action raises.
+    0 (the batched env's placeholder); any other action there is a forbidden action (above).
 
     Seeding: ``reset(seed=s)`` seeds a ``torch.Generator`` with ``s`` and draws the episode's
     operator times with ``operator_model.sample((1, I), generator)`` — what
@@ -159,70 +200,32 @@ class FolderAssemblyEnv(gym.Env):
     :attr:`np_random`.
 
     Args:
-        scenario: a ``conf/scenario`` name (``low_variance``, ``high_variance``, ``bimodal``,
-            ``stress``, ``measured``).
-        reward: a ``conf/reward`` name; ``None`` = the scenario's default (``reward=auto``).
-        obs_mode: ``"paper"`` or ``"extended"``.
-        overrides: raw Hydra overrides, e.g. ``["scenario.stress.eta=0.2"]``.
-        operator_model: replaces the scenario's operator time model (e.g. an
-            :class:`~hrc_torchrl.problem.operator_models.OperatorTimeBank` for common random numbers).
-        invalid_action: ``"raise"`` or ``"resample"`` (see Action).
+        problem: the problem (``obs_mode`` ``"paper"`` or ``"extended"``, no reward shaping, the
+            operator model on cpu).
+        invalid_action: ``"terminate"``, ``"raise"`` or ``"resample"`` (see Action).
         render_mode: only ``None`` (no rendering).
     """
 
     metadata: dict[str, Any] = {"render_modes": []}
 
-    def __init__(
-        self,
-        scenario: str = "high_variance",
-        reward: str | None = None,
-        obs_mode: str = "paper",
-        overrides: list[str] | tuple[str, ...] | None = None,
-        *,
-        operator_model: OperatorTimeModel | None = None,
-        invalid_action: str = "raise",
-        render_mode: str | None = None,
-    ):
-        problem = _problem_for(scenario, reward, obs_mode, tuple(overrides or ()))
-        if operator_model is not None:
-            problem = problem._replace(operator_model=operator_model)
-        self._setup(problem, invalid_action, render_mode)
-
-    @classmethod
-    def from_env(cls, env: HRCSchedulingEnv, *, invalid_action: str = "raise",
-                 render_mode: str | None = None) -> FolderAssemblyEnv:
-        """The single-episode twin of a batched env: same assembly (any, precedence included),
-        operator model, iterations, stress, reward and observation mode."""
-        self = cls.__new__(cls)
-        self._setup(_Problem.of(env), invalid_action, render_mode)
-        return self
-
-    @classmethod
-    def from_cfg(cls, cfg: Any, *, invalid_action: str = "raise",
-                 render_mode: str | None = None) -> FolderAssemblyEnv:
-        """From a composed Hydra config (``compose_config([...])``), like ``make_env_from_cfg``."""
-        from hrc_torchrl.config import make_env_from_cfg
-
-        return cls.from_env(make_env_from_cfg(cfg, num_envs=1, seed=0, device="cpu"),
-                            invalid_action=invalid_action, render_mode=render_mode)
-
-    # ------------------------------------------------------------------ construction
-    def _setup(self, p: _Problem, invalid_action: str, render_mode: str | None) -> None:
-        if invalid_action not in INVALID_ACTION_MODES:
+    def __init__(self, problem: Problem, *, invalid_action: str = "terminate",
+                 render_mode: str | None = None):
+        p = _check_problem(problem)
+        if not isinstance(invalid_action, str) or invalid_action not in INVALID_ACTION_MODES:
             raise ConfigError(f"invalid_action: expected one of {list(INVALID_ACTION_MODES)}, "
-                              f"got {invalid_action!r}")
+                              f"got {short_repr(invalid_action)}")
         if render_mode is not None:
             raise ConfigError(f"render_mode: FolderAssemblyEnv does not render; expected None, "
-                              f"got {render_mode!r}")
+                              f"got {short_repr(render_mode)}")
+        self.problem = p
         self.render_mode = None
         self.invalid_action = invalid_action
         asm = p.assembly
         self.assembly, self.operator_model, self.iterations = asm, p.operator_model, p.iterations
         self.stress_cfg, self.reward_cfg, self.obs_mode = p.stress, p.reward, p.obs_mode
-        self.obs_layout = p.obs_layout
+        self.obs_layout = lay = p.obs_layout
         T = asm.num_tasks
         self.T, self.A = T, T + 1
-        lay = p.obs_layout
         self.obs_dim = max(s.stop for s in lay.values())
 
         # -- static tables, indexed by task index k (or by agent, then k)
@@ -264,21 +267,17 @@ class FolderAssemblyEnv(gym.Env):
                     self._agent_mask0[a, k + 1] = True
         self._n_can0 = [int(self._agent_mask0[COBOT].sum()), int(self._agent_mask0[OPERATOR].sum())]
 
-        s, r = self.stress_cfg, self.reward_cfg
-        self._stress_on = s.enabled
-        self._stress_both = s.source == "both"
-        self._rest_on = s.rest_enabled
-        self._max_rests = s.max_consecutive_rests
-        self._rest_minutes = _F32(s.rest_minutes)
-        self._reward_base = r.base if r.kind == "stress" else r.kind
-        self._reward_stress = r.kind == "stress"
+        self._stress_on = self.stress_cfg.enabled
+        self._rest_minutes = _F32(self.stress_cfg.rest_minutes)
+        self._ended_invalid = False
 
         # -- spaces
         low = np.zeros(self.obs_dim, dtype=np.float32)
         high = np.ones(self.obs_dim, dtype=np.float32)
-        for key in ("cobot_times", "busy_elapsed", "iteration_clock"):
+        high[lay["cobot_times"]] = max(MAX_MINUTES, *self._cobot_time)
+        for key in ("busy_elapsed", "iteration_clock"):
             if key in lay:
-                high[lay[key]] = np.inf
+                high[lay[key]] = _F32_MAX
         self.observation_space = spaces.Box(low, high, dtype=np.float32)
         self.action_space = spaces.Discrete(self.A)
 
@@ -294,6 +293,16 @@ class FolderAssemblyEnv(gym.Env):
         self._rng = torch.Generator(device="cpu")
         self._rng_seeded = False
         self._op_times: np.ndarray | None = None
+
+    @classmethod
+    def from_cfg(cls, cfg: Any, *, invalid_action: str = "terminate",
+                 render_mode: str | None = None) -> FolderAssemblyEnv:
+        """From a composed Hydra config (``compose_config([...])``): the problem of
+        :func:`~hrc_torchrl.config.problem_from_cfg`, the batched env's."""
+        from hrc_torchrl.config import problem_from_cfg
+
+        return cls(problem_from_cfg(cfg, device="cpu"), invalid_action=invalid_action,
+                   render_mode=render_mode)
 
     # ------------------------------------------------------------------ Gymnasium API
     def reset(self, *, seed: int | None = None,
@@ -313,7 +322,7 @@ class FolderAssemblyEnv(gym.Env):
         self._busy = [-1, -1]
         self._busy_start = [_ZERO, _ZERO]
         self._busy_end = [_INF, _INF]
-        self._at_boundary = self._terminated = False
+        self._at_boundary = self._terminated = self._ended_invalid = False
         self._consecutive_rests = self._num_rests = self._num_steps = self._steps_above = 0
         self._iteration_times[:] = 0.0
         self._iteration_stress[:] = 0.0
@@ -324,12 +333,18 @@ class FolderAssemblyEnv(gym.Env):
 
     def step(self, action: Any) -> tuple[np.ndarray, float, bool, bool, dict[str, Any]]:
         a = self._check_action(action)
+        if a is None:  # invalid_action="terminate": the episode ends here, the state unchanged
+            self._ended_invalid = True
+            info = self._info()
+            info.update(invalid_action=True, action=self._last_invalid)
+            return self._observation(), 0.0, True, False, info
         if self._terminated:  # the placeholder no-op of a finished episode
             info = self._info()
             info.update(self.episode_statistics())
             return self._observation(), 0.0, True, False, info
         agent = self._agent
         clock_before = self._clock
+        stress_cfg = self.stress_cfg
         if a:
             k = a - 1
             dur = self._cobot_time[k] if agent == COBOT else self._op_row[k]
@@ -346,35 +361,24 @@ class FolderAssemblyEnv(gym.Env):
             obs = self._obs
             obs[self._busy_none[agent]] = 0.0
             obs[self._busy_pos[agent][k]] = 1.0
-            if self._stress_on and (agent == OPERATOR or self._stress_both):
-                st = self._stress + self.stress_cfg.rate * dur
-                self._stress = _ONE if st > 1.0 else st
+            if self._stress_on and rules.work_stresses(agent, stress_cfg):
+                self._stress = rules.stress_after_work(self._stress, dur, stress_cfg)
             self._consecutive_rests = 0
         else:  # rest, at a folder boundary
             dur = _ZERO
-            cfg = self.stress_cfg
             self._clock = self._clock + self._rest_minutes
-            if cfg.rest_mode == "scale":
-                self._stress = self._stress * (1.0 - cfg.eta)
-            else:
-                st = self._stress - cfg.eta
-                self._stress = _ZERO if st < 0.0 else st
+            self._stress = rules.stress_after_rest(self._stress, stress_cfg)
             self._consecutive_rests += 1
             self._num_rests += 1
         self._num_steps += 1
         stress_after = self._stress
-        if self._stress_on and stress_after >= self.stress_cfg.threshold:
+        if rules.above_threshold(stress_after, stress_cfg):
             self._steps_above += 1
         self._advance()
 
-        if self._reward_base == "elapsed":
-            r = -(self._clock - clock_before)
-        else:
-            r = -(dur if a else self._rest_minutes)
-        if self._reward_stress:
-            thr = self.reward_cfg.threshold
-            excess = stress_after - thr
-            r = r - self.reward_cfg.beta * excess * (1.0 if stress_after >= thr else 0.0)
+        r = rules.step_reward(self.reward_cfg, elapsed=self._clock - clock_before, duration=dur,
+                              rest=not a, rest_minutes=self._rest_minutes,
+                              stress_after=stress_after)
         self._return = self._return + r
         info = self._info()
         if self._terminated:
@@ -450,8 +454,8 @@ class FolderAssemblyEnv(gym.Env):
                 self._complete(OPERATOR)
             if self._n_done == self.T:
                 self._end_folder()
-        self._rest_ok = self._terminated or (
-            self._rest_on and self._at_boundary and self._consecutive_rests < self._max_rests)
+        self._rest_ok = self._terminated or rules.rest_allowed(
+            self._at_boundary, self._consecutive_rests, self.stress_cfg)
 
     def _complete(self, a: int) -> None:
         k = self._busy[a]
@@ -483,12 +487,17 @@ class FolderAssemblyEnv(gym.Env):
         self._new_folder()
         self._consecutive_rests = 0
         self._iter_start = self._clock  # set again at the first assignment after rests
-        if self._rest_on:
+        if self.stress_cfg.rest_enabled:
             self._at_boundary = True
 
-    def _check_action(self, action: Any) -> int:
+    def _check_action(self, action: Any) -> int | None:
+        """The action as an int, a valid one drawn in its place (``resample``), or None for a
+        forbidden action with ``invalid_action="terminate"`` (kept in ``_last_invalid``)."""
         if self._op_times is None:
             raise gym.error.ResetNeeded("FolderAssemblyEnv.step: call reset() before step()")
+        if self._ended_invalid:
+            raise gym.error.ResetNeeded("FolderAssemblyEnv.step: the episode ended on a forbidden "
+                                        "action (info['invalid_action']); call reset()")
         if isinstance(action, (bool, np.bool_)):
             raise TypeError("FolderAssemblyEnv.step: action must be an integer (task index + 1, "
                             f"0 = rest), got {action!r}")
@@ -506,6 +515,9 @@ class FolderAssemblyEnv(gym.Env):
             ok = 0 < a < self.A and self._mask_rows[self._agent][a]
         if ok:
             return a
+        if self.invalid_action == "terminate":
+            self._last_invalid = a
+            return None
         if self._terminated:
             raise ValueError(f"FolderAssemblyEnv.step: the episode has terminated and got action "
                              f"{a}; a terminated episode only takes the placeholder action 0 (a "
@@ -542,4 +554,4 @@ class FolderAssemblyEnv(gym.Env):
 def register_envs() -> None:
     """Register ``"hrc_torchrl/FolderAssembly-v0"`` with Gymnasium (idempotent)."""
     if ENV_ID not in gym.registry:
-        gym.register(ENV_ID, entry_point="hrc_torchrl.sim.gym_env:FolderAssemblyEnv")
+        gym.register(ENV_ID, entry_point="hrc_torchrl.sim.gym_env:make_folder_env")
