@@ -6,6 +6,7 @@ from __future__ import annotations
 import math
 from typing import Any
 
+import numpy as np
 import pytest
 import torch
 from env_state import assert_same_state, snapshot
@@ -18,7 +19,7 @@ from hrc_torchrl.problem.assembly import COBOT, OPERATOR, Assembly
 from hrc_torchrl.problem.operator_models import GaussianTimeModel, OperatorTimeBank
 from hrc_torchrl.problem.problem import Problem
 from hrc_torchrl.schedulers.solver import execute_orders, nominal_schedule
-from hrc_torchrl.sim import HRCSchedulingEnv, RewardConfig, StressConfig
+from hrc_torchrl.sim import HRCSchedulingEnv, RewardConfig, StressConfig, rules
 
 TOL = 1e-5
 
@@ -1010,3 +1011,48 @@ def test_cuda_matches_cpu(scenario: str) -> None:
     for a, b in zip(trajs[0], trajs[1], strict=True):
         for key in a.keys(True, True):
             torch.testing.assert_close(a[key], b[key], msg=str(key))
+
+
+# ---- the rules (sim/rules.py): one implementation for scalars and tensors -----------------------
+@pytest.mark.parametrize("rest_mode", ["scale", "subtract"])
+@pytest.mark.parametrize("kind,base", [("elapsed", "elapsed"), ("task_duration", "elapsed"),
+                                       ("stress", "elapsed"), ("stress", "task_duration")])
+def test_rules_give_the_same_float32_bits_on_scalars_and_tensors(rest_mode, kind, base) -> None:
+    g = torch.Generator().manual_seed(0)
+    level = torch.rand(256, generator=g)  # Λ in [0, 1), float32
+    level[:8] = torch.tensor([0.0, 0.6, 1.0, 0.25, 0.599999, 0.600001, 0.9, 0.1])
+    dur = torch.rand(256, generator=g) * 3.0
+    elapsed = torch.rand(256, generator=g) * 2.0
+    rest = torch.rand(256, generator=g) < 0.3
+    stress = StressConfig(enabled=True, rate=0.37, rest_mode=rest_mode, eta=0.3,
+                          rest_minutes=1.5, threshold=0.6, max_consecutive_rests=3)
+    reward = RewardConfig(kind=kind, base=base, beta=100.0, threshold=0.6)
+    tensor = {
+        "work": rules.stress_after_work(level, dur, stress),
+        "rest": rules.stress_after_rest(level, stress),
+        "reward": rules.step_reward(reward, elapsed=elapsed, duration=dur, rest=rest,
+                                    rest_minutes=stress.rest_minutes, stress_after=level),
+        "above": rules.above_threshold(level, stress),
+    }
+    for i in range(256):
+        lv, d, el = np.float32(level[i]), np.float32(dur[i]), np.float32(elapsed[i])
+        scalar = {
+            "work": rules.stress_after_work(lv, d, stress),
+            "rest": rules.stress_after_rest(lv, stress),
+            "reward": rules.step_reward(reward, elapsed=el, duration=d, rest=bool(rest[i]),
+                                        rest_minutes=np.float32(stress.rest_minutes),
+                                        stress_after=lv),
+            "above": rules.above_threshold(lv, stress),
+        }
+        for key, v in scalar.items():
+            assert np.float32(v).tobytes() == tensor[key][i].numpy().astype(np.float32).tobytes(), \
+                (key, i, v, tensor[key][i])
+    assert float(rules.stress_after_work(np.float32(0.9), np.float32(2.0), stress)) == 1.0  # clamps
+    assert float(rules.stress_after_rest(np.float32(0.1), stress)) == \
+        (pytest.approx(0.07) if rest_mode == "scale" else 0.0)
+    rest_ok = rules.rest_allowed(torch.tensor([True, True, False]), torch.tensor([2, 3, 0]), stress)
+    assert rest_ok.tolist() == [True, False, False]
+    assert rules.rest_allowed(True, 2, stress) and not rules.rest_allowed(True, 3, stress)
+    off = StressConfig(enabled=False)
+    assert not rules.rest_allowed(True, 0, off) and not rules.above_threshold(np.float32(0.9), off)
+    assert not rules.rest_allowed(torch.tensor([True]), torch.tensor([0]), off).any()
