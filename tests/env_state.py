@@ -10,9 +10,14 @@ from hrc_torchrl.sim import HRCSchedulingEnv
 
 
 def snapshot(env: HRCSchedulingEnv) -> dict[str, Any]:
-    """Every state tensor of the env (and its RNG)."""
-    out: dict[str, Any] = {k: v.clone() for k, v in vars(env).items()
-                           if isinstance(v, torch.Tensor)}
+    """Every entry of ``env.state`` (``"hidden.op_times"``, ...), every other tensor the env holds
+    (static tables, the shaping caches) and its RNG state, as copies."""
+    leaves = dict(env.state.items(include_nested=True, leaves_only=True))
+    out: dict[str, Any] = {(".".join(k) if isinstance(k, tuple) else k): v.clone()
+                           for k, v in leaves.items()}
+    for k, v in vars(env).items():
+        if isinstance(v, torch.Tensor) and not any(v is leaf for leaf in leaves.values()):
+            out[f"attr.{k}"] = v.clone()
     out["__rng__"] = env.rng.get_state()
     return out
 

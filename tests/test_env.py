@@ -70,17 +70,19 @@ def expect(env: HRCSchedulingEnv, td: TensorDictBase, *, clock: float,
            done: bool = False, i: int = 0) -> None:
     """Assert the whole visible state of env ``i`` (task ids, not indices)."""
     asm = env.assembly
-    assert float(env.clock[i]) == pytest.approx(clock, abs=TOL)
-    assert env.busy[i].tolist() == [ids_to_index(env, b) for b in busy]
+    state = env.state[i]
+    assert float(state["clock"]) == pytest.approx(clock, abs=TOL)
+    assert state["busy"].tolist() == [ids_to_index(env, b) for b in busy]
     done_by = torch.zeros(2, asm.num_tasks, dtype=torch.bool)
     for ag, ids in ((COBOT, cobot_done), (OPERATOR, operator_done)):
         for t in ids:
             done_by[ag, asm.index_of(t)] = True
-    assert torch.equal(env.done_by[i].cpu(), done_by), env.done_by[i]
-    assert int(td["agent"][i]) == agent
+    assert torch.equal(state["done_by"].cpu(), done_by), state["done_by"]
+    assert int(td["agent"][i]) == agent == int(state["agent"])
     got_mask = set(td["action_mask"][i].nonzero().flatten().tolist())
     assert got_mask == mask, f"mask {got_mask} != {mask}"
-    assert float(env.stress[i]) == pytest.approx(stress, abs=1e-6)
+    assert torch.equal(state["mask"], td["action_mask"][i])
+    assert float(state["stress"]) == pytest.approx(stress, abs=1e-6)
     if reward is not None:
         assert float(td["reward"][i, 0]) == pytest.approx(reward, abs=1e-5)
     assert bool(td["done"][i, 0]) == done and bool(td["terminated"][i, 0]) == done

@@ -1,5 +1,5 @@
 """The ``rollout`` scheduler (one-step Monte Carlo look-ahead over ``dispatch``) and the env's
-state copy it simulates from."""
+state (``env.state``) it copies to simulate from."""
 
 from __future__ import annotations
 
@@ -49,15 +49,25 @@ def _action_td(action: torch.Tensor, env: HRCSchedulingEnv) -> TensorDict:
     return TensorDict({"action": action}, batch_size=[env.num_envs])
 
 
-def test_state_fields_cover_every_per_env_tensor() -> None:
-    """A state tensor added to the env without being listed would silently not be copied."""
-    env = make_env_from_cfg(compose_config(["scenario=high_variance"]), num_envs=7)
-    env.reset()
+def test_state_holds_every_per_env_tensor_and_is_never_replaced() -> None:
+    """Every per-env tensor of the env is an entry of ``env.state`` (a copy of the state is a copy
+    of the simulation), its attributes are views of those entries, and stepping updates them in
+    place: the locked state refuses a replacement."""
+    env = make_env_from_cfg(compose_config(["scenario=stress"]), num_envs=7, log_schedule=True)
+    leaves = dict(env.state.items(include_nested=True, leaves_only=True))
+    ptrs = {k: v.data_ptr() for k, v in leaves.items()}
+    td = env.reset()
+    for _ in range(30):
+        td = env.step(env.rand_action(td))["next"]
     per_env = {k for k, v in vars(env).items()
                if isinstance(v, torch.Tensor) and v.dim() > 0 and v.shape[0] == 7}
-    listed = set(HRCSchedulingEnv.STATE_FIELDS) | set(HRCSchedulingEnv.HIDDEN_FIELDS)
-    assert per_env - {"_arange"} == listed
-    assert not set(HRCSchedulingEnv.STATE_FIELDS) & set(HRCSchedulingEnv.HIDDEN_FIELDS)
+    views = {k for k in per_env if any(getattr(env, k) is v for v in leaves.values())}
+    assert per_env - views == {"_arange"}  # (a static table)
+    assert len(views) == len(leaves)  # each entry has its attribute, e.g. env.clock
+    assert set(env.state["hidden"].keys()) == {"op_times", "busy_end"}
+    assert {k: v.data_ptr() for k, v in env.state.items(True, True)} == ptrs
+    with pytest.raises(RuntimeError, match="locked"):
+        env.state["clock"] = torch.zeros(7)
 
 
 def test_copy_with_hidden_state_replays_dispatch_exactly() -> None:
@@ -72,26 +82,13 @@ def test_copy_with_hidden_state_replays_dispatch_exactly() -> None:
     steps = 0
     while not bool(env.terminated.all()):
         sim = HRCSchedulingEnv(Problem(env.assembly, model), num_envs=env.num_envs, seed=0)
-        sim.copy_state_from(env, torch.arange(env.num_envs), hidden=True)
+        sim.state.update_(env.state)  # indexing picks envs: env.state[index]
         first = _action_td(rule.act(td), env)
         out = sim.step(first.clone())["next"]
         assert torch.equal(_dispatch_to_end(sim, means, out), ref)
         td = env.step(first)["next"]
         steps += 1
     assert steps >= env.T
-
-
-def test_copy_state_from_checks_its_arguments(folder_assembly) -> None:
-    cfg, model, _, _ = _setup()
-    src = HRCSchedulingEnv(Problem(folder_assembly, model), num_envs=4, seed=0)
-    src.reset()
-    with pytest.raises(ValueError, match="iterations"):
-        HRCSchedulingEnv(Problem(folder_assembly, model, iterations=2),
-                         num_envs=4).copy_state_from(
-            src, torch.arange(4))
-    with pytest.raises(ValueError, match=r"index of shape \(3,\)"):
-        HRCSchedulingEnv(Problem(folder_assembly, model), num_envs=4).copy_state_from(
-            src, torch.arange(3))
 
 
 def _mid_episode(cfg, means, times, decisions: int):

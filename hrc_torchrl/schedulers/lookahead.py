@@ -97,10 +97,9 @@ class RolloutScheduler(Scheduler):
 
     # ------------------------------------------------------------------ look-ahead
     def act(self, td: TensorDictBase) -> torch.Tensor:
-        env = self.env
         base = self.base.act(td)
         mask = td["action_mask"][:, 1:]
-        live = ~env.terminated
+        live = ~self.env.state["terminated"]
         cand = mask & self.base.common & live.unsqueeze(-1)
         has_common = cand.any(-1)
         cand[has_common, (base[has_common] - 1).clamp(min=0)] = True  # the rule's own choice
@@ -126,16 +125,17 @@ class RolloutScheduler(Scheduler):
         """Total times ``[n, T, K]`` (float64, minutes; 0 where ``cand [n, T]`` is False) of
         every candidate of the states ``rows [n]`` under ``K`` shared future draws."""
         env, K = self.env, self.samples
+        state = env.state.exclude("hidden", "log")[rows]  # what a controller knows
         n = rows.numel()
         future = self.model.sample((n, K), self.gen)  # [n, K, T] unstarted tasks' durations
-        busy_c, busy_o = env.busy[rows, COBOT], env.busy[rows, OPERATOR]
-        start = env.busy_start[rows]
+        busy_c, busy_o = state["busy"][:, COBOT], state["busy"][:, OPERATOR]
+        start = state["busy_start"]
         end_c = torch.where(busy_c >= 0, start[:, COBOT] + env.cobot_time[busy_c.clamp(min=0)],
                             torch.full_like(start[:, COBOT], math.inf))
         end_o = torch.full((n, K), math.inf, dtype=start.dtype, device=start.device)
         working = busy_o >= 0
         if bool(working.any()):
-            elapsed = env.clock[rows] - start[:, OPERATOR]
+            elapsed = state["clock"] - start[:, OPERATOR]
             d = self._in_progress_draws(busy_o[working], elapsed[working])
             end_o[working] = start[working, OPERATOR].unsqueeze(-1) + d
         pe, pa = cand.nonzero(as_tuple=True)  # (state, task) pairs
@@ -171,12 +171,14 @@ class RolloutScheduler(Scheduler):
         scheduled batch (state ``pos [p]`` of the look-ahead), then following the rule."""
         K, p = self.samples, action.numel()
         sim, rule = self._sim(p * K)
-        sim.copy_state_from(self.env, src.repeat_interleave(K))  # observable state only
+        # the observable state only; the hidden durations are this look-ahead's own draws
+        sim.state.update_(self.env.state.exclude("hidden", "log")[src.repeat_interleave(K)])
         pos = pos.repeat_interleave(K)
         k = torch.arange(K, device=pos.device).repeat(p)
-        sim.op_times[:, 0] = future[pos, k]
-        sim.busy_end[:, COBOT] = end_c[pos]
-        sim.busy_end[:, OPERATOR] = end_o[pos, k]
+        hidden = sim.state["hidden"]
+        hidden["op_times"][:, 0] = future[pos, k]
+        hidden["busy_end"][:, COBOT] = end_c[pos]
+        hidden["busy_end"][:, OPERATOR] = end_o[pos, k]
         td = TensorDict({"action": action.repeat_interleave(K) + 1}, batch_size=[p * K],
                         device=sim.device)
         td = sim.step(td)["next"]

@@ -83,7 +83,8 @@ class ListScheduler(Scheduler):
         task = self._table[agent, p.clamp(max=self._table.shape[1] - 1)]
         action = torch.where(has_next, task + 1, torch.zeros_like(task))
         take = has_next & mask.gather(1, action.unsqueeze(-1)).squeeze(-1) & ~rest
-        blocked = ~take & ~rest & self.env.at_boundary & ~self.env.terminated
+        state = self.env.state
+        blocked = ~take & ~rest & state["at_boundary"] & ~state["terminated"]
         if bool(blocked.any()):
             # At a boundary the env offers rest, not idle: a list whose first task waits for the
             # other agent cannot be executed open-loop there.

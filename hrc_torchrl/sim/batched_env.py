@@ -109,18 +109,48 @@ class HRCSchedulingEnv(EnvBase):
 
     Termination: ``terminated = done = True`` when the last task of the last iteration completes;
     ``truncated`` is always False.
+
+    State: :attr:`state`, one locked ``TensorDict`` ``[N]`` holding every per-env quantity of the
+    simulation (entries are updated in place, never replaced, so an index of it is a state and
+    ``env.state.update_(other.state[index])`` makes env ``i`` a copy of env ``index[i]`` of
+    ``other``, as the look-ahead scheduler does). What a controller may know:
+
+    ================== ============ ===== ===================================================
+    entry              shape        dtype meaning
+    ================== ============ ===== ===================================================
+    clock              [N]          f32   minutes since the episode started (rests included)
+    iter_index         [N]          i64   current iteration (at a boundary: the next one)
+    iter_start         [N]          f32   clock at the iteration's first assignment, minutes
+    done_by            [N, 2, T]    bool  task completed by (cobot, operator) this iteration
+    done               [N, T]       bool  task completed this iteration (= done_by.any(1))
+    in_progress        [N, T]       bool  task being worked on
+    busy               [N, 2]       i64   task index each agent works on (-1: idle)
+    busy_start         [N, 2]       f32   clock at which that task started, minutes
+    waiting            [N, 2]       bool  agent idles until the next completion (allow_idle)
+    agent              [N]          i64   agent being decided for (0 cobot, 1 operator)
+    at_boundary        [N]          bool  between two iterations (rest allowed)
+    terminated         [N]          bool  the episode has ended
+    stress             [N]          f32   Λ ∈ [0, 1]
+    consecutive_rests  [N]          i64   rests in a row at this boundary
+    num_rests          [N]          i64   rests this episode
+    num_steps          [N]          i64   decision steps (task or rest) this episode
+    steps_above        [N]          i64   of which Λ ≥ Λ* after the step
+    episode_return     [N]          f32   sum of rewards so far
+    iteration_times    [N, I]       f32   minutes from first assignment to last completion
+    iteration_stress   [N, I]       f32   Λ when each iteration ended
+    mask               [N, T+1]     bool  the valid actions (as ``"action_mask"``)
+    ================== ============ ===== ===================================================
+
+    ``state["hidden"]``, what a controller does not know: ``op_times`` ``[N, I, T]`` f32 (the
+    sampled operator durations, minutes, NaN where the operator cannot work) and ``busy_end``
+    ``[N, 2]`` f32 (the end of each task in progress, minutes; inf when idle). With
+    ``log_schedule``, ``state["log"]``: ``rows`` ``[N, L, 5]`` f32 (action, agent or -1 for rest,
+    start, end, iteration per logged step; NaN beyond ``len``) and ``len`` ``[N]`` i64. The
+    attributes of the same names (``env.clock``, ``env.op_times``, ...) are the same tensors
+    (read them; the env writes them).
     """
 
     batch_locked = True
-
-    #: per-env dynamic state a controller can observe (dim 0 = env), see :meth:`copy_state_from`
-    STATE_FIELDS = ("clock", "iter_index", "iter_start", "done_by", "done", "in_progress", "busy",
-                    "busy_start", "waiting", "agent", "at_boundary", "terminated", "stress",
-                    "consecutive_rests", "num_rests", "num_steps", "steps_above",
-                    "episode_return", "iteration_times", "iteration_stress", "mask")
-    #: per-env state a controller does not know: the sampled operator durations and, through
-    #: them, the end time of each task in progress
-    HIDDEN_FIELDS = ("op_times", "busy_end")
 
     def __init__(
         self,
@@ -229,36 +259,38 @@ class HRCSchedulingEnv(EnvBase):
 
     def _alloc_state(self) -> None:
         N, T, n_iter, dev = self.num_envs, self.T, self.iterations, self.device
-        f32, i64 = torch.float32, torch.int64
-        self.clock = torch.zeros(N, dtype=f32, device=dev)
-        self.iter_index = torch.zeros(N, dtype=i64, device=dev)
-        self.iter_start = torch.zeros(N, dtype=f32, device=dev)
-        self.done_by = torch.zeros(N, 2, T, dtype=torch.bool, device=dev)  # [cobot, operator]
-        self.done = torch.zeros(N, T, dtype=torch.bool, device=dev)  # = done_by.any(1)
-        self.in_progress = torch.zeros(N, T, dtype=torch.bool, device=dev)
-        self.busy = torch.full((N, 2), -1, dtype=i64, device=dev)
-        self.busy_start = torch.zeros(N, 2, dtype=f32, device=dev)
-        self.busy_end = torch.full((N, 2), _INF, dtype=f32, device=dev)
-        self.waiting = torch.zeros(N, 2, dtype=torch.bool, device=dev)
-        self.agent = torch.zeros(N, dtype=i64, device=dev)
-        self.at_boundary = torch.zeros(N, dtype=torch.bool, device=dev)
-        self.terminated = torch.zeros(N, dtype=torch.bool, device=dev)
-        self.stress = torch.zeros(N, dtype=f32, device=dev)
-        self.consecutive_rests = torch.zeros(N, dtype=i64, device=dev)
-        self.num_rests = torch.zeros(N, dtype=i64, device=dev)
-        self.num_steps = torch.zeros(N, dtype=i64, device=dev)
-        self.steps_above = torch.zeros(N, dtype=i64, device=dev)
-        self.episode_return = torch.zeros(N, dtype=f32, device=dev)
-        self.iteration_times = torch.zeros(N, n_iter, dtype=f32, device=dev)
-        self.iteration_stress = torch.zeros(N, n_iter, dtype=f32, device=dev)
-        self.op_times = torch.zeros(N, n_iter, T, dtype=f32, device=dev)
-        self._arange = torch.arange(N, device=dev)
-        self.mask = torch.zeros(N, self.A, dtype=torch.bool, device=dev)
+        f32, i64, b = torch.float32, torch.int64, torch.bool
+
+        def zeros(*shape, dtype=f32):
+            return torch.zeros(N, *shape, dtype=dtype, device=dev)
+
+        hidden = {"op_times": zeros(n_iter, T), "busy_end": torch.full((N, 2), _INF, device=dev)}
+        state = {
+            "clock": zeros(), "iter_index": zeros(dtype=i64), "iter_start": zeros(),
+            "done_by": zeros(2, T, dtype=b), "done": zeros(T, dtype=b),
+            "in_progress": zeros(T, dtype=b), "busy": torch.full((N, 2), -1, dtype=i64, device=dev),
+            "busy_start": zeros(2), "waiting": zeros(2, dtype=b), "agent": zeros(dtype=i64),
+            "at_boundary": zeros(dtype=b), "terminated": zeros(dtype=b), "stress": zeros(),
+            "consecutive_rests": zeros(dtype=i64), "num_rests": zeros(dtype=i64),
+            "num_steps": zeros(dtype=i64), "steps_above": zeros(dtype=i64),
+            "episode_return": zeros(), "iteration_times": zeros(n_iter),
+            "iteration_stress": zeros(n_iter), "mask": zeros(self.A, dtype=b),
+            "hidden": TensorDict(hidden, batch_size=[N], device=dev),
+        }
         if self.log_schedule:
             cap = n_iter * (T + max(self.stress_cfg.max_consecutive_rests, 0)) + 1
             # columns: action (task index + 1, 0 = rest), agent, start, end, iteration
-            self._log = torch.full((N, cap, 5), math.nan, dtype=f32, device=dev)
-            self._log_len = torch.zeros(N, dtype=i64, device=dev)
+            state["log"] = TensorDict({"rows": torch.full((N, cap, 5), math.nan, device=dev),
+                                       "len": zeros(dtype=i64)}, batch_size=[N], device=dev)
+        # locked: an entry can be updated in place, never replaced, so the names below stay views
+        self.state = TensorDict(state, batch_size=[N], device=dev).lock_()
+        for key in state:
+            if key not in ("hidden", "log"):
+                setattr(self, key, self.state[key])
+        self.op_times, self.busy_end = self.state["hidden", "op_times"], self.state["hidden", "busy_end"]
+        if self.log_schedule:
+            self._log, self._log_len = self.state["log", "rows"], self.state["log", "len"]
+        self._arange = torch.arange(N, device=dev)
 
     # ------------------------------------------------------------------ TorchRL API
     def _set_seed(self, seed: int | None) -> None:
@@ -310,8 +342,8 @@ class HRCSchedulingEnv(EnvBase):
         is_idle = ~is_task & ~self.at_boundary & ~frozen
         # -- assign a task
         starting = is_task & self.at_boundary  # the first assignment starts the next iteration
-        self.iter_start = torch.where(starting, self.clock, self.iter_start)
-        self.at_boundary = self.at_boundary & ~is_task
+        torch.where(starting, self.clock, self.iter_start, out=self.iter_start)
+        self.at_boundary &= ~is_task
         ti = ar[is_task]
         ta = agent[is_task]
         self.busy[ti, ta] = k[is_task]
@@ -320,10 +352,9 @@ class HRCSchedulingEnv(EnvBase):
         self.in_progress[ti, k[is_task]] = True
         if self.stress_cfg.enabled:
             stressed = is_task & rules.work_stresses(agent, self.stress_cfg)
-            self.stress = torch.where(stressed, rules.stress_after_work(self.stress, dur,
-                                                                        self.stress_cfg),
-                                      self.stress)
-        self.consecutive_rests = torch.where(is_task, 0, self.consecutive_rests)
+            torch.where(stressed, rules.stress_after_work(self.stress, dur, self.stress_cfg),
+                        self.stress, out=self.stress)
+        self.consecutive_rests.masked_fill_(is_task, 0)
         # -- rest (boundary) or idle (open-loop baselines)
         if bool(is_rest.any()):
             self._apply_rest(is_rest)
@@ -353,8 +384,9 @@ class HRCSchedulingEnv(EnvBase):
     # ------------------------------------------------------------------ dynamics
     def _apply_rest(self, is_rest: torch.Tensor) -> None:
         cfg = self.stress_cfg
-        self.clock = torch.where(is_rest, self.clock + cfg.rest_minutes, self.clock)
-        self.stress = torch.where(is_rest, rules.stress_after_rest(self.stress, cfg), self.stress)
+        torch.where(is_rest, self.clock + cfg.rest_minutes, self.clock, out=self.clock)
+        torch.where(is_rest, rules.stress_after_rest(self.stress, cfg), self.stress,
+                    out=self.stress)
         self.consecutive_rests += is_rest.long()
         self.num_rests += is_rest.long()
 
@@ -376,7 +408,7 @@ class HRCSchedulingEnv(EnvBase):
             can = idle & ((_as_f32(avail) @ self._feasible_t) > 0)  # [N, 2]
             live = ~self.terminated & ~self.at_boundary
             decide = can.any(-1)
-            self.agent = torch.where(can[:, COBOT], COBOT, OPERATOR)
+            self.agent.copy_(torch.where(can[:, COBOT], COBOT, OPERATOR))
             advancing = live & ~decide
             if not bool(advancing.any()):
                 break
@@ -384,7 +416,7 @@ class HRCSchedulingEnv(EnvBase):
             t_next = torch.minimum(self.busy_end[:, 0], self.busy_end[:, 1])
             finishing = advancing.unsqueeze(1) & (self.busy >= 0) & (
                 self.busy_end == t_next.unsqueeze(1))
-            self.clock = torch.where(advancing, t_next, self.clock)
+            torch.where(advancing, t_next, self.clock, out=self.clock)
             fi, fa = finishing.nonzero(as_tuple=True)
             ft = self.busy[fi, fa]
             self.done_by[fi, fa, ft] = True
@@ -406,8 +438,8 @@ class HRCSchedulingEnv(EnvBase):
             other_can = ((self.busy[ar, other] < 0) & ~self.waiting[ar, other]
                          & (avail & self.feasible[other]).any(-1))
             rest_ok |= live & ~self.at_boundary & (other_busy | other_can)
-        self.mask = torch.cat([(rest_ok | self.terminated).unsqueeze(-1),
-                               avail_mask & live.unsqueeze(-1)], dim=-1)
+        torch.cat([(rest_ok | self.terminated).unsqueeze(-1), avail_mask & live.unsqueeze(-1)],
+                  dim=-1, out=self.mask)
         if self.estimate is not None:
             self._left = self.estimate()  # [N] minutes left (float64), for shaping / observation
 
@@ -427,7 +459,7 @@ class HRCSchedulingEnv(EnvBase):
             self.consecutive_rests[ni] = 0
             # the next iteration's clock starts now (reset again at its first assignment when
             # the policy may rest in between)
-            self.iter_start = torch.where(nxt, self.clock, self.iter_start)
+            torch.where(nxt, self.clock, self.iter_start, out=self.iter_start)
             if self.stress_cfg.rest_enabled:
                 self.at_boundary |= nxt
 
@@ -510,31 +542,6 @@ class HRCSchedulingEnv(EnvBase):
         if reward is not None:
             out["reward"] = reward
         return TensorDict(out, batch_size=[N], device=self.device)
-
-    def copy_state_from(self, src: HRCSchedulingEnv, index: torch.Tensor, *,
-                        hidden: bool = False) -> None:
-        """Make env ``i`` of this batch a copy of env ``index[i]`` of ``src`` (``index``: int64
-        ``[num_envs]``), for simulating continuations of ``src``'s episodes (look-ahead).
-
-        Copies :attr:`STATE_FIELDS`; with ``hidden=True`` also :attr:`HIDDEN_FIELDS` (an exact
-        replay). Without it the copy knows only what a controller knows: the caller must then
-        set ``op_times`` (durations of the tasks not started yet) and ``busy_end`` (end of each
-        task in progress) before stepping. Both envs need the same assembly and iteration count;
-        the schedule log and reward shaping are not copied (build the copy without them).
-        """
-        if src.T != self.T or src.iterations != self.iterations:
-            raise ValueError(f"copy_state_from: source has {src.T} tasks x {src.iterations} "
-                             f"iterations, this env {self.T} x {self.iterations}")
-        if self.log_schedule or self.shaping:
-            raise ValueError("copy_state_from: build the copy without log_schedule and shaping")
-        if index.shape != (self.num_envs,):
-            raise ValueError(f"copy_state_from: index of shape {tuple(index.shape)}, expected "
-                             f"({self.num_envs},)")
-        names = self.STATE_FIELDS + (self.HIDDEN_FIELDS if hidden else ())
-        for name in names:
-            getattr(self, name).copy_(torch.index_select(getattr(src, name), 0, index))
-        if self.estimate is not None:
-            self._left = self.estimate()
 
     def rand_action(self, tensordict: TensorDictBase | None = None) -> TensorDictBase:
         """Uniform over the *valid* actions of each env (the current ``action_mask``)."""

@@ -93,23 +93,24 @@ class MakespanPotential:
 
     def free_times(self) -> tuple[torch.Tensor, torch.Tensor]:
         """Expected free times ``[N]`` (minutes, float64) of the cobot and the operator."""
-        env = self.env
-        t = env.clock.double()
-        bc, bo = env.busy[:, COBOT], env.busy[:, OPERATOR]
-        fc = torch.where(bc >= 0, env.busy_start[:, COBOT].double() + self.cob[bc.clamp(min=0)], t)
-        fo = torch.where(bo >= 0, torch.maximum(env.busy_start[:, OPERATOR].double()
+        state = self.env.state
+        t = state["clock"].double()
+        busy, start = state["busy"], state["busy_start"]
+        bc, bo = busy[:, COBOT], busy[:, OPERATOR]
+        fc = torch.where(bc >= 0, start[:, COBOT].double() + self.cob[bc.clamp(min=0)], t)
+        fo = torch.where(bo >= 0, torch.maximum(start[:, OPERATOR].double()
                                                 + self.mu[bo.clamp(min=0)], t), t)
         return fc, fo
 
     def __call__(self) -> torch.Tensor:
-        env = self.env
+        env, state = self.env, self.env.state
         fc, fo = self.free_times()
-        rem = (~env.done & ~env.in_progress).double()  # [N, T] unstarted tasks
+        rem = (~state["done"] & ~state["in_progress"]).double()  # [N, T] unstarted tasks
         end = self._best_split(fc + rem @ self.excl_c, fo + rem @ self.excl_o,
                                rem[:, self.common_idx])
-        left = end - env.clock.double()
-        to_start = (env.iterations - 1 - env.iter_index).double()
-        return torch.where(env.terminated, torch.zeros_like(left),
+        left = end - state["clock"].double()
+        to_start = (env.iterations - 1 - state["iter_index"]).double()
+        return torch.where(state["terminated"], torch.zeros_like(left),
                            left + to_start * self.fresh_iteration)
 
     def candidate_left(self, agent: torch.Tensor) -> torch.Tensor:
@@ -119,11 +120,11 @@ class MakespanPotential:
         The deciding agent's free time becomes ``now + d_j`` (its own duration of ``j``: the
         cobot's time or the operator's expectation); ``j`` leaves the remaining work (exclusive
         or common) and the rest is split as in :meth:`__call__`."""
-        env = self.env
+        env, state = self.env, self.env.state
         N = env.num_envs
-        t = env.clock.double().view(N, 1)
+        t = state["clock"].double().view(N, 1)
         fc, fo = self.free_times()
-        rem = (~env.done & ~env.in_progress).double()  # [N, T]
+        rem = (~state["done"] & ~state["in_progress"]).double()  # [N, T]
         lc, lo = (rem @ self.excl_c).view(N, 1), (rem @ self.excl_o).view(N, 1)
         is_cobot = (agent == COBOT).view(N, 1)
         # each agent's committed end after assigning j: [N, T]
@@ -131,5 +132,5 @@ class MakespanPotential:
         commit_o = torch.where(is_cobot, fo.view(N, 1) + lo, t + self.mu - self.excl_o + lo)
         rc = rem[:, self.common_idx].unsqueeze(1) * self._not_self  # [N, T(j), k] left after j
         end = self._best_split(commit_c, commit_o, rc)
-        to_start = (env.iterations - 1 - env.iter_index).double().view(N, 1)
+        to_start = (env.iterations - 1 - state["iter_index"]).double().view(N, 1)
         return end - t + to_start * self.fresh_iteration
