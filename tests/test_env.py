@@ -6,6 +6,7 @@ from __future__ import annotations
 import math
 from typing import Any
 
+import numpy as np
 import pytest
 import torch
 from env_state import assert_same_state, snapshot
@@ -16,8 +17,9 @@ from torchrl.envs.utils import step_mdp
 from hrc_torchrl.config import SCENARIOS, make_env
 from hrc_torchrl.problem.assembly import COBOT, OPERATOR, Assembly
 from hrc_torchrl.problem.operator_models import GaussianTimeModel, OperatorTimeBank
+from hrc_torchrl.problem.problem import Problem
 from hrc_torchrl.schedulers.solver import execute_orders, nominal_schedule
-from hrc_torchrl.sim import HRCSchedulingEnv, RewardConfig, StressConfig
+from hrc_torchrl.sim import HRCSchedulingEnv, RewardConfig, StressConfig, rules
 
 TOL = 1e-5
 
@@ -43,9 +45,12 @@ PREC3 = {"name": "prec3", "tasks": [
 
 
 def tiny_env(data: dict = TINY4, num_envs: int = 1, **kw: Any) -> HRCSchedulingEnv:
+    """Nominal times (sigma 0); ``kw``: the env's keywords and the Problem's fields."""
     asm = Assembly.from_dict(data)
-    kw.setdefault("seed", 0)
-    return HRCSchedulingEnv(asm, GaussianTimeModel(asm, sigma=0.0), num_envs=num_envs, **kw)
+    env_kw = {k: kw.pop(k) for k in ("seed", "log_schedule", "allow_idle", "device") if k in kw}
+    env_kw.setdefault("seed", 0)
+    return HRCSchedulingEnv(Problem(asm, GaussianTimeModel(asm, sigma=0.0), **kw),
+                            num_envs=num_envs, **env_kw)
 
 
 def act(env: HRCSchedulingEnv, td: TensorDictBase, actions) -> TensorDictBase:
@@ -65,17 +70,19 @@ def expect(env: HRCSchedulingEnv, td: TensorDictBase, *, clock: float,
            done: bool = False, i: int = 0) -> None:
     """Assert the whole visible state of env ``i`` (task ids, not indices)."""
     asm = env.assembly
-    assert float(env.clock[i]) == pytest.approx(clock, abs=TOL)
-    assert env.busy[i].tolist() == [ids_to_index(env, b) for b in busy]
+    state = env.state[i]
+    assert float(state["clock"]) == pytest.approx(clock, abs=TOL)
+    assert state["busy"].tolist() == [ids_to_index(env, b) for b in busy]
     done_by = torch.zeros(2, asm.num_tasks, dtype=torch.bool)
     for ag, ids in ((COBOT, cobot_done), (OPERATOR, operator_done)):
         for t in ids:
             done_by[ag, asm.index_of(t)] = True
-    assert torch.equal(env.done_by[i].cpu(), done_by), env.done_by[i]
-    assert int(td["agent"][i]) == agent
+    assert torch.equal(state["done_by"].cpu(), done_by), state["done_by"]
+    assert int(td["agent"][i]) == agent == int(state["agent"])
     got_mask = set(td["action_mask"][i].nonzero().flatten().tolist())
     assert got_mask == mask, f"mask {got_mask} != {mask}"
-    assert float(env.stress[i]) == pytest.approx(stress, abs=1e-6)
+    assert torch.equal(state["mask"], td["action_mask"][i])
+    assert float(state["stress"]) == pytest.approx(stress, abs=1e-6)
     if reward is not None:
         assert float(td["reward"][i, 0]) == pytest.approx(reward, abs=1e-5)
     assert bool(td["done"][i, 0]) == done and bool(td["terminated"][i, 0]) == done
@@ -445,7 +452,7 @@ def follow_lists(env: HRCSchedulingEnv, orders) -> tuple[TensorDictBase, float]:
 def test_nominal_static_schedule_gives_6_055(folder_assembly: Assembly) -> None:
     sched = nominal_schedule(folder_assembly)
     assert sched.makespan == pytest.approx(6.055, abs=1e-9)
-    env = HRCSchedulingEnv(folder_assembly, GaussianTimeModel(folder_assembly, sigma=0.0),
+    env = HRCSchedulingEnv(Problem(folder_assembly, GaussianTimeModel(folder_assembly, sigma=0.0)),
                            allow_idle=True, log_schedule=True, seed=0)
     td, ret = follow_lists(env, sched.orders)
     assert float(td["episode", "total_time"][0]) == pytest.approx(6.055, abs=1e-5)
@@ -913,7 +920,7 @@ def test_operator_times_hidden_and_bank_used() -> None:
     times[:, 0, 0] = torch.tensor([0.5, 0.25, 1.0])  # task 1, per episode
     times[:, 0, 2] = 1.0
     times[:, 0, 3] = 0.25
-    env = HRCSchedulingEnv(asm, OperatorTimeBank(asm, times), num_envs=3, seed=0)
+    env = HRCSchedulingEnv(Problem(asm, OperatorTimeBank(asm, times)), num_envs=3, seed=0)
     td = env.reset()
     obs0 = td["observation"]
     assert torch.equal(obs0[0], obs0[1]) and torch.equal(obs0[1], obs0[2])  # times hidden
@@ -1006,3 +1013,48 @@ def test_cuda_matches_cpu(scenario: str) -> None:
     for a, b in zip(trajs[0], trajs[1], strict=True):
         for key in a.keys(True, True):
             torch.testing.assert_close(a[key], b[key], msg=str(key))
+
+
+# ---- the rules (sim/rules.py): one implementation for scalars and tensors -----------------------
+@pytest.mark.parametrize("rest_mode", ["scale", "subtract"])
+@pytest.mark.parametrize("kind,base", [("elapsed", "elapsed"), ("task_duration", "elapsed"),
+                                       ("stress", "elapsed"), ("stress", "task_duration")])
+def test_rules_give_the_same_float32_bits_on_scalars_and_tensors(rest_mode, kind, base) -> None:
+    g = torch.Generator().manual_seed(0)
+    level = torch.rand(256, generator=g)  # Λ in [0, 1), float32
+    level[:8] = torch.tensor([0.0, 0.6, 1.0, 0.25, 0.599999, 0.600001, 0.9, 0.1])
+    dur = torch.rand(256, generator=g) * 3.0
+    elapsed = torch.rand(256, generator=g) * 2.0
+    rest = torch.rand(256, generator=g) < 0.3
+    stress = StressConfig(enabled=True, rate=0.37, rest_mode=rest_mode, eta=0.3,
+                          rest_minutes=1.5, threshold=0.6, max_consecutive_rests=3)
+    reward = RewardConfig(kind=kind, base=base, beta=100.0, threshold=0.6)
+    tensor = {
+        "work": rules.stress_after_work(level, dur, stress),
+        "rest": rules.stress_after_rest(level, stress),
+        "reward": rules.step_reward(reward, elapsed=elapsed, duration=dur, rest=rest,
+                                    rest_minutes=stress.rest_minutes, stress_after=level),
+        "above": rules.above_threshold(level, stress),
+    }
+    for i in range(256):
+        lv, d, el = np.float32(level[i]), np.float32(dur[i]), np.float32(elapsed[i])
+        scalar = {
+            "work": rules.stress_after_work(lv, d, stress),
+            "rest": rules.stress_after_rest(lv, stress),
+            "reward": rules.step_reward(reward, elapsed=el, duration=d, rest=bool(rest[i]),
+                                        rest_minutes=np.float32(stress.rest_minutes),
+                                        stress_after=lv),
+            "above": rules.above_threshold(lv, stress),
+        }
+        for key, v in scalar.items():
+            assert np.float32(v).tobytes() == tensor[key][i].numpy().astype(np.float32).tobytes(), \
+                (key, i, v, tensor[key][i])
+    assert float(rules.stress_after_work(np.float32(0.9), np.float32(2.0), stress)) == 1.0  # clamps
+    assert float(rules.stress_after_rest(np.float32(0.1), stress)) == \
+        (pytest.approx(0.07) if rest_mode == "scale" else 0.0)
+    rest_ok = rules.rest_allowed(torch.tensor([True, True, False]), torch.tensor([2, 3, 0]), stress)
+    assert rest_ok.tolist() == [True, False, False]
+    assert rules.rest_allowed(True, 2, stress) and not rules.rest_allowed(True, 3, stress)
+    off = StressConfig(enabled=False)
+    assert not rules.rest_allowed(True, 0, off) and not rules.above_threshold(np.float32(0.9), off)
+    assert not rules.rest_allowed(torch.tensor([True]), torch.tensor([0]), off).any()

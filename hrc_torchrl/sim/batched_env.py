@@ -17,9 +17,9 @@ from torchrl.data import Binary, Categorical, Composite, Unbounded
 from torchrl.envs import EnvBase
 
 from hrc_torchrl.errors import ConfigError
-from hrc_torchrl.problem.assembly import AGENT_NAMES, COBOT, OPERATOR, Assembly
-from hrc_torchrl.problem.operator_models import OperatorTimeModel
-from hrc_torchrl.problem.settings import OBS_MODES, RewardConfig, StressConfig
+from hrc_torchrl.problem.assembly import AGENT_NAMES, COBOT, OPERATOR
+from hrc_torchrl.problem.problem import Problem
+from hrc_torchrl.sim import rules
 from hrc_torchrl.sim.makespan_estimate import MakespanPotential
 
 _INF = math.inf
@@ -45,6 +45,10 @@ def uniform_valid(mask: torch.Tensor, u: torch.Tensor) -> torch.Tensor:
 class HRCSchedulingEnv(EnvBase):
     """Two agents (cobot, operator) assemble ``iterations`` folders; the policy assigns tasks.
 
+    Built from a :class:`~hrc_torchrl.problem.problem.Problem` (assembly, operator time model,
+    ``iterations``, stress, reward, ``obs_mode``; :func:`hrc_torchrl.config.problem_from_cfg`
+    builds it from the configs) and the batch: ``num_envs``, ``seed``, ``device``,
+    ``log_schedule`` (keep a per-env schedule, :meth:`schedule`), ``allow_idle`` (see Action).
     Let ``T`` = number of tasks, ``Tc``/``To`` = tasks the cobot/operator may do, ``I`` =
     iterations per episode, ``N`` = ``num_envs``. All times are in **minutes**.
 
@@ -95,80 +99,104 @@ class HRCSchedulingEnv(EnvBase):
     action 0 elsewhere means "stay idle until the next task completes". A forbidden action raises
     ``ValueError`` and leaves the state unchanged.
 
-    Reward ``[N, 1]`` (γ = 1): see :class:`~hrc_torchrl.problem.settings.RewardConfig`. With ``elapsed``
+    Reward ``[N, 1]`` (γ = 1): see :class:`~hrc_torchrl.problem.settings.RewardConfig` (the rules:
+    :mod:`hrc_torchrl.sim.rules`, shared with the Gymnasium env). With ``elapsed``
     the undiscounted return is exactly ``-total_time``. With ``reward.shaping="makespan"`` every
     reward also gets Φ(s') - Φ(s), Φ = -minutes_left, so the return is
     ``-total_time + minutes_left(s_0)``. The estimate (shaping, planning observation) is built on
-    ``expected_means`` (the operator's expected durations ``[T]``; default: the operator model's
-    nominal means; the factory passes the scenario model's true expectation).
+    ``problem.expected_means`` (the operator's expected durations ``[T]``; None: the operator
+    model's nominal means; ``problem_from_cfg`` sets the scenario model's true expectation).
 
     Termination: ``terminated = done = True`` when the last task of the last iteration completes;
     ``truncated`` is always False.
+
+    State: :attr:`state`, one locked ``TensorDict`` ``[N]`` holding every per-env quantity of the
+    simulation (entries are updated in place, never replaced, so an index of it is a state and
+    ``env.state.update_(other.state[index])`` makes env ``i`` a copy of env ``index[i]`` of
+    ``other``, as the look-ahead scheduler does). What a controller may know:
+
+    ================== ============ ===== ===================================================
+    entry              shape        dtype meaning
+    ================== ============ ===== ===================================================
+    clock              [N]          f32   minutes since the episode started (rests included)
+    iter_index         [N]          i64   current iteration (at a boundary: the next one)
+    iter_start         [N]          f32   clock at the iteration's first assignment, minutes
+    done_by            [N, 2, T]    bool  task completed by (cobot, operator) this iteration
+    done               [N, T]       bool  task completed this iteration (= done_by.any(1))
+    in_progress        [N, T]       bool  task being worked on
+    busy               [N, 2]       i64   task index each agent works on (-1: idle)
+    busy_start         [N, 2]       f32   clock at which that task started, minutes
+    waiting            [N, 2]       bool  agent idles until the next completion (allow_idle)
+    agent              [N]          i64   agent being decided for (0 cobot, 1 operator)
+    at_boundary        [N]          bool  between two iterations (rest allowed)
+    terminated         [N]          bool  the episode has ended
+    stress             [N]          f32   Λ ∈ [0, 1]
+    consecutive_rests  [N]          i64   rests in a row at this boundary
+    num_rests          [N]          i64   rests this episode
+    num_steps          [N]          i64   decision steps (task or rest) this episode
+    steps_above        [N]          i64   of which Λ ≥ Λ* after the step
+    episode_return     [N]          f32   sum of rewards so far
+    iteration_times    [N, I]       f32   minutes from first assignment to last completion
+    iteration_stress   [N, I]       f32   Λ when each iteration ended
+    mask               [N, T+1]     bool  the valid actions (as ``"action_mask"``)
+    ================== ============ ===== ===================================================
+
+    ``state["hidden"]``, what a controller does not know: ``op_times`` ``[N, I, T]`` f32 (the
+    sampled operator durations, minutes, NaN where the operator cannot work) and ``busy_end``
+    ``[N, 2]`` f32 (the end of each task in progress, minutes; inf when idle). With
+    ``log_schedule``, ``state["log"]``: ``rows`` ``[N, L, 5]`` f32 (action, agent or -1 for rest,
+    start, end, iteration per logged step; NaN beyond ``len``) and ``len`` ``[N]`` i64. The
+    attributes of the same names (``env.clock``, ``env.op_times``, ...) are the same tensors
+    (read them; the env writes them).
     """
 
     batch_locked = True
 
-    #: per-env dynamic state a controller can observe (dim 0 = env), see :meth:`copy_state_from`
-    STATE_FIELDS = ("clock", "iter_index", "iter_start", "done_by", "done", "in_progress", "busy",
-                    "busy_start", "waiting", "agent", "at_boundary", "terminated", "stress",
-                    "consecutive_rests", "num_rests", "num_steps", "steps_above",
-                    "episode_return", "iteration_times", "iteration_stress", "mask")
-    #: per-env state a controller does not know: the sampled operator durations and, through
-    #: them, the end time of each task in progress
-    HIDDEN_FIELDS = ("op_times", "busy_end")
-
     def __init__(
         self,
-        assembly: Assembly,
-        operator_model: OperatorTimeModel,
+        problem: Problem,
         *,
         num_envs: int = 1,
-        iterations: int = 1,
-        stress: StressConfig | None = None,
-        reward: RewardConfig | None = None,
-        obs_mode: str = "paper",
-        allow_idle: bool = False,
-        log_schedule: bool = False,
-        device: torch.device | str = "cpu",
         seed: int | None = None,
-        expected_means: list[float] | None = None,
+        device: torch.device | str = "cpu",
+        log_schedule: bool = False,
+        allow_idle: bool = False,
     ):
-        if not isinstance(num_envs, int) or num_envs < 1:
+        if not isinstance(problem, Problem):
+            raise TypeError(f"HRCSchedulingEnv: expected a hrc_torchrl.problem.problem.Problem "
+                            f"(see config.problem_from_cfg), got {type(problem).__name__}")
+        if not isinstance(num_envs, int) or isinstance(num_envs, bool) or num_envs < 1:
             raise ConfigError(f"num_envs: expected a positive integer, got {num_envs!r}")
-        if not isinstance(iterations, int) or iterations < 1:
-            raise ConfigError(f"iterations: expected a positive integer, got {iterations!r}")
-        if obs_mode not in OBS_MODES:
-            raise ConfigError(f"obs_mode: expected one of {list(OBS_MODES)}, got {obs_mode!r}")
         device = torch.device(device)
         if device.type == "cuda" and not torch.cuda.is_available():
             raise ConfigError(f"device: {str(device)!r} requested but CUDA is not available")
         super().__init__(device=device, batch_size=torch.Size([num_envs]))
-        self.assembly = assembly
-        self.operator_model = operator_model.to(device)
-        self.num_envs, self.iterations = num_envs, iterations
-        self.stress_cfg = stress or StressConfig()
-        self.reward_cfg = reward or RewardConfig()
-        self.obs_mode, self.allow_idle, self.log_schedule = obs_mode, allow_idle, log_schedule
-        self._build_static(assembly)
+        self.problem = problem
+        self.assembly = problem.assembly
+        self.operator_model = problem.operator_model.to(device)
+        self.num_envs, self.iterations = num_envs, problem.iterations
+        self.stress_cfg, self.reward_cfg = problem.stress, problem.reward
+        self.obs_mode, self.allow_idle, self.log_schedule = problem.obs_mode, allow_idle, log_schedule
+        self._build_static(problem)
         self._make_specs()
         self._alloc_state()
         self.shaping = self.reward_cfg.shaping == "makespan"
         self.estimate = None  # certainty-equivalent makespan estimate, when something needs it
         if self.shaping or self.obs_mode == "planning":
-            means = expected_means if expected_means is not None else \
+            means = list(problem.expected_means) if problem.expected_means is not None else \
                 self.operator_model.expected_times().tolist()
             try:
                 self.estimate = MakespanPotential(self, means)
             except ValueError as exc:
                 raise ConfigError(f"reward.shaping={self.reward_cfg.shaping!r} / obs_mode="
-                                  f"{obs_mode!r} need the makespan estimate: {exc}") from None
+                                  f"{self.obs_mode!r} need the makespan estimate: {exc}") from None
         self.rng = torch.Generator(device=device)
         self._set_seed(seed if seed is not None else int(torch.empty((), dtype=torch.int64)
                                                           .random_().item()))
 
     # ------------------------------------------------------------------ construction
-    def _build_static(self, asm: Assembly) -> None:
-        dev = self.device
+    def _build_static(self, problem: Problem) -> None:
+        dev, asm = self.device, problem.assembly
         T = asm.num_tasks
         self.T, self.A = T, T + 1
         cobot_ok = torch.tensor([t.cobot_ok for t in asm.tasks], device=dev)
@@ -200,18 +228,8 @@ class HRCSchedulingEnv(EnvBase):
         for a, b in asm.precedence:
             pred[b, a] = 1.0
         self._pred = pred
-        widths = {"cobot_done": self.Tc, "operator_done": self.To, "cobot_busy": self.Tc + 1,
-                  "operator_busy": self.To + 1, "cobot_times": self.Tc, "stress": 1, "agent": 2}
-        if self.obs_mode in ("extended", "planning"):
-            widths.update(busy_elapsed=2, iteration_clock=1, iteration_index=1, at_boundary=1)
-        if self.obs_mode == "planning":
-            widths.update(candidate_regret=T, minutes_left=1)
-        self.obs_layout: dict[str, slice] = {}
-        start = 0
-        for name, w in widths.items():
-            self.obs_layout[name] = slice(start, start + w)
-            start += w
-        self.obs_dim = start
+        self.obs_layout: dict[str, slice] = problem.obs_layout
+        self.obs_dim = max(sl.stop for sl in self.obs_layout.values())
 
     def _make_specs(self) -> None:
         N, n_iter, dev = self.num_envs, self.iterations, self.device
@@ -241,36 +259,38 @@ class HRCSchedulingEnv(EnvBase):
 
     def _alloc_state(self) -> None:
         N, T, n_iter, dev = self.num_envs, self.T, self.iterations, self.device
-        f32, i64 = torch.float32, torch.int64
-        self.clock = torch.zeros(N, dtype=f32, device=dev)
-        self.iter_index = torch.zeros(N, dtype=i64, device=dev)
-        self.iter_start = torch.zeros(N, dtype=f32, device=dev)
-        self.done_by = torch.zeros(N, 2, T, dtype=torch.bool, device=dev)  # [cobot, operator]
-        self.done = torch.zeros(N, T, dtype=torch.bool, device=dev)  # = done_by.any(1)
-        self.in_progress = torch.zeros(N, T, dtype=torch.bool, device=dev)
-        self.busy = torch.full((N, 2), -1, dtype=i64, device=dev)
-        self.busy_start = torch.zeros(N, 2, dtype=f32, device=dev)
-        self.busy_end = torch.full((N, 2), _INF, dtype=f32, device=dev)
-        self.waiting = torch.zeros(N, 2, dtype=torch.bool, device=dev)
-        self.agent = torch.zeros(N, dtype=i64, device=dev)
-        self.at_boundary = torch.zeros(N, dtype=torch.bool, device=dev)
-        self.terminated = torch.zeros(N, dtype=torch.bool, device=dev)
-        self.stress = torch.zeros(N, dtype=f32, device=dev)
-        self.consecutive_rests = torch.zeros(N, dtype=i64, device=dev)
-        self.num_rests = torch.zeros(N, dtype=i64, device=dev)
-        self.num_steps = torch.zeros(N, dtype=i64, device=dev)
-        self.steps_above = torch.zeros(N, dtype=i64, device=dev)
-        self.episode_return = torch.zeros(N, dtype=f32, device=dev)
-        self.iteration_times = torch.zeros(N, n_iter, dtype=f32, device=dev)
-        self.iteration_stress = torch.zeros(N, n_iter, dtype=f32, device=dev)
-        self.op_times = torch.zeros(N, n_iter, T, dtype=f32, device=dev)
-        self._arange = torch.arange(N, device=dev)
-        self.mask = torch.zeros(N, self.A, dtype=torch.bool, device=dev)
+        f32, i64, b = torch.float32, torch.int64, torch.bool
+
+        def zeros(*shape, dtype=f32):
+            return torch.zeros(N, *shape, dtype=dtype, device=dev)
+
+        hidden = {"op_times": zeros(n_iter, T), "busy_end": torch.full((N, 2), _INF, device=dev)}
+        state = {
+            "clock": zeros(), "iter_index": zeros(dtype=i64), "iter_start": zeros(),
+            "done_by": zeros(2, T, dtype=b), "done": zeros(T, dtype=b),
+            "in_progress": zeros(T, dtype=b), "busy": torch.full((N, 2), -1, dtype=i64, device=dev),
+            "busy_start": zeros(2), "waiting": zeros(2, dtype=b), "agent": zeros(dtype=i64),
+            "at_boundary": zeros(dtype=b), "terminated": zeros(dtype=b), "stress": zeros(),
+            "consecutive_rests": zeros(dtype=i64), "num_rests": zeros(dtype=i64),
+            "num_steps": zeros(dtype=i64), "steps_above": zeros(dtype=i64),
+            "episode_return": zeros(), "iteration_times": zeros(n_iter),
+            "iteration_stress": zeros(n_iter), "mask": zeros(self.A, dtype=b),
+            "hidden": TensorDict(hidden, batch_size=[N], device=dev),
+        }
         if self.log_schedule:
             cap = n_iter * (T + max(self.stress_cfg.max_consecutive_rests, 0)) + 1
             # columns: action (task index + 1, 0 = rest), agent, start, end, iteration
-            self._log = torch.full((N, cap, 5), math.nan, dtype=f32, device=dev)
-            self._log_len = torch.zeros(N, dtype=i64, device=dev)
+            state["log"] = TensorDict({"rows": torch.full((N, cap, 5), math.nan, device=dev),
+                                       "len": zeros(dtype=i64)}, batch_size=[N], device=dev)
+        # locked: an entry can be updated in place, never replaced, so the names below stay views
+        self.state = TensorDict(state, batch_size=[N], device=dev).lock_()
+        for key in state:
+            if key not in ("hidden", "log"):
+                setattr(self, key, self.state[key])
+        self.op_times, self.busy_end = self.state["hidden", "op_times"], self.state["hidden", "busy_end"]
+        if self.log_schedule:
+            self._log, self._log_len = self.state["log", "rows"], self.state["log", "len"]
+        self._arange = torch.arange(N, device=dev)
 
     # ------------------------------------------------------------------ TorchRL API
     def _set_seed(self, seed: int | None) -> None:
@@ -322,19 +342,19 @@ class HRCSchedulingEnv(EnvBase):
         is_idle = ~is_task & ~self.at_boundary & ~frozen
         # -- assign a task
         starting = is_task & self.at_boundary  # the first assignment starts the next iteration
-        self.iter_start = torch.where(starting, self.clock, self.iter_start)
-        self.at_boundary = self.at_boundary & ~is_task
+        torch.where(starting, self.clock, self.iter_start, out=self.iter_start)
+        self.at_boundary &= ~is_task
         ti = ar[is_task]
         ta = agent[is_task]
         self.busy[ti, ta] = k[is_task]
         self.busy_start[ti, ta] = self.clock[is_task]
         self.busy_end[ti, ta] = self.clock[is_task] + dur[is_task]
         self.in_progress[ti, k[is_task]] = True
-        stressed = is_task & ((agent == OPERATOR) | (self.stress_cfg.source == "both"))
         if self.stress_cfg.enabled:
-            self.stress = torch.where(stressed, (self.stress + self.stress_cfg.rate * dur)
-                                      .clamp(max=1.0), self.stress)
-        self.consecutive_rests = torch.where(is_task, 0, self.consecutive_rests)
+            stressed = is_task & rules.work_stresses(agent, self.stress_cfg)
+            torch.where(stressed, rules.stress_after_work(self.stress, dur, self.stress_cfg),
+                        self.stress, out=self.stress)
+        self.consecutive_rests.masked_fill_(is_task, 0)
         # -- rest (boundary) or idle (open-loop baselines)
         if bool(is_rest.any()):
             self._apply_rest(is_rest)
@@ -343,13 +363,16 @@ class HRCSchedulingEnv(EnvBase):
         counted = is_task | is_rest
         self.num_steps += counted.long()
         if self.stress_cfg.enabled:
-            above = counted & (self.stress >= self.stress_cfg.threshold)
+            above = counted & rules.above_threshold(self.stress, self.stress_cfg)
             self.steps_above += above.long()
         if self.log_schedule:
             self._write_log(counted, action, agent, dur, is_rest)
         stress_after = self.stress.clone()
         self._advance()
-        reward = self._reward(self.clock - clock_before, dur, is_rest, stress_after)
+        reward = rules.step_reward(self.reward_cfg, elapsed=self.clock - clock_before,
+                                   duration=dur, rest=is_rest,
+                                   rest_minutes=self.stress_cfg.rest_minutes,
+                                   stress_after=stress_after).unsqueeze(-1)
         if self.shaping:
             phi = -self._left.float()
             reward = reward + (phi - self._phi).unsqueeze(-1)
@@ -361,12 +384,9 @@ class HRCSchedulingEnv(EnvBase):
     # ------------------------------------------------------------------ dynamics
     def _apply_rest(self, is_rest: torch.Tensor) -> None:
         cfg = self.stress_cfg
-        self.clock = torch.where(is_rest, self.clock + cfg.rest_minutes, self.clock)
-        if cfg.rest_mode == "scale":
-            rested = self.stress * (1.0 - cfg.eta)
-        else:
-            rested = (self.stress - cfg.eta).clamp(min=0.0)
-        self.stress = torch.where(is_rest, rested, self.stress)
+        torch.where(is_rest, self.clock + cfg.rest_minutes, self.clock, out=self.clock)
+        torch.where(is_rest, rules.stress_after_rest(self.stress, cfg), self.stress,
+                    out=self.stress)
         self.consecutive_rests += is_rest.long()
         self.num_rests += is_rest.long()
 
@@ -388,7 +408,7 @@ class HRCSchedulingEnv(EnvBase):
             can = idle & ((_as_f32(avail) @ self._feasible_t) > 0)  # [N, 2]
             live = ~self.terminated & ~self.at_boundary
             decide = can.any(-1)
-            self.agent = torch.where(can[:, COBOT], COBOT, OPERATOR)
+            self.agent.copy_(torch.where(can[:, COBOT], COBOT, OPERATOR))
             advancing = live & ~decide
             if not bool(advancing.any()):
                 break
@@ -396,7 +416,7 @@ class HRCSchedulingEnv(EnvBase):
             t_next = torch.minimum(self.busy_end[:, 0], self.busy_end[:, 1])
             finishing = advancing.unsqueeze(1) & (self.busy >= 0) & (
                 self.busy_end == t_next.unsqueeze(1))
-            self.clock = torch.where(advancing, t_next, self.clock)
+            torch.where(advancing, t_next, self.clock, out=self.clock)
             fi, fa = finishing.nonzero(as_tuple=True)
             ft = self.busy[fi, fa]
             self.done_by[fi, fa, ft] = True
@@ -411,18 +431,15 @@ class HRCSchedulingEnv(EnvBase):
         avail = self._available()
         avail_mask = avail & torch.index_select(self.feasible, 0, self.agent)
         live = ~self.terminated
-        rest_ok = torch.zeros_like(live)
-        if self.stress_cfg.rest_enabled:
-            rest_ok = self.at_boundary & (
-                self.consecutive_rests < self.stress_cfg.max_consecutive_rests)
+        rest_ok = rules.rest_allowed(self.at_boundary, self.consecutive_rests, self.stress_cfg)
         if self.allow_idle:
             other = 1 - self.agent
             other_busy = self.busy[ar, other] >= 0
             other_can = ((self.busy[ar, other] < 0) & ~self.waiting[ar, other]
                          & (avail & self.feasible[other]).any(-1))
             rest_ok |= live & ~self.at_boundary & (other_busy | other_can)
-        self.mask = torch.cat([(rest_ok | self.terminated).unsqueeze(-1),
-                               avail_mask & live.unsqueeze(-1)], dim=-1)
+        torch.cat([(rest_ok | self.terminated).unsqueeze(-1), avail_mask & live.unsqueeze(-1)],
+                  dim=-1, out=self.mask)
         if self.estimate is not None:
             self._left = self.estimate()  # [N] minutes left (float64), for shaping / observation
 
@@ -442,21 +459,9 @@ class HRCSchedulingEnv(EnvBase):
             self.consecutive_rests[ni] = 0
             # the next iteration's clock starts now (reset again at its first assignment when
             # the policy may rest in between)
-            self.iter_start = torch.where(nxt, self.clock, self.iter_start)
+            torch.where(nxt, self.clock, self.iter_start, out=self.iter_start)
             if self.stress_cfg.rest_enabled:
                 self.at_boundary |= nxt
-
-    def _reward(self, elapsed, dur, is_rest, stress_after) -> torch.Tensor:
-        cfg = self.reward_cfg
-        base_kind = cfg.base if cfg.kind == "stress" else cfg.kind
-        if base_kind == "elapsed":
-            r = -elapsed
-        else:
-            r = -torch.where(is_rest, torch.full_like(dur, self.stress_cfg.rest_minutes), dur)
-        if cfg.kind == "stress":
-            excess = stress_after - cfg.threshold
-            r = r - cfg.beta * excess * (stress_after >= cfg.threshold)
-        return r.unsqueeze(-1)
 
     def _check_action(self, action: torch.Tensor | None) -> torch.Tensor:
         if action is None:
@@ -537,31 +542,6 @@ class HRCSchedulingEnv(EnvBase):
         if reward is not None:
             out["reward"] = reward
         return TensorDict(out, batch_size=[N], device=self.device)
-
-    def copy_state_from(self, src: HRCSchedulingEnv, index: torch.Tensor, *,
-                        hidden: bool = False) -> None:
-        """Make env ``i`` of this batch a copy of env ``index[i]`` of ``src`` (``index``: int64
-        ``[num_envs]``), for simulating continuations of ``src``'s episodes (look-ahead).
-
-        Copies :attr:`STATE_FIELDS`; with ``hidden=True`` also :attr:`HIDDEN_FIELDS` (an exact
-        replay). Without it the copy knows only what a controller knows: the caller must then
-        set ``op_times`` (durations of the tasks not started yet) and ``busy_end`` (end of each
-        task in progress) before stepping. Both envs need the same assembly and iteration count;
-        the schedule log and reward shaping are not copied (build the copy without them).
-        """
-        if src.T != self.T or src.iterations != self.iterations:
-            raise ValueError(f"copy_state_from: source has {src.T} tasks x {src.iterations} "
-                             f"iterations, this env {self.T} x {self.iterations}")
-        if self.log_schedule or self.shaping:
-            raise ValueError("copy_state_from: build the copy without log_schedule and shaping")
-        if index.shape != (self.num_envs,):
-            raise ValueError(f"copy_state_from: index of shape {tuple(index.shape)}, expected "
-                             f"({self.num_envs},)")
-        names = self.STATE_FIELDS + (self.HIDDEN_FIELDS if hidden else ())
-        for name in names:
-            getattr(self, name).copy_(torch.index_select(getattr(src, name), 0, index))
-        if self.estimate is not None:
-            self._left = self.estimate()
 
     def rand_action(self, tensordict: TensorDictBase | None = None) -> TensorDictBase:
         """Uniform over the *valid* actions of each env (the current ``action_mask``)."""
