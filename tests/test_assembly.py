@@ -323,10 +323,14 @@ def test_make_env_invalid_override_raises(override: str, key: str, value: str) -
 @pytest.mark.parametrize("kw,key", [({"num_envs": 0}, "num_envs"), ({"iterations": 0}, "iterations"),
                                     ({"obs_mode": "full"}, "obs_mode")])
 def test_env_constructor_validation(folder_assembly: Assembly, kw: dict, key: str) -> None:
+    from hrc_torchrl.problem.problem import Problem
     from hrc_torchrl.sim import HRCSchedulingEnv
 
+    env_kw = {k: v for k, v in kw.items() if k == "num_envs"}
+    problem_kw = {k: v for k, v in kw.items() if k != "num_envs"}
     with pytest.raises(ConfigError, match=key):
-        HRCSchedulingEnv(folder_assembly, GaussianTimeModel(folder_assembly, 0.0), **kw)
+        HRCSchedulingEnv(Problem(folder_assembly, GaussianTimeModel(folder_assembly, 0.0),
+                                 **problem_kw), **env_kw)
 
 
 # ---- the shipped configs are the model's defaults (docs/model.md) ---------------------------------------------------

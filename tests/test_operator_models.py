@@ -267,12 +267,13 @@ def test_time_bank_rejects_wrong_shape(folder: Assembly) -> None:
 
 @pytest.mark.parametrize("bad", [math.nan, -0.5])
 def test_time_bank_rejects_invalid_times(folder: Assembly, bad: float) -> None:
+    from hrc_torchrl.problem.problem import Problem
     from hrc_torchrl.sim import HRCSchedulingEnv
 
     times = GaussianTimeModel(folder, 0.05).sample((2, 1), _gen(8))
     times[1, 0, folder.index_of(4)] = bad  # task 4: operator only
     with pytest.raises(ValueError, match="4|time"):
-        env = HRCSchedulingEnv(folder, OperatorTimeBank(folder, times), num_envs=2, seed=0)
+        env = HRCSchedulingEnv(Problem(folder, OperatorTimeBank(folder, times)), num_envs=2, seed=0)
         env.reset()  # never stepped: stepping would hang on NaN
 
 
