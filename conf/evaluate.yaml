@@ -7,6 +7,13 @@ defaults:
   - reward: auto
   - env: default
   - logger: wandb         # wandb (offline) | none | csv (= none here: the results files are always written)
+  # each scheduler's settings: scheduler.<block>.<key> (conf/scheduler/<block>.yaml)
+  - scheduler@scheduler.static_saa: static_saa
+  - scheduler@scheduler.dispatch: dispatch
+  - scheduler@scheduler.rollout: rollout
+  - scheduler@scheduler.random: random
+  - scheduler@scheduler.clairvoyant: clairvoyant
+  - override hydra/job_logging: stdout   # log lines to stdout only: no empty evaluate.log
   - _self_
 
 assembly: folder            # a name in conf/assemblies/ or a path to an assembly YAML (docs/assembly.md)
@@ -15,6 +22,8 @@ episodes: 1000          # evaluation folders (episodes), the same for every sche
 eval_seed: 10000        # seeds the sampled folders; disjoint from training seeds (< 10000)
 checkpoint: null        # trained checkpoint (.pt or run dir) for `rl`; null = non-learning only
                         # a list [run_a,run_b,...]: `rl` is greedy on the mean of their Q-values
+                        # it must have been trained on the same assembly (content hash);
+                        # `rl` runs with the checkpoint's env.obs_mode (passing another is refused)
 device: cpu             # device of the eval envs and of the loaded policy
 max_envs: 1000          # folders simulated at once per scheduler (memory bound)
 num_threads: 1          # torch intra-op threads: the batched ops are small, extra threads only
@@ -38,25 +47,6 @@ schedulers: [static, static_rest, static_saa, dispatch, dispatch_greedy, random,
 # results.json and one table column per ref that was run, e.g. paired_with=[static,dispatch].
 paired_with: [static]
 
-static_saa:
-  samples: 2000         # folders of the sample average approximation
-  seed: 20000           # disjoint from eval_seed and training seeds
-  max_candidates: 256   # with precedence: enumerate allocations up to this many, else local search
-dispatch:
-  rule: replan          # `dispatch`'s rule: replan (re-solve on expected times at each decision) | greedy
-  expected_times: model # model: Monte Carlo mean of the scenario's model | nominal: assembly means
-  samples: 20000        # Monte Carlo size for expected_times=model
-  seed: 25000
-rollout:                # look-ahead over the replan rule (hrc_torchrl/schedulers/lookahead.py)
-  samples: 64           # simulated futures per state, shared by its candidates (>= 2)
-  z: 2.0                # override the rule only where the paired gain exceeds z standard errors
-  seed: 50000           # the look-ahead's own generator (re-seeded for every chunk of max_envs)
-  max_envs: 16384       # simulated envs stepped at once (memory bound; >= samples)
-  max_tries: 128        # rejection draws for the operator's task in progress
-random:
-  seed: 30000
-clairvoyant:
-  time_limit_s: 10.0    # per folder, CP-SAT path only (precedence / many common tasks)
 bootstrap:
   resamples: 10000      # paired difference vs static: percentile bootstrap of the mean
   confidence: 0.95

@@ -3,8 +3,10 @@
 Each PATH is an evaluation run directory (``results.json``, from ``python -m hrc_torchrl.evaluate``),
 a training run directory (``eval_summary.json``, from ``python -m hrc_torchrl.train``; reported as
 scheduler ``rl`` with source ``train``), a multirun directory holding either (searched
-recursively), or one of those files. Runs are grouped by scenario × scheduler × source, and for
-each group the table gives, in minutes:
+recursively), or one of those files. Runs are grouped by scenario × assembly × scheduler × source
+(runs on different assemblies are never pooled: the assembly is told apart by its content hash,
+recorded by both file kinds as ``assembly: {name, hash, num_tasks}``; files without it form a
+group of their own, labelled ``unknown``), and for each group the table gives, in minutes:
 
 - ``runs``: the number of runs (seeds); ``seeds`` in the CSV names them: ``e<eval_seed>`` for an
   evaluation (``e<eval_seed>,s<training seed>`` for its ``rl``), ``s<seed>`` for a training run;
@@ -43,13 +45,13 @@ import numpy as np
 from hrc_torchrl import files
 from hrc_torchrl.evaluation import metrics
 from hrc_torchrl.evaluation.figures import save_figure
+from hrc_torchrl.schedulers.registry import SCHEDULER_NAMES
 
 RESULTS = "results.json"        # evaluation run (python -m hrc_torchrl.evaluate)
 TRAIN_SUMMARY = "eval_summary.json"  # training run (python -m hrc_torchrl.train)
 _SKIP_DIRS = {"wandb", ".hydra", ".submitit", "checkpoints"}
 _SCENARIO_ORDER = ("low_variance", "high_variance", "bimodal", "stress", "measured")
-_SCHEDULER_ORDER = ("static", "static_rest", "static_saa", "dispatch", "dispatch_greedy",
-                    "rollout", "random", "rl", "clairvoyant")
+UNKNOWN_ASSEMBLY = "unknown"
 
 
 class CompareError(ValueError):
@@ -72,6 +74,24 @@ class RunRecord:
     steps_above_share: float | None = None
     rests_mean: float | None = None
     total_times: np.ndarray | None = None  # per episode, from episodes.csv
+    assembly: str = UNKNOWN_ASSEMBLY  # the assembly's name (``unknown``: not recorded)
+    assembly_hash: str | None = None  # its content hash; None when the file does not record it
+
+    @property
+    def assembly_key(self) -> str:
+        """What tells assemblies apart: the content hash, else (not recorded) the name."""
+        return self.assembly_hash or f"?{self.assembly}"
+
+
+def _assembly_of(value) -> tuple[str, str | None]:
+    """(name, hash) from a file's ``assembly`` entry: an identity mapping ``{name, hash,
+    num_tasks}``; a bare name (older evaluations) has no hash; absent: ``unknown``."""
+    if isinstance(value, dict):
+        h = value.get("hash")
+        return str(value.get("name") or UNKNOWN_ASSEMBLY), str(h) if h else None
+    if isinstance(value, str) and value:
+        return value, None
+    return UNKNOWN_ASSEMBLY, None
 
 
 @dataclass
@@ -79,6 +99,8 @@ class GroupRow:
     """One line of the comparison table."""
 
     scenario: str
+    assembly: str  # label: the assembly's name (with its hash where two share a name)
+    assembly_hash: str | None
     scheduler: str
     source: str
     runs: int
@@ -153,6 +175,7 @@ def _records_from_results(path: Path) -> list[RunRecord]:
         raise CompareError(f"{path}: not an evaluation results file (no meta.scenario / "
                            "stats)") from None
     iterations = int(meta.get("iterations", 1))
+    asm_name, asm_hash = _assembly_of(meta.get("assembly"))
     per_episode = {}
     csv_path = path.with_name("episodes.csv")
     if csv_path.is_file():
@@ -172,7 +195,8 @@ def _records_from_results(path: Path) -> list[RunRecord]:
         out.append(RunRecord(path=path, scenario=scenario, scheduler=name, source="evaluate",
                              seed=seed, episodes=int(t["n"]),
                              iterations=iterations, mean=float(t["mean"]), p95=float(t["p95"]),
-                             steps_above_share=share, rests_mean=rests, total_times=times))
+                             steps_above_share=share, rests_mean=rests, total_times=times,
+                             assembly=asm_name, assembly_hash=asm_hash))
     return out
 
 
@@ -214,12 +238,14 @@ def _record_from_train(path: Path) -> RunRecord:
 
         iterations = int(OmegaConf.select(OmegaConf.load(cfg_path), "scenario.iterations",
                                           default=iterations))
+    asm_name, asm_hash = _assembly_of(s.get("assembly"))
     return RunRecord(path=path, scenario=scenario, scheduler="rl", source="train",
                      seed=f"s{s.get('seed')}", episodes=int(s.get("episodes_evaluated", 0)),
                      iterations=iterations, mean=mean,
                      p95=float(s.get("eval_total_time_p95", math.nan)),
                      steps_above_share=s.get("eval_steps_above_share"),
-                     rests_mean=s.get("eval_rests_mean"))
+                     rests_mean=s.get("eval_rests_mean"), assembly=asm_name,
+                     assembly_hash=asm_hash)
 
 
 def load_records(paths: Iterable[str | Path]) -> list[RunRecord]:
@@ -261,11 +287,13 @@ def interquartile_mean(values: Sequence[float]) -> float:
     return float(stats.trim_mean(a, 0.25))
 
 
-def _sort_key(scenario: str, scheduler: str, source: str) -> tuple:
+def _sort_key(scenario: str, assembly: str, scheduler: str, source: str) -> tuple:
+    """Scenario (paper order), assembly (unknown last), scheduler (registry order), source."""
     def rank(x, order):
         return (order.index(x), "") if x in order else (len(order), x)
 
-    return (*rank(scenario, _SCENARIO_ORDER), *rank(scheduler, _SCHEDULER_ORDER), source)
+    return (*rank(scenario, _SCENARIO_ORDER), assembly.startswith("?" + UNKNOWN_ASSEMBLY),
+            assembly, *rank(scheduler, SCHEDULER_NAMES), source)
 
 
 def _mean_or_none(xs: Iterable[float | None]) -> float | None:
@@ -274,12 +302,14 @@ def _mean_or_none(xs: Iterable[float | None]) -> float | None:
 
 
 def compare(records: Sequence[RunRecord], confidence: float = 0.95) -> list[GroupRow]:
-    """Group ``records`` by scenario × scheduler × source and compute the table's numbers."""
+    """Group ``records`` by scenario × assembly (content hash) × scheduler × source and compute
+    the table's numbers; runs on different assemblies are never pooled."""
     if not 0.0 < confidence < 1.0:
         raise ValueError(f"confidence: expected a level in (0, 1), got {confidence!r}")
-    groups: dict[tuple[str, str, str], list[RunRecord]] = {}
+    groups: dict[tuple[str, str, str, str], list[RunRecord]] = {}
     for r in records:
-        groups.setdefault((r.scenario, r.scheduler, r.source), []).append(r)
+        groups.setdefault((r.scenario, r.assembly_key, r.scheduler, r.source), []).append(r)
+    labels = _assembly_labels(records)
     rows = []
     for key in sorted(groups, key=lambda k: _sort_key(*k)):
         rs = groups[key]
@@ -302,13 +332,31 @@ def compare(records: Sequence[RunRecord], confidence: float = 0.95) -> list[Grou
         iterations = max(r.iterations for r in rs)
         stress = iterations > 1
         rows.append(GroupRow(
-            scenario=key[0], scheduler=key[1], source=key[2], runs=len(rs), seeds=seeds,
+            scenario=key[0], assembly=labels[key[1]], assembly_hash=rs[0].assembly_hash,
+            scheduler=key[2], source=key[3], runs=len(rs), seeds=seeds,
             mean=m, std=sd, ci_low=lo, ci_high=hi, confidence=confidence, iqm=iqm, p95=p95,
             basis=basis, episodes=n_ep, iterations=iterations,
             steps_above_share=_mean_or_none(r.steps_above_share for r in rs) if stress else None,
             rests_mean=_mean_or_none(r.rests_mean for r in rs) if stress else None,
             run_means=means, notes=notes))
     return rows
+
+
+def _assembly_labels(records: Sequence[RunRecord]) -> dict[str, str]:
+    """assembly_key -> table label: the name, with the hash where two assemblies share a name
+    (and ``(no hash)`` for a name recorded without one)."""
+    by_name: dict[str, set[str]] = {}
+    for r in records:
+        by_name.setdefault(r.assembly, set()).add(r.assembly_key)
+    labels = {}
+    for r in records:
+        shared = len(by_name[r.assembly]) > 1
+        if r.assembly_hash is None:
+            labels[r.assembly_key] = r.assembly if r.assembly == UNKNOWN_ASSEMBLY or not shared \
+                else f"{r.assembly} (no hash)"
+        else:
+            labels[r.assembly_key] = f"{r.assembly} ({r.assembly_hash})" if shared else r.assembly
+    return labels
 
 
 # ---------------------------------------------------------------------------- outputs
@@ -322,31 +370,33 @@ def markdown_table(rows: Sequence[GroupRow]) -> str:
         return ""
     pct = f"{100 * rows[0].confidence:g}%"
     stress = any(r.iterations > 1 for r in rows)
-    cols = ["scenario", "scheduler", "source", "runs", f"mean [{pct} CI]", "IQM", "p95",
-            "basis"]
+    cols = ["scenario", "assembly", "scheduler", "source", "runs", f"mean [{pct} CI]", "IQM",
+            "p95", "basis"]
     if stress:
         cols += ["steps ≥ Λ*", "rests"]
     lines = ["| " + " | ".join(cols) + " |", "|" + "|".join("---" for _ in cols) + "|"]
     for r in rows:
         ci = f"{_f(r.mean)} [{_f(r.ci_low)}, {_f(r.ci_high)}]" if r.ci_low is not None \
             else f"{_f(r.mean)} (n=1, no CI)"
-        cells = [r.scenario, r.scheduler, r.source, str(r.runs), ci, _f(r.iqm), _f(r.p95),
-                 r.basis]
+        cells = [r.scenario, r.assembly, r.scheduler, r.source, str(r.runs), ci, _f(r.iqm),
+                 _f(r.p95), r.basis]
         if stress:
             cells += [f"{100 * r.steps_above_share:.1f}%" if r.steps_above_share is not None
                       else "—", _f(r.rests_mean, 2)]
         lines.append("| " + " | ".join(cells) + " |")
-    notes = [f"- {r.scenario}/{r.scheduler} ({r.source}): {n}" for r in rows for n in r.notes]
+    notes = [f"- {r.scenario}/{r.assembly}/{r.scheduler} ({r.source}): {n}"
+             for r in rows for n in r.notes]
     if notes:
         lines += ["", *notes]
     return "\n".join(lines)
 
 
-CSV_COLUMNS = ["scenario", "scheduler", "source", "runs", "seeds", "mean", "std", "ci_low",
-               "ci_high", "confidence", "iqm", "p95", "basis", "episodes", "iterations",
-               "steps_above_share", "rests_mean"]
-RUNS_COLUMNS = ["scenario", "scheduler", "source", "seed", "episodes", "mean", "p95",
-                "steps_above_share", "rests_mean", "per_episode", "path"]
+CSV_COLUMNS = ["scenario", "assembly", "assembly_hash", "scheduler", "source", "runs", "seeds",
+               "mean", "std", "ci_low", "ci_high", "confidence", "iqm", "p95", "basis",
+               "episodes", "iterations", "steps_above_share", "rests_mean"]
+RUNS_COLUMNS = ["scenario", "assembly", "assembly_hash", "scheduler", "source", "seed",
+                "episodes", "mean", "p95", "steps_above_share", "rests_mean", "per_episode",
+                "path"]
 
 
 def _cell(x) -> str:
@@ -363,17 +413,18 @@ def table_rows(rows: Sequence[GroupRow]) -> list[list[str]]:
 
 
 def comparison_figure(rows: Sequence[GroupRow], path: str | Path) -> Path:
-    """Per scenario (one panel each): scheduler means with their CI as error bars (none for a
-    single run) and each run's mean as a dot."""
+    """Per scenario and assembly (one panel each): scheduler means with their CI as error bars
+    (none for a single run) and each run's mean as a dot."""
     from matplotlib.figure import Figure
 
-    scenarios = list(dict.fromkeys(r.scenario for r in rows))
-    width = max(4.0, 0.9 * max(sum(r.scenario == s for r in rows) for s in scenarios) + 2.0)
-    fig = Figure(figsize=(width * len(scenarios), 4.2))
-    axes = fig.subplots(1, len(scenarios), squeeze=False)[0]
+    panels = list(dict.fromkeys((r.scenario, r.assembly) for r in rows))
+    width = max(4.0, 0.9 * max(sum((r.scenario, r.assembly) == p for r in rows)
+                               for p in panels) + 2.0)
+    fig = Figure(figsize=(width * len(panels), 4.2))
+    axes = fig.subplots(1, len(panels), squeeze=False)[0]
     pct = f"{100 * rows[0].confidence:g}%"
-    for ax, scen in zip(axes, scenarios, strict=True):
-        rs = [r for r in rows if r.scenario == scen]
+    for ax, (scen, asm) in zip(axes, panels, strict=True):
+        rs = [r for r in rows if (r.scenario, r.assembly) == (scen, asm)]
         x = np.arange(len(rs))
         for i, r in enumerate(rs):
             ax.scatter(np.full(len(r.run_means), i) + 0.12, r.run_means, s=10, color="grey",
@@ -384,7 +435,7 @@ def comparison_figure(rows: Sequence[GroupRow], path: str | Path) -> Path:
                   for r in rs]
         ax.set_xticks(x, labels, fontsize=8)
         ax.set_xlim(-0.6, len(rs) - 0.4)
-        ax.set_title(scen)
+        ax.set_title(f"{scen} ({asm})")
         ax.set_ylabel("mean total time per run [min]")
         ax.grid(axis="y", alpha=0.3)
     fig.suptitle(f"mean over runs with {pct} t-interval (dots: run means)", fontsize=10)
@@ -395,11 +446,12 @@ def write_outputs(rows: Sequence[GroupRow], records: Sequence[RunRecord], out: s
                   ) -> dict[str, Path]:
     """``compare.md``, ``compare.csv``, ``compare_runs.csv`` and ``compare.png`` into ``out``."""
     out = Path(out)
-    runs = [[r.scenario, r.scheduler, r.source, r.seed, r.episodes, repr(r.mean),
-             _cell(r.p95), _cell(r.steps_above_share), _cell(r.rests_mean),
-             int(r.total_times is not None), str(r.path)]
-            for r in sorted(records, key=lambda r: (*_sort_key(r.scenario, r.scheduler,
-                                                                r.source), str(r.path)))]
+    runs = [[r.scenario, r.assembly, _cell(r.assembly_hash), r.scheduler, r.source, r.seed,
+             r.episodes, repr(r.mean), _cell(r.p95), _cell(r.steps_above_share),
+             _cell(r.rests_mean), int(r.total_times is not None), str(r.path)]
+            for r in sorted(records, key=lambda r: (*_sort_key(r.scenario, r.assembly_key,
+                                                                r.scheduler, r.source),
+                                                     str(r.path)))]
     return {
         "markdown": files.write_text(out / "compare.md", markdown_table(rows) + "\n"),
         "csv": files.write_csv(out / "compare.csv", CSV_COLUMNS, table_rows(rows)),
@@ -430,8 +482,8 @@ def main(argv: Sequence[str] | None = None) -> int:
         return 2
     out = Path(args.out or f"outputs/compare/{datetime.now():%Y-%m-%d_%H-%M-%S}")
     n_files = len({r.path for r in records})
-    print(f"{n_files} result file(s), {len(rows)} scenario × scheduler group(s); total time "
-          "[min]\n")
+    print(f"{n_files} result file(s), {len(rows)} scenario × assembly × scheduler group(s); "
+          "total time [min]\n")
     print(markdown_table(rows))
     written = write_outputs(rows, records, out)
     print(f"\nwritten: {', '.join(str(p) for p in written.values())}")

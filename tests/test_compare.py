@@ -18,7 +18,7 @@ from hrc_torchrl.evaluate import evaluate
 SCHEDULERS = ("static", "dispatch", "random")
 EVAL_SEEDS = (10000, 10001)
 SMALL = ["scenario=high_variance", "episodes=30", "schedulers=[static,dispatch,random]",
-         "bootstrap.resamples=200", "dispatch.samples=2000", "output.gantt=[static]"]
+         "bootstrap.resamples=200", "scheduler.dispatch.samples=2000", "output.gantt=[static]"]
 
 
 @pytest.fixture(scope="module")
@@ -83,9 +83,9 @@ def test_cli_writes_table_csv_and_figure(eval_runs: list[Path], tmp_path: Path, 
     out = tmp_path / "cmp"
     assert cmp.main([str(d) for d in eval_runs] + ["--out", str(out)]) == 0
     printed = capsys.readouterr().out
-    assert "| high_variance | static | evaluate | 2 |" in printed
+    assert "| high_variance | folder | static | evaluate | 2 |" in printed
     md = (out / "compare.md").read_text()
-    assert md.startswith("| scenario | scheduler | source | runs | mean [95% CI] |")
+    assert md.startswith("| scenario | assembly | scheduler | source | runs | mean [95% CI] |")
     with open(out / "compare.csv", newline="") as f:
         table = {r["scheduler"]: r for r in csv.DictReader(f)}
     assert set(table) == set(SCHEDULERS)
@@ -95,7 +95,8 @@ def test_cli_writes_table_csv_and_figure(eval_runs: list[Path], tmp_path: Path, 
         assert float(table[s]["mean"]) == r.mean and float(table[s]["ci_low"]) == r.ci_low
         assert float(table[s]["iqm"]) == r.iqm and table[s]["basis"] == "episodes"
         assert table[s]["runs"] == "2" and table[s]["seeds"] == "e10000 e10001"
-        assert f"| high_variance | {s} | evaluate | 2 | {r.mean:.3f} [{r.ci_low:.3f}, " \
+        assert table[s]["assembly"] == "folder" and len(table[s]["assembly_hash"]) == 12
+        assert f"| high_variance | folder | {s} | evaluate | 2 | {r.mean:.3f} [{r.ci_low:.3f}, " \
                f"{r.ci_high:.3f}] | {r.iqm:.3f} | {r.p95:.3f} | episodes |" in md
     with open(out / "compare_runs.csv", newline="") as f:
         assert len(list(csv.DictReader(f))) == 2 * len(SCHEDULERS)

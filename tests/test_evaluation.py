@@ -146,22 +146,63 @@ def test_validate_errors() -> None:
     assert validate(_eval_cfg("schedulers=[static,static,random]")) == ["static", "random"]
     with pytest.raises(ConfigError, match=r"paired_with: expected a list of scheduler names"):
         validate(_eval_cfg("paired_with=[static,fifo]"))
+    # each scheduler's settings live in the scheduler group: errors name the full key
+    with pytest.raises(ConfigError, match=r"scheduler\.dispatch\.rule: expected one of \['replan', "
+                                          r"'greedy'\], got 'fifo'"):
+        validate(_eval_cfg("scheduler.dispatch.rule=fifo"))
+    with pytest.raises(ConfigError, match=r"scheduler\.dispatch\.expected_times"):
+        validate(_eval_cfg("scheduler.dispatch.expected_times=mean"))
+    with pytest.raises(ConfigError, match=r"scheduler\.static_saa\.samples"):
+        validate(_eval_cfg("scheduler.static_saa.samples=0"))
+    with pytest.raises(ConfigError, match=r"scheduler\.clairvoyant\.time_limit_s"):
+        validate(_eval_cfg("scheduler.clairvoyant.time_limit_s=-1"))
+    with pytest.raises(ConfigError, match=r"env\.obs_mode: expected one of"):
+        validate(_eval_cfg("env.obs_mode=full"))
+
+
+def test_scheduler_settings_group_keeps_the_defaults() -> None:
+    """conf/scheduler/<block>.yaml composed at scheduler.<block>, with the values the flat keys
+    had (static_saa.samples=2000, dispatch.rule=replan, ...)."""
+    from hrc_torchrl.schedulers.registry import SETTINGS_BLOCKS
+
+    cfg = _eval_cfg()
+    assert set(cfg.scheduler) == set(SETTINGS_BLOCKS)
+    for block in SETTINGS_BLOCKS:
+        assert (REPO / "conf" / "scheduler" / f"{block}.yaml").is_file(), block
+        assert block not in cfg, f"{block}: still a top-level key"
+    assert OmegaConf.to_container(cfg.scheduler) == {
+        "static_saa": {"samples": 2000, "seed": 20000, "max_candidates": 256},
+        "dispatch": {"rule": "replan", "expected_times": "model", "samples": 20000,
+                     "seed": 25000},
+        "rollout": {"samples": 64, "z": 2.0, "seed": 50000, "max_envs": 16384,
+                    "max_tries": 128},
+        "random": {"seed": 30000},
+        "clairvoyant": {"time_limit_s": 10.0}}
+    assert _eval_cfg("scheduler.dispatch.rule=greedy").scheduler.dispatch.rule == "greedy"
 
 
 def test_evaluate_cli_end_to_end(tmp_path: Path) -> None:
     env = {**os.environ, "OMP_NUM_THREADS": "1"}
     proc = subprocess.run(
         [sys.executable, "-m", "hrc_torchrl.evaluate", "scenario=high_variance", "episodes=60",
-         "static_saa.samples=300", "bootstrap.resamples=500", "paired_with=[static,dispatch]",
+         "scheduler.static_saa.samples=300", "bootstrap.resamples=500",
+         "paired_with=[static,dispatch]",
          f"hydra.run.dir={tmp_path}"],
         capture_output=True, text=True, cwd=REPO, timeout=300, env=env)
     assert proc.returncode == 0, proc.stderr[-3000:]
     assert "| scheduler | mean |" in proc.stdout and "| static |" in proc.stdout
+    # the header names scenario and assembly; logging goes to stdout only (no empty log file)
+    assert "high_variance on assembly folder (20 tasks, hash " in proc.stdout
+    assert not list(tmp_path.glob("*.log"))
     for name in ("results.json", "episodes.csv", "config.yaml", "boxplot_total_time.png",
                  "gantt_static.png", "gantt_dispatch.png", ".hydra/config.yaml"):
         assert (tmp_path / name).is_file(), name
     res = json.loads((tmp_path / "results.json").read_text())
     assert res["meta"]["episodes"] == 60 and res["meta"]["eval_seed"] == 10000
+    from hrc_torchrl.problem.assembly import load_assembly
+
+    assert res["meta"]["assembly"] == load_assembly("folder").identity
+    assert res["meta"]["checkpoint_files"] == [] and res["meta"]["rl_obs_mode"] is None
     assert set(res["stats"]) == {"static", "static_saa", "dispatch", "dispatch_greedy", "random",
                                  "clairvoyant"}
     assert res["meta"]["skipped"].keys() == {"static_rest", "rl"}
@@ -198,7 +239,7 @@ def test_evaluate_stress_with_policy(tmp_path: Path) -> None:
     policy = QValueActor(MLP(in_features=75, out_features=21, num_cells=[16]),
                          in_keys=["observation"], spec=Categorical(21),
                          action_mask_key="action_mask")
-    cfg = _eval_cfg("scenario=stress", "episodes=24", "static_saa.samples=200",
+    cfg = _eval_cfg("scenario=stress", "episodes=24", "scheduler.static_saa.samples=200",
                     "bootstrap.resamples=300", "output.gantt=[static_rest,rl]")
     lines: list[str] = []
     out = evaluate(cfg, tmp_path, policy=policy, policy_obs_mode="extended", log=lines.append)
@@ -222,36 +263,6 @@ def test_evaluate_stress_with_policy(tmp_path: Path) -> None:
     assert "iter_time_15" in header and "iter_stress_15" in header
 
 
-def test_checkpoint_loader_is_used_lazily(monkeypatch, tmp_path: Path) -> None:
-    import types
-
-    from hrc_torchrl.evaluate import _load_policy
-
-    ckpt = tmp_path / "policy.pt"
-    ckpt.write_bytes(b"")
-    fake = types.ModuleType("hrc_torchrl.learn.checkpoint")
-    calls = []
-
-    def load_policy(path, device):
-        calls.append((path, device))
-        return "module", OmegaConf.create({"env": {"obs_mode": "extended"},
-                                           "scenario": {"name": "high_variance"}})
-
-    fake.load_policy = load_policy
-    monkeypatch.setitem(sys.modules, "hrc_torchrl.learn.checkpoint", fake)
-    monkeypatch.setitem(sys.modules, "hrc_torchrl.learn", types.ModuleType("learners"))
-    policy, obs_mode = _load_policy(_eval_cfg(f"checkpoint={ckpt}"), log=lambda s: None)
-    assert (policy, obs_mode) == ("module", "extended")
-    assert calls == [(str(ckpt), "cpu")]
-
-    def broken(path, device):
-        raise ValueError("checkpoint is truncated")
-
-    fake.load_policy = broken
-    with pytest.raises(ConfigError, match="truncated"):
-        _load_policy(_eval_cfg(f"checkpoint={ckpt}"), log=lambda s: None)
-
-
 def test_checkpoint_cli_missing_file(tmp_path: Path) -> None:
     proc = subprocess.run(
         [sys.executable, "-m", "hrc_torchrl.evaluate", f"checkpoint={tmp_path}/missing.pt",
@@ -263,8 +274,9 @@ def test_checkpoint_cli_missing_file(tmp_path: Path) -> None:
 def test_dispatch_greedy_is_the_greedy_rule_beside_replanning(tmp_path: Path) -> None:
     """``dispatch_greedy`` is DispatchScheduler(rule="greedy") on the scenario's expected times,
     in the same table as ``dispatch``."""
+    from hrc_torchrl.config import problem_from_cfg
     from hrc_torchrl.evaluate import evaluate
-    from hrc_torchrl.evaluation.runner import run_scheduler, sample_folders, scenario_model
+    from hrc_torchrl.evaluation.runner import run_scheduler, sample_folders
     from hrc_torchrl.problem.operator_models import expected_durations
     from hrc_torchrl.schedulers import DispatchScheduler
 
@@ -273,11 +285,64 @@ def test_dispatch_greedy_is_the_greedy_rule_beside_replanning(tmp_path: Path) ->
     cfg = _eval_cfg("scenario=bimodal", "episodes=1000", "output.figures=false",
                     "output.print_table=false", "schedulers=[dispatch,dispatch_greedy]")
     stats = evaluate(cfg, tmp_path, log=lambda s: None)["stats"]
-    means = expected_durations(scenario_model(cfg), samples=int(cfg.dispatch.samples),
-                               seed=int(cfg.dispatch.seed))
-    times = sample_folders(cfg, 1000, int(cfg.eval_seed))
-    ref = run_scheduler(cfg, DispatchScheduler(rule="greedy", operator_means=means), times)
+    problem = problem_from_cfg(cfg)
+    means = expected_durations(problem.operator_model, samples=int(cfg.scheduler.dispatch.samples),
+                               seed=int(cfg.scheduler.dispatch.seed))
+    times = sample_folders(problem, 1000, int(cfg.eval_seed))
+    ref = run_scheduler(problem, DispatchScheduler(rule="greedy", operator_means=means), times)
     assert stats["dispatch_greedy"]["total_time"]["mean"] == pytest.approx(
         float(ref.total_time.mean()), abs=1e-9)
     assert stats["dispatch_greedy"]["rule"] == "greedy" and stats["dispatch"]["rule"] == "replan"
     assert stats["dispatch"]["total_time"]["mean"] != stats["dispatch_greedy"]["total_time"]["mean"]
+
+
+SIX_TASKS = """
+name: six
+tasks:
+  - {id: 1, agents: [operator], operator_mean: 0.5, operator_sd: 0.08}
+  - {id: 2, agents: [cobot], cobot_time: 0.4}
+  - {id: 3, agents: [cobot, operator], cobot_time: 0.6, operator_mean: 0.5, operator_sd: 0.1}
+  - {id: 4, agents: [cobot, operator], cobot_time: 0.3, operator_mean: 0.35, operator_sd: 0.05}
+  - {id: 5, agents: [operator], operator_mean: 0.4, operator_sd: 0.06}
+  - {id: 6, agents: [cobot], cobot_time: 0.7}
+"""
+
+
+def test_results_and_table_name_the_assembly_actually_used(tmp_path: Path) -> None:
+    from hrc_torchrl.evaluate import evaluate
+    from hrc_torchrl.problem.assembly import load_assembly
+
+    path = tmp_path / "six.yaml"
+    path.write_text(SIX_TASKS)
+    lines: list[str] = []
+    cfg = _eval_cfg(f"assembly={path}", "episodes=8", "logger=none", "output.figures=false",
+                    "schedulers=[static,dispatch]", "bootstrap.resamples=100")
+    res = evaluate(cfg, tmp_path / "run", log=lines.append)
+    ident = load_assembly(str(path)).identity
+    assert ident["num_tasks"] == 6 and ident["hash"] != load_assembly("folder").content_hash()
+    assert res["meta"]["assembly"] == ident
+    assert json.loads((tmp_path / "run" / "results.json").read_text())["meta"]["assembly"] == ident
+    header = next(line for line in lines if "folders, eval_seed" in line)
+    assert f"high_variance on assembly six (6 tasks, hash {ident['hash']})" in header
+
+
+def _cli(tmp_path: Path, *overrides: str) -> subprocess.CompletedProcess:
+    env = {**os.environ, "OMP_NUM_THREADS": "1", "HYDRA_FULL_ERROR": "0"}
+    return subprocess.run([sys.executable, "-m", "hrc_torchrl.evaluate", "logger=none",
+                           *overrides, f"hydra.run.dir={tmp_path}"],
+                          capture_output=True, text=True, cwd=REPO, timeout=120, env=env)
+
+
+@pytest.mark.parametrize("override, match", [
+    ("+scheduler.dispatch.rulez=greedy", "unknown key 'scheduler.dispatch.rulez'"),
+    ("+episode=3", "unknown key 'episode'"),
+    ("episodes=0", "episodes: expected an integer"),
+    ("scheduler.dispatch.rule=fifo", "scheduler.dispatch.rule"),
+])
+def test_refused_cli_runs_leave_nothing_behind(tmp_path: Path, override: str, match: str) -> None:
+    run = tmp_path / "run"
+    proc = _cli(run, override)
+    assert proc.returncode == 2, proc.stderr[-2000:]
+    err = proc.stderr.strip().splitlines()
+    assert len(err) == 1 and err[0].startswith("error: ") and match in err[0], proc.stderr
+    assert not run.exists(), sorted(p.name for p in run.rglob("*"))

@@ -1,7 +1,8 @@
 """Running schedulers on common random numbers (docs/model.md §6).
 
+Every function takes the typed :class:`~hrc_torchrl.problem.problem.Problem` (never a config).
 The evaluation folders are sampled once (:func:`sample_folders`: ``[E, I, T]`` operator times
-from the scenario's model with a ``torch.Generator`` seeded by the evaluation seed). Every
+from the problem's operator model with a ``torch.Generator`` seeded by the evaluation seed). Every
 scheduler then gets its own env (``allow_idle`` for open-loop lists, the ``obs_mode`` a learned
 policy was trained on) with ``num_envs = E`` whose operator model replays those times
 (:class:`~hrc_torchrl.problem.operator_models.OperatorTimeBank`), is reset once and runs every episode to termination
@@ -14,30 +15,26 @@ final ``td["episode"]`` holds every episode's statistics.
 
 from __future__ import annotations
 
+import dataclasses
 import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
 
 import numpy as np
 import torch
-from omegaconf import DictConfig, OmegaConf
 from tensordict import TensorDictBase
 from torchrl.envs.utils import ExplorationType, set_exploration_type
 
-from hrc_torchrl.config import assembly_from_cfg, make_env_from_cfg
-from hrc_torchrl.problem.assembly import Assembly
-from hrc_torchrl.problem.operator_models import (
-    OperatorTimeBank,
-    OperatorTimeModel,
-    make_operator_model,
-)
+from hrc_torchrl.problem.operator_models import OperatorTimeBank, expected_durations
 from hrc_torchrl.problem.operator_models import sample_folders as draw_folders
+from hrc_torchrl.problem.problem import Problem
 from hrc_torchrl.schedulers import Clairvoyant, Scheduler
+from hrc_torchrl.sim import HRCSchedulingEnv
 
 
 @dataclass
 class EpisodeResults:
-    """Per-folder results of one scheduler (numpy, minutes); ``optimal`` only for clairvoyant."""
+    """Per-folder results of one scheduler (numpy, minutes); ``optimal`` only for a bound."""
 
     name: str
     total_time: np.ndarray  # [E]
@@ -47,7 +44,7 @@ class EpisodeResults:
     num_steps: np.ndarray | None = None  # [E]
     steps_above_threshold: np.ndarray | None = None  # [E]
     returns: np.ndarray | None = None  # [E], sum of the env's rewards
-    optimal: np.ndarray | None = None  # [E] bool (clairvoyant)
+    optimal: np.ndarray | None = None  # [E] bool (bound)
     op_times: torch.Tensor | None = None  # [E, I, T] the env's times after the reset (CRN check)
     wall_s: float = 0.0
     info: dict = field(default_factory=dict)
@@ -57,45 +54,45 @@ class EpisodeResults:
         return self.returns is not None
 
 
-def scenario_model(cfg: DictConfig, assembly: Assembly | None = None) -> OperatorTimeModel:
-    assembly = assembly or assembly_from_cfg(cfg)
-    return make_operator_model(assembly, OmegaConf.to_container(cfg.scenario.operator_model,
-                                                                resolve=True))
+def sample_folders(problem: Problem, episodes: int, seed: int) -> torch.Tensor:
+    """Operator times ``[E, I, T]`` float32 (minutes, on the CPU) for the evaluation, from the
+    problem's operator model (``I = problem.iterations``)."""
+    return draw_folders(problem.operator_model, episodes, problem.iterations, seed).cpu()
 
 
-def sample_folders(cfg: DictConfig, episodes: int, seed: int) -> torch.Tensor:
-    """Operator times ``[E, I, T]`` float32 for the evaluation, from the scenario's model."""
-    return draw_folders(scenario_model(cfg), episodes, int(cfg.scenario.get("iterations", 1)),
-                        seed).cpu()
+def with_obs_mode(problem: Problem, obs_mode: str | None) -> Problem:
+    """``problem`` with observation layout ``obs_mode`` (None: unchanged); the makespan estimate's
+    expected means are added when the new layout needs them (``planning``)."""
+    if obs_mode is None or obs_mode == problem.obs_mode:
+        return problem
+    means = problem.expected_means
+    if means is None and obs_mode == "planning":
+        means = tuple(expected_durations(problem.operator_model))
+    return dataclasses.replace(problem, obs_mode=obs_mode, expected_means=means)
 
 
-def _env_cfg(cfg: DictConfig, obs_mode: str | None) -> DictConfig:
-    if obs_mode is None or obs_mode == cfg.env.get("obs_mode", "paper"):
-        return cfg
-    cfg = cfg.copy()
-    OmegaConf.set_struct(cfg, False)
-    cfg.env.obs_mode = obs_mode
-    return cfg
+def make_eval_env(problem: Problem, scheduler, times: torch.Tensor, *,
+                  log_schedule: bool = False, device: str = "cpu") -> HRCSchedulingEnv:
+    """The env for ``scheduler`` replaying ``times [E, I, T]`` (num_envs = E): built with
+    ``allow_idle`` when the scheduler needs it and with the observation layout it requires
+    (``scheduler.obs_mode``; None: the problem's)."""
+    p = with_obs_mode(problem, scheduler.obs_mode)
+    bank = OperatorTimeBank(p.assembly, times, device=device)
+    means = list(p.expected_means) if p.expected_means is not None else None
+    return HRCSchedulingEnv(
+        p.assembly, bank, num_envs=int(times.shape[0]), iterations=p.iterations,
+        stress=p.stress, reward=p.reward, obs_mode=p.obs_mode, allow_idle=scheduler.needs_idle,
+        log_schedule=log_schedule, device=device, seed=0, expected_means=means)
 
 
-def make_eval_env(cfg: DictConfig, scheduler, times: torch.Tensor, *, log_schedule: bool = False,
-                  device: str = "cpu"):
-    """The env for ``scheduler`` replaying ``times [E, I, T]`` (num_envs = E)."""
-    assembly = assembly_from_cfg(cfg)
-    bank = OperatorTimeBank(assembly, times, device=device)
-    return make_env_from_cfg(_env_cfg(cfg, scheduler.obs_mode), num_envs=int(times.shape[0]),
-                             seed=0, device=device, operator_model=bank,
-                             allow_idle=scheduler.needs_idle, log_schedule=log_schedule)
-
-
-def run_scheduler(cfg: DictConfig, scheduler: Scheduler, times: torch.Tensor, *,
+def run_scheduler(problem: Problem, scheduler: Scheduler, times: torch.Tensor, *,
                   device: str = "cpu", max_envs: int | None = None,
                   check_actions: bool = False) -> EpisodeResults:
     """Run ``scheduler`` on every folder of ``times [E, I, T]`` (in chunks of ``max_envs``)."""
     t0 = time.perf_counter()
     E = int(times.shape[0])
     chunk = E if not max_envs else max(1, int(max_envs))
-    parts = [_run_chunk(cfg, scheduler, times[lo:lo + chunk], device, check_actions)
+    parts = [_run_chunk(problem, scheduler, times[lo:lo + chunk], device, check_actions)
              for lo in range(0, E, chunk)]
     cat = {k: np.concatenate([p[k] for p in parts]) for k in parts[0] if k != "op_times"}
     op = torch.cat([p["op_times"] for p in parts])
@@ -103,8 +100,8 @@ def run_scheduler(cfg: DictConfig, scheduler: Scheduler, times: torch.Tensor, *,
                           **cat)
 
 
-def _run_chunk(cfg, scheduler, times, device, check_actions) -> dict:
-    env = make_eval_env(cfg, scheduler, times, device=device)
+def _run_chunk(problem, scheduler, times, device, check_actions) -> dict:
+    env = make_eval_env(problem, scheduler, times, device=device)
     td = env.reset()
     op_times = env.op_times.clone().cpu()
     scheduler.reset(env)
@@ -132,19 +129,20 @@ def _run_chunk(cfg, scheduler, times, device, check_actions) -> dict:
     return out
 
 
-def run_clairvoyant(cfg: DictConfig, clairvoyant: Clairvoyant, times: torch.Tensor
-                    ) -> EpisodeResults:
+def run_bound(problem: Problem, bound: Clairvoyant, times: torch.Tensor) -> EpisodeResults:
+    """A bound (kind ``"bound"`` in the registry): ``bound.solve(assembly, times)`` per folder,
+    no env; ``optimal [E]`` is False where the solver stopped at its time limit."""
     t0 = time.perf_counter()
-    makespans, optimal = clairvoyant.solve(assembly_from_cfg(cfg), times)
-    return EpisodeResults(name=clairvoyant.name, total_time=makespans, optimal=optimal,
+    makespans, optimal = bound.solve(problem.assembly, times)
+    return EpisodeResults(name=bound.name, total_time=makespans, optimal=optimal,
                           wall_s=time.perf_counter() - t0)
 
 
-def run_gantt(cfg: DictConfig, scheduler: Scheduler, times: torch.Tensor, episode: int = 0,
+def run_gantt(problem: Problem, scheduler: Scheduler, times: torch.Tensor, episode: int = 0,
               device: str = "cpu") -> tuple[list[dict], float]:
     """The logged schedule (``env.schedule(0)``) of ``scheduler`` on folder ``episode``, and that
     episode's total time."""
-    env = make_eval_env(cfg, scheduler, times[episode:episode + 1], log_schedule=True,
+    env = make_eval_env(problem, scheduler, times[episode:episode + 1], log_schedule=True,
                         device=device)
     td = env.reset()
     scheduler.reset(env)
@@ -152,23 +150,6 @@ def run_gantt(cfg: DictConfig, scheduler: Scheduler, times: torch.Tensor, episod
         td.set("action", scheduler.act(td))
         td = env.step(td)["next"]
     return env.schedule(0), float(td["episode", "total_time"][0])
-
-
-def applicable(name: str, cfg: DictConfig, has_policy: bool) -> tuple[bool, str]:
-    """Whether scheduler ``name`` applies to the configured scenario, with the reason if not."""
-    iterations = int(cfg.scenario.get("iterations", 1))
-    stress = cfg.scenario.get("stress", {}) or {}
-    rest = bool(stress.get("enabled", False)) and bool(stress.get("allow_rest", True)) and int(
-        stress.get("max_consecutive_rests", 10)) > 0
-    if name == "clairvoyant" and iterations != 1:
-        return False, "clairvoyant is defined for setup 1 (one folder per episode) only"
-    if name == "rollout" and iterations != 1:
-        return False, "rollout simulates one folder per episode (setup 1) only"
-    if name == "static_rest" and not rest:
-        return False, "static_rest needs the stress setup (rest enabled)"
-    if name == "rl" and not has_policy:
-        return False, "no checkpoint given"
-    return True, ""
 
 
 def run_to_termination(env,

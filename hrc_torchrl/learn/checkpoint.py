@@ -15,6 +15,7 @@ several (a seed ensemble).
 
 from __future__ import annotations
 
+import re
 from pathlib import Path
 from typing import Any
 
@@ -22,7 +23,8 @@ import numpy as np
 import torch
 from omegaconf import DictConfig, ListConfig, OmegaConf
 
-from hrc_torchrl.errors import ConfigError
+from hrc_torchrl.errors import AssemblyError, ConfigError
+from hrc_torchrl.problem.assembly import Assembly
 
 FORMAT = "hrc_torchrl/ddqn-v1"
 REQUIRED_KEYS = ("format", "obs_dim", "num_actions", "obs_mode", "config", "actor", "loss",
@@ -72,10 +74,8 @@ def read_checkpoint(path: str | Path, map_location: str | torch.device = "cpu",
         with torch.serialization.safe_globals(_SAFE_GLOBALS):
             ckpt = torch.load(p, map_location=map_location, weights_only=True)
     except Exception as exc:  # truncated, not a torch file, foreign pickled objects, ...
-        first = str(exc).strip().splitlines()[-1] if str(exc).strip() else ""
-        raise CheckpointError(f"checkpoint {str(p)!r} is unreadable ({type(exc).__name__}: "
-                              f"{first[:300]}); is it truncated or not a hrc_torchrl "
-                              "checkpoint?") from None
+        raise CheckpointError(f"checkpoint {str(p)!r} is unreadable ({_load_problem(exc)}); is "
+                              "it truncated or not a hrc_torchrl checkpoint?") from None
     if not isinstance(ckpt, dict) or ckpt.get("format") != FORMAT:
         raise CheckpointError(f"checkpoint {str(p)!r} is not a {FORMAT} checkpoint")
     missing = [k for k in REQUIRED_KEYS if k not in ckpt]
@@ -84,6 +84,53 @@ def read_checkpoint(path: str | Path, map_location: str | torch.device = "cpu",
     _check_structure(ckpt, str(p))
     ckpt["path"] = str(p)
     return ckpt
+
+
+def _load_problem(exc: Exception) -> str:
+    """What ``torch.load`` found wrong, in a few words: its type and the first sentence of its
+    message, without torch's documentation links and advice."""
+    if isinstance(exc, EOFError):
+        return "EOFError: the file is empty or ends early"
+    text = re.sub(r"\s*\(?https?://\S+", "", str(exc)).strip()
+    lines = [ln.strip() for ln in text.splitlines() if ln.strip()]
+    first = re.split(r"(?<=[.:;])\s", lines[0], maxsplit=1)[0].rstrip(".:;") if lines else ""
+    return f"{type(exc).__name__}: {first[:160]}" if first else type(exc).__name__
+
+
+# ---- what a checkpoint was trained on -----------------------------------------------------------
+def checkpoint_assembly(ckpt: dict[str, Any]) -> Assembly | None:
+    """The assembly the checkpoint was trained on: its ``assembly`` entry (``Assembly.to_dict()``,
+    written by training), else what its saved config names (``assembly``: a name, path or
+    mapping; older configs: ``env.assembly_file``); None when that can no longer be read."""
+    from hrc_torchrl.config import assembly_from_cfg
+    from hrc_torchrl.problem.assembly import load_assembly
+
+    data = ckpt.get("assembly")
+    try:
+        if isinstance(data, dict):
+            return Assembly.from_dict(data, source=f"checkpoint {ckpt.get('path')!r} assembly")
+        cfg = config_of(ckpt)
+        old_file = OmegaConf.select(cfg, "env.assembly_file", default=None)
+        if isinstance(old_file, str) and old_file:
+            return load_assembly(old_file)
+        return assembly_from_cfg(cfg)
+    except (AssemblyError, ConfigError, ValueError, TypeError):
+        return None
+
+
+def checkpoint_identity(ckpt: dict[str, Any]) -> dict[str, Any]:
+    """``{"assembly": identity or None, "scenario": name or None, "obs_mode": str}`` of a
+    checkpoint: its own entries where training wrote them (``assembly_identity``,
+    ``scenario``), else read from its saved config. ``identity`` is
+    :attr:`~hrc_torchrl.problem.assembly.Assembly.identity` (name, content hash, num_tasks)."""
+    ident = ckpt.get("assembly_identity")
+    if not isinstance(ident, dict) or "hash" not in ident:
+        asm = checkpoint_assembly(ckpt)
+        ident = asm.identity if asm is not None else None
+    scenario = ckpt.get("scenario")
+    if not isinstance(scenario, str):
+        scenario = OmegaConf.select(config_of(ckpt), "scenario.name", default=None)
+    return {"assembly": ident, "scenario": scenario, "obs_mode": ckpt["obs_mode"]}
 
 
 def _check_structure(ckpt: dict[str, Any], where: str) -> None:
@@ -126,6 +173,10 @@ def check_compatible(ckpt: dict[str, Any], obs_dim: int, num_actions: int) -> No
             "inconsistent or was not written by hrc_torchrl")
 
 
+#: which file of a run directory is the policy: the validation-selected one first
+POLICY_PREFER = ("best.pt", "final.pt", "last.pt")
+
+
 def load_policy(path: str | Path, device: str | torch.device = "cpu"):
     """The greedy actor of a trained checkpoint, and its resolved training config.
 
@@ -143,9 +194,16 @@ def _load_actor(path: str | Path, device: str | torch.device):
     from hrc_torchrl.config import make_env_from_cfg
     from hrc_torchrl.learn.dqn import make_qvalue_actor
 
-    ckpt = read_checkpoint(path, map_location=device, prefer=("best.pt", "final.pt", "last.pt"))
+    ckpt = read_checkpoint(path, map_location=device, prefer=POLICY_PREFER)
     cfg = OmegaConf.create(ckpt["config"])
-    probe = make_env_from_cfg(cfg, num_envs=1, seed=0, device=str(device))
+    asm = checkpoint_assembly(ckpt)
+    if asm is None:
+        raise CheckpointError(f"checkpoint {ckpt['path']!r}: the assembly it was trained on "
+                              f"({OmegaConf.select(cfg, 'assembly')!r}) cannot be read")
+    probe_cfg = cfg.copy()  # the network's env: the checkpoint's own assembly and obs_mode
+    OmegaConf.set_struct(probe_cfg, False)
+    probe_cfg.assembly = asm.to_dict()
+    probe = make_env_from_cfg(probe_cfg, num_envs=1, seed=0, device=str(device))
     check_compatible(ckpt, probe.obs_dim, probe.A)
     actor = make_qvalue_actor(probe.obs_dim, probe.action_spec_unbatched, cfg.network, device,
                               env=probe)

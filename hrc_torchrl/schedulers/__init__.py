@@ -6,7 +6,8 @@
 - :mod:`.lookahead` -- ``rollout``: ``dispatch`` with a one-step Monte Carlo look-ahead;
 - :mod:`.random_valid` -- ``random``; :mod:`.policy` -- ``rl`` (any TorchRL policy module);
 - :mod:`.bounds` -- ``clairvoyant``: not a policy, the per-folder optimum with the times known;
-- :mod:`.solver` -- CP-SAT / enumeration schedules of an assembly.
+- :mod:`.solver` -- CP-SAT / enumeration schedules of an assembly;
+- :mod:`.registry` -- the one list of them: name -> builder, applicability, idling, kind.
 """
 
 from hrc_torchrl.schedulers.base import Scheduler
@@ -14,6 +15,7 @@ from hrc_torchrl.schedulers.bounds import Clairvoyant
 from hrc_torchrl.schedulers.dispatch import DispatchScheduler
 from hrc_torchrl.schedulers.policy import PolicyScheduler
 from hrc_torchrl.schedulers.random_valid import RandomScheduler
+from hrc_torchrl.schedulers.registry import REGISTRY, SCHEDULER_NAMES, SchedulerSpec
 from hrc_torchrl.schedulers.solver import nominal_schedule
 from hrc_torchrl.schedulers.static import (
     ListScheduler,
@@ -23,9 +25,6 @@ from hrc_torchrl.schedulers.static import (
     static_scheduler,
 )
 
-SCHEDULER_NAMES = ("static", "static_rest", "static_saa", "dispatch", "dispatch_greedy", "rollout",
-                   "random", "clairvoyant", "rl")
-
-__all__ = ["SCHEDULER_NAMES", "Clairvoyant", "DispatchScheduler", "ListScheduler", "PolicyScheduler",
-           "RandomScheduler", "SAAResult", "Scheduler", "nominal_schedule", "saa_allocation",
-           "static_saa_scheduler", "static_scheduler"]
+__all__ = ["REGISTRY", "SCHEDULER_NAMES", "Clairvoyant", "DispatchScheduler", "ListScheduler",
+           "PolicyScheduler", "RandomScheduler", "SAAResult", "Scheduler", "SchedulerSpec",
+           "nominal_schedule", "saa_allocation", "static_saa_scheduler", "static_scheduler"]

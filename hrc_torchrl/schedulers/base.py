@@ -1,6 +1,6 @@
 """The scheduler interface shared by every online and open-loop scheduler.
 
-Schedulers compared in evaluation (SPEC §6), behind one batched interface.
+Schedulers compared in evaluation (docs/model.md §6), behind one batched interface.
 
 A scheduler is an object with
 
@@ -39,7 +39,7 @@ class Scheduler:
 
     # helpers shared by the stress-aware schedulers
     def _rest_now(self, td: TensorDictBase) -> torch.Tensor:
-        """[N] bool: at an iteration boundary, rest is valid, and Λ ≥ Λ* (SPEC §6 static_rest)."""
+        """[N] bool: at an iteration boundary, rest is valid, and Λ ≥ Λ* (docs/model.md §6 static_rest)."""
         env = self.env
         if not env.stress_cfg.rest_enabled:
             return torch.zeros(td.batch_size, dtype=torch.bool, device=td.device)

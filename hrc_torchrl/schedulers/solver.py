@@ -325,12 +325,15 @@ def nominal_schedule(assembly: Assembly, **kw: object) -> Schedule:
 
 
 # ---- clairvoyant batch ------------------------------------------------------------------------
-def _subset_sums(x: np.ndarray) -> np.ndarray:
+def subset_sums(x: np.ndarray) -> np.ndarray:
     """``[..., k] -> [..., 2^k]``: entry m is the sum of ``x[..., j]`` over the set bits j of m."""
     out = np.zeros(x.shape[:-1] + (1,), dtype=np.float64)
     for j in range(x.shape[-1]):
         out = np.concatenate([out, out + x[..., j:j + 1]], axis=-1)
     return out
+
+
+_subset_sums = subset_sums  # the former private name, still imported by schedulers.static
 
 
 def _enumerate_makespans(assembly: Assembly, operator_times: np.ndarray) -> np.ndarray:
@@ -345,12 +348,12 @@ def _enumerate_makespans(assembly: Assembly, operator_times: np.ndarray) -> np.n
     op_only = operator_times[:, op_only_idx].sum(axis=1)
     # Index m = set of common tasks given to the operator; its complement (2^k - 1 - m) is the
     # reversed position, so the cobot's load is the reversed subset-sum table.
-    cobot_load = cobot_only + _subset_sums(cob[common])[::-1]
+    cobot_load = cobot_only + subset_sums(cob[common])[::-1]
     out = np.empty(operator_times.shape[0], dtype=np.float64)
     rows = max(1, _ENUM_CHUNK_ELEMS >> k)
     for lo in range(0, operator_times.shape[0], rows):
         chunk = operator_times[lo:lo + rows]
-        op_load = op_only[lo:lo + rows, None] + _subset_sums(chunk[:, common])
+        op_load = op_only[lo:lo + rows, None] + subset_sums(chunk[:, common])
         out[lo:lo + rows] = np.maximum(cobot_load, op_load).min(axis=1)
     return out
 

@@ -1,0 +1,2 @@
+# random: uniform over the valid actions
+seed: 30000
