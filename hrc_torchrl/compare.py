@@ -292,8 +292,8 @@ def _sort_key(scenario: str, assembly: str, scheduler: str, source: str) -> tupl
     def rank(x, order):
         return (order.index(x), "") if x in order else (len(order), x)
 
-    return (*rank(scenario, _SCENARIO_ORDER), assembly.startswith("?" + UNKNOWN_ASSEMBLY),
-            assembly, *rank(scheduler, SCHEDULER_NAMES), source)
+    return (*rank(scenario, _SCENARIO_ORDER), assembly == UNKNOWN_ASSEMBLY, assembly,
+            *rank(scheduler, SCHEDULER_NAMES), source)
 
 
 def _mean_or_none(xs: Iterable[float | None]) -> float | None:
@@ -311,7 +311,7 @@ def compare(records: Sequence[RunRecord], confidence: float = 0.95) -> list[Grou
         groups.setdefault((r.scenario, r.assembly_key, r.scheduler, r.source), []).append(r)
     labels = _assembly_labels(records)
     rows = []
-    for key in sorted(groups, key=lambda k: _sort_key(*k)):
+    for key in sorted(groups, key=lambda k: _sort_key(k[0], labels[k[1]], k[2], k[3])):
         rs = groups[key]
         means = [r.mean for r in rs]
         m, sd, lo, hi = t_interval(means, confidence)
@@ -449,9 +449,9 @@ def write_outputs(rows: Sequence[GroupRow], records: Sequence[RunRecord], out: s
     runs = [[r.scenario, r.assembly, _cell(r.assembly_hash), r.scheduler, r.source, r.seed,
              r.episodes, repr(r.mean), _cell(r.p95), _cell(r.steps_above_share),
              _cell(r.rests_mean), int(r.total_times is not None), str(r.path)]
-            for r in sorted(records, key=lambda r: (*_sort_key(r.scenario, r.assembly_key,
+            for r in sorted(records, key=lambda r: (*_sort_key(r.scenario, r.assembly,
                                                                 r.scheduler, r.source),
-                                                     str(r.path)))]
+                                                     r.assembly_key, str(r.path)))]
     return {
         "markdown": files.write_text(out / "compare.md", markdown_table(rows) + "\n"),
         "csv": files.write_csv(out / "compare.csv", CSV_COLUMNS, table_rows(rows)),

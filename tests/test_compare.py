@@ -45,6 +45,7 @@ def _episodes(run_dir: Path, scheduler: str) -> list[float]:
 
 
 def _by_key(rows) -> dict:
+    assert len({(r.scenario, r.scheduler, r.source) for r in rows}) == len(rows)  # one assembly
     return {(r.scenario, r.scheduler, r.source): r for r in rows}
 
 
@@ -113,13 +114,70 @@ def test_single_run_has_no_interval(eval_runs: list[Path]) -> None:
     assert "(n=1, no CI)" in cmp.markdown_table(rows)
 
 
-def _fake_training_run(d: Path, seed: int, mean: float, scenario: str = "high_variance") -> Path:
+def _fake_training_run(d: Path, seed: int, mean: float, scenario: str = "high_variance",
+                       assembly: dict | None = None) -> Path:
     d.mkdir(parents=True)
-    (d / "eval_summary.json").write_text(json.dumps({
+    summary = {
         "scenario": scenario, "seed": seed, "episodes_evaluated": 16, "eval_seed": 1000003,
         "eval_total_time_mean": mean, "eval_total_time_p95": mean + 0.5,
-        "eval_steps_above_share": 0.25, "eval_rests_mean": 3.0}))
+        "eval_steps_above_share": 0.25, "eval_rests_mean": 3.0}
+    if assembly is not None:
+        summary["assembly"] = assembly
+    (d / "eval_summary.json").write_text(json.dumps(summary))
     return d
+
+
+def _copy_run(src: Path, dst: Path, assembly) -> Path:
+    """A copy of an evaluation run whose results.json records ``assembly`` (``...``: none)."""
+    dst.mkdir(parents=True)
+    res = json.loads((src / "results.json").read_text())
+    if assembly is ...:
+        del res["meta"]["assembly"]
+    else:
+        res["meta"]["assembly"] = assembly
+    (dst / "results.json").write_text(json.dumps(res))
+    (dst / "episodes.csv").write_bytes((src / "episodes.csv").read_bytes())
+    return dst
+
+
+SIX = {"name": "six", "hash": "0123456789ab", "num_tasks": 6}
+
+
+def test_runs_of_different_assemblies_are_never_pooled(eval_runs: list[Path],
+                                                       tmp_path: Path) -> None:
+    folder = json.loads((eval_runs[0] / "results.json").read_text())["meta"]["assembly"]
+    assert folder["name"] == "folder" and len(folder["hash"]) == 12
+    _copy_run(eval_runs[0], tmp_path / "six", SIX)
+    _copy_run(eval_runs[0], tmp_path / "old", ...)  # written before runs recorded the assembly
+    _fake_training_run(tmp_path / "train_six", 0, 5.0, assembly=SIX)
+    _fake_training_run(tmp_path / "train_old", 1, 9.0)
+    records = cmp.load_records([eval_runs[0], eval_runs[1], tmp_path])
+    rows = {(r.scenario, r.assembly, r.scheduler, r.source): r for r in cmp.compare(records)}
+    for s in SCHEDULERS:
+        assert rows[("high_variance", "folder", s, "evaluate")].runs == 2  # the two real runs
+        assert rows[("high_variance", "six", s, "evaluate")].runs == 1
+        assert rows[("high_variance", "unknown", s, "evaluate")].runs == 1
+        assert rows[("high_variance", "six", s, "evaluate")].assembly_hash == SIX["hash"]
+        assert rows[("high_variance", "unknown", s, "evaluate")].assembly_hash is None
+    assert rows[("high_variance", "six", "rl", "train")].mean == 5.0  # read from eval_summary.json
+    assert rows[("high_variance", "unknown", "rl", "train")].mean == 9.0
+    md = cmp.markdown_table(list(rows.values()))
+    assert "| high_variance | six | static | evaluate | 1 |" in md
+    assert "| high_variance | folder | static | evaluate | 2 |" in md
+    # the known assemblies come first, the unrecorded one last
+    order = [r.assembly for r in cmp.compare(records) if r.scheduler == "static"]
+    assert order == ["folder", "six", "unknown"]
+
+
+def test_assemblies_sharing_a_name_are_told_apart_by_hash(eval_runs: list[Path],
+                                                          tmp_path: Path) -> None:
+    other = {"name": "folder", "hash": "ffffffffffff", "num_tasks": 20}
+    _copy_run(eval_runs[0], tmp_path / "edited", other)
+    rows = cmp.compare(cmp.load_records([eval_runs[0], tmp_path / "edited"]))
+    labels = {r.assembly for r in rows}
+    real = json.loads((eval_runs[0] / "results.json").read_text())["meta"]["assembly"]["hash"]
+    assert labels == {f"folder ({real})", "folder (ffffffffffff)"}
+    assert all(r.runs == 1 for r in rows)
 
 
 def test_training_summaries_are_rl_from_training(tmp_path: Path, eval_runs: list[Path]) -> None:
@@ -197,7 +255,8 @@ def test_evaluation_logger_config_is_validated() -> None:
 
     with pytest.raises(ConfigError, match="logger.backend: expected one of"):
         validate(compose_config(["logger.backend=tensorboard"], config_name="evaluate"))
-    with pytest.raises(ConfigError, match="logger.mode: expected offline, online or disabled"):
+    with pytest.raises(ConfigError, match=r"logger.mode: expected one of \[.offline., .online., "
+                                          r".disabled.\], got .shared."):
         validate(compose_config(["logger.mode=shared"], config_name="evaluate"))
     cfg = compose_config(["scenario=stress"], config_name="evaluate")
     assert (cfg.logger.backend, cfg.logger.mode, cfg.logger.job_type) == ("wandb", "offline", "eval")

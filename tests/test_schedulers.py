@@ -332,7 +332,7 @@ def test_registry_is_the_one_list() -> None:
     assert [n for n, s in registry.REGISTRY.items() if s.kind == "bound"] == ["clairvoyant"]
     assert {s.kind for s in registry.REGISTRY.values()} == {"policy", "bound"}
     # compare orders its rows by the registry
-    key = [compare._sort_key("high_variance", "h", n, "evaluate") for n in registry.SCHEDULER_NAMES]
+    key = [compare._sort_key("high_variance", "folder", n, "evaluate") for n in registry.SCHEDULER_NAMES]
     assert key == sorted(key)
     # every default of conf/evaluate.yaml is registered
     cfg = compose_config([], config_name="evaluate")
