@@ -131,3 +131,84 @@ def test_checkpoint_list_errors(runs, tmp_path) -> None:
         validate(cfg(f"[{runs['s0']},/nonexistent/b.pt]"))
     with pytest.raises(ConfigError, match=r"reward\.kind"):
         _load_policy(cfg(f"[{runs['s0']},{runs['other_reward']}]"), log=lambda s: None)
+
+
+# ---- a checkpoint carries what it was trained on ------------------------------------------------
+REPO = Path(__file__).resolve().parents[1]
+SIX_TASKS = """
+name: six
+tasks:
+  - {id: 1, agents: [operator], operator_mean: 0.5, operator_sd: 0.08}
+  - {id: 2, agents: [cobot], cobot_time: 0.4}
+  - {id: 3, agents: [cobot, operator], cobot_time: 0.6, operator_mean: 0.5, operator_sd: 0.1}
+  - {id: 4, agents: [cobot, operator], cobot_time: 0.3, operator_mean: 0.35, operator_sd: 0.05}
+  - {id: 5, agents: [operator], operator_mean: 0.4, operator_sd: 0.06}
+  - {id: 6, agents: [cobot], cobot_time: 0.7}
+"""
+
+
+def _cli(run_dir: Path, *overrides: str):
+    import os
+    import subprocess
+    import sys
+
+    env = {**os.environ, "OMP_NUM_THREADS": "1", "HYDRA_FULL_ERROR": "0"}
+    return subprocess.run([sys.executable, "-m", "hrc_torchrl.evaluate", "logger=none",
+                           "episodes=4", *overrides, f"hydra.run.dir={run_dir}"],
+                          capture_output=True, text=True, cwd=REPO, timeout=180, env=env)
+
+
+def _refused(proc, run_dir: Path) -> str:
+    assert proc.returncode == 2, proc.stderr[-2000:]
+    lines = proc.stderr.strip().splitlines()
+    assert len(lines) == 1 and lines[0].startswith("error: "), proc.stderr[-2000:]
+    assert not run_dir.exists(), sorted(p.name for p in run_dir.rglob("*"))  # nothing written
+    return lines[0]
+
+
+def test_checkpoint_of_another_assembly_or_obs_mode_is_refused_at_start_up(runs, tmp_path):
+    six = tmp_path / "six.yaml"
+    six.write_text(SIX_TASKS)
+    from hrc_torchrl.problem.assembly import load_assembly
+
+    folder, other = load_assembly("folder").identity, load_assembly(str(six)).identity
+    # the run's checkpoints predate the assembly entries: the assembly comes from its config
+    line = _refused(_cli(tmp_path / "a", f"checkpoint={runs['s0']}", f"assembly={six}"),
+                    tmp_path / "a")
+    assert f"trained on assembly 'folder' (hash {folder['hash']}, 20 tasks)" in line
+    assert f"uses 'six' (hash {other['hash']}, 6 tasks); pass assembly=folder" in line
+    # the checkpoint's own entries win over its config
+    ckpt = read_checkpoint(runs["s0"], prefer=("best.pt",))
+    ckpt["assembly"] = load_assembly(str(six)).to_dict()
+    ckpt["assembly_identity"], ckpt["scenario"] = other, "high_variance"
+    tagged = tmp_path / "tagged" / "best.pt"
+    atomic_torch_save(ckpt, tagged)
+    line = _refused(_cli(tmp_path / "b", f"checkpoint={tagged}"), tmp_path / "b")
+    assert f"trained on assembly 'six' (hash {other['hash']}, 6 tasks)" in line
+    assert f"this evaluation uses 'folder' (hash {folder['hash']}" in line
+    # env.obs_mode must be the checkpoint's (rl runs with it)
+    line = _refused(_cli(tmp_path / "c", f"checkpoint={runs['s0']}", "env.obs_mode=extended"),
+                    tmp_path / "c")
+    assert "env.obs_mode=extended but checkpoint" in line and "obs_mode=paper" in line
+
+
+def test_unreadable_checkpoint_is_one_line_naming_the_path_once(tmp_path):
+    bad = tmp_path / "bad.pt"
+    bad.write_bytes(b"not a torch file")
+    line = _refused(_cli(tmp_path / "run", f"checkpoint={bad}"), tmp_path / "run")
+    assert line.count(str(bad)) == 1 and "unreadable" in line
+    assert "http" not in line and "torch.load" not in line
+
+
+def test_results_record_the_checkpoint_files_and_obs_mode(runs, tmp_path) -> None:
+    cfg = compose_config(["episodes=8", "logger=none", "output.figures=false",
+                          "schedulers=[static,rl]", "bootstrap.resamples=100",
+                          f"checkpoint={runs['s0']}"], config_name="evaluate")
+    lines: list[str] = []
+    res = evaluate(cfg, tmp_path, log=lines.append)
+    best = str((runs["s0"] / "checkpoints" / "best.pt").resolve())
+    meta = json.loads((tmp_path / "results.json").read_text())["meta"]
+    assert meta["checkpoint_files"] == res["meta"]["checkpoint_files"] == [best]
+    assert meta["checkpoint"] == str(runs["s0"]) and meta["rl_obs_mode"] == "paper"
+    assert res["stats"]["rl"]["obs_mode"] == "paper"
+    assert any(best in line and "obs_mode=paper" in line for line in lines)
