@@ -12,7 +12,14 @@ from torch import nn
 from hrc_torchrl.compare import _checkpoint_seed, _records_from_results
 from hrc_torchrl.config import compose_config, make_env
 from hrc_torchrl.errors import ConfigError
-from hrc_torchrl.evaluate import _load_policy, checkpoint_paths, evaluate, validate
+from hrc_torchrl.evaluate import (
+    EvalSettings,
+    checkpoint_paths,
+    eval_problem,
+    evaluate,
+    load_checkpoint_policy,
+    validate,
+)
 from hrc_torchrl.learn.checkpoint import (
     CheckpointError,
     atomic_torch_save,
@@ -107,8 +114,12 @@ def test_evaluate_with_an_ensemble_checkpoint_list(runs, tmp_path) -> None:
     assert checkpoint_paths(cfg) == [str(runs["s0"]), str(runs["s1"])]
     validate(cfg)
     lines: list[str] = []
-    policy, obs_mode = _load_policy(cfg, log=lines.append)
+    settings = EvalSettings.from_cfg(cfg)
+    loaded = load_checkpoint_policy(settings, eval_problem(cfg, settings), log=lines.append)
+    policy, obs_mode = loaded.module, loaded.obs_mode
     assert isinstance(policy.module[0].module, MeanQNet) and len(policy.module[0].module.nets) == 2
+    assert loaded.files == tuple(str((r / "checkpoints" / "best.pt").resolve())
+                                 for r in (runs["s0"], runs["s1"]))
     assert any("mean Q of 2 checkpoints" in line for line in lines)
     evaluate(cfg, tmp_path, policy=policy, policy_obs_mode=obs_mode, log=lambda s: None)
     res = json.loads((tmp_path / "results.json").read_text())
@@ -130,7 +141,8 @@ def test_checkpoint_list_errors(runs, tmp_path) -> None:
     with pytest.raises(ConfigError, match="not found: '/nonexistent/b.pt'"):
         validate(cfg(f"[{runs['s0']},/nonexistent/b.pt]"))
     with pytest.raises(ConfigError, match=r"reward\.kind"):
-        _load_policy(cfg(f"[{runs['s0']},{runs['other_reward']}]"), log=lambda s: None)
+        evaluate(cfg(f"[{runs['s0']},{runs['other_reward']}]"), tmp_path, log=lambda s: None)
+    assert not (tmp_path / "results.json").exists()
 
 
 # ---- a checkpoint carries what it was trained on ------------------------------------------------

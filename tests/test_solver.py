@@ -248,3 +248,13 @@ def test_execute_orders_rejects_bad_operator_times(three: Assembly) -> None:
         execute_orders(three, [0], [1, 2], np.ones(2))
     with pytest.raises(ValueError, match="id 3"):
         execute_orders(three, [0], [1, 2], np.array([math.nan, 0.25, math.nan]))
+
+
+def test_subset_sums_enumerates_every_subset() -> None:
+    x = np.array([[1.0, 2.0, 4.0], [0.5, 0.25, 0.125]])
+    out = solver.subset_sums(x)
+    assert out.shape == (2, 8)
+    for m in range(8):  # entry m sums the entries at the set bits of m
+        bits = [j for j in range(3) if m >> j & 1]
+        np.testing.assert_allclose(out[:, m], x[:, bits].sum(-1))
+    assert solver._subset_sums is solver.subset_sums  # the former name, kept for its importers

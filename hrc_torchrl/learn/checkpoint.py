@@ -24,7 +24,7 @@ import torch
 from omegaconf import DictConfig, ListConfig, OmegaConf
 
 from hrc_torchrl.errors import AssemblyError, ConfigError
-from hrc_torchrl.problem.assembly import Assembly
+from hrc_torchrl.problem.assembly import Assembly, load_assembly
 
 FORMAT = "hrc_torchrl/ddqn-v1"
 REQUIRED_KEYS = ("format", "obs_dim", "num_actions", "obs_mode", "config", "actor", "loss",
@@ -102,19 +102,17 @@ def checkpoint_assembly(ckpt: dict[str, Any]) -> Assembly | None:
     """The assembly the checkpoint was trained on: its ``assembly`` entry (``Assembly.to_dict()``,
     written by training), else what its saved config names (``assembly``: a name, path or
     mapping; older configs: ``env.assembly_file``); None when that can no longer be read."""
-    from hrc_torchrl.config import assembly_from_cfg
-    from hrc_torchrl.problem.assembly import load_assembly
-
     data = ckpt.get("assembly")
     try:
-        if isinstance(data, dict):
-            return Assembly.from_dict(data, source=f"checkpoint {ckpt.get('path')!r} assembly")
-        cfg = config_of(ckpt)
-        old_file = OmegaConf.select(cfg, "env.assembly_file", default=None)
-        if isinstance(old_file, str) and old_file:
-            return load_assembly(old_file)
-        return assembly_from_cfg(cfg)
-    except (AssemblyError, ConfigError, ValueError, TypeError):
+        if not isinstance(data, dict):
+            cfg = ckpt["config"]
+            old_file = (cfg.get("env") or {}).get("assembly_file")
+            data = old_file if isinstance(old_file, str) and old_file else \
+                cfg.get("assembly", "folder")
+        if isinstance(data, str) and data:
+            return load_assembly(data)
+        return Assembly.from_dict(data, source=f"checkpoint {ckpt.get('path')!r} assembly")
+    except (AssemblyError, ConfigError, ValueError, TypeError, AttributeError):
         return None
 
 
