@@ -121,11 +121,7 @@ class EvalSettings:
                                                                  default="paper"), OBS_MODES)
         if obs_mode_requested is None:
             obs_mode_requested = obs_mode != "paper"
-        try:
-            scheduler = registry.check_settings(_plain(cfg.get("scheduler")) or {}, names)
-        except TypeError:  # a block that is not a mapping
-            raise ConfigError(f"scheduler: expected the blocks {list(registry.SETTINGS_BLOCKS)}, "
-                              f"got {short_repr(_plain(cfg.get('scheduler')))}") from None
+        scheduler = registry.check_settings(_plain(cfg.get("scheduler")), names)
         out = _plain(cfg.get("output")) or {}
         gi = out.get("gantt_iterations")
         output = OutputSettings(

@@ -346,3 +346,11 @@ def test_refused_cli_runs_leave_nothing_behind(tmp_path: Path, override: str, ma
     err = proc.stderr.strip().splitlines()
     assert len(err) == 1 and err[0].startswith("error: ") and match in err[0], proc.stderr
     assert not run.exists(), sorted(p.name for p in run.rglob("*"))
+
+
+def test_scheduler_block_that_is_not_a_mapping_is_one_clear_error() -> None:
+    from hrc_torchrl.evaluate import validate
+
+    with pytest.raises(ConfigError, match=r"scheduler\.random: expected a mapping of settings, "
+                                          r"got 7"):
+        validate(_eval_cfg("scheduler.random=7"))

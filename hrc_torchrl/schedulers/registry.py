@@ -16,7 +16,7 @@ from collections.abc import Callable, Mapping
 from dataclasses import dataclass
 from typing import Any
 
-from hrc_torchrl.errors import ConfigError, check_choice, check_int, check_number
+from hrc_torchrl.errors import ConfigError, check_choice, check_int, check_number, short_repr
 from hrc_torchrl.problem.operator_models import expected_durations
 from hrc_torchrl.problem.problem import Problem
 from hrc_torchrl.schedulers.bounds import Clairvoyant
@@ -205,11 +205,14 @@ def check_settings(settings: Mapping[str, Mapping[str, Any]], names=SCHEDULER_NA
                    ) -> dict[str, dict[str, Any]]:
     """Validate the ``scheduler`` settings blocks read by ``names``; return them as plain
     dicts. A bad value raises :class:`ConfigError` naming ``scheduler.<block>.<key>``."""
-    out = {b: dict(settings.get(b) or {}) for b in SETTINGS_BLOCKS}
+    if not isinstance(settings, Mapping):
+        raise ConfigError(f"scheduler: expected the blocks {list(SETTINGS_BLOCKS)}, got "
+                          f"{short_repr(settings)}")
     for b in SETTINGS_BLOCKS:
-        if b not in settings or not isinstance(settings[b], Mapping):
+        if not isinstance(settings.get(b), Mapping):
             raise ConfigError(f"scheduler.{b}: expected a mapping of settings, got "
-                              f"{settings.get(b)!r}")
+                              f"{short_repr(settings.get(b))}")
+    out = {b: dict(settings[b]) for b in SETTINGS_BLOCKS}
     d, s = out["dispatch"], out["static_saa"]
     check_choice("scheduler.dispatch.rule", d.get("rule"), DispatchScheduler.RULES)
     check_choice("scheduler.dispatch.expected_times", d.get("expected_times"), EXPECTED_TIMES)
