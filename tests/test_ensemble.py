@@ -224,3 +224,20 @@ def test_results_record_the_checkpoint_files_and_obs_mode(runs, tmp_path) -> Non
     assert meta["checkpoint"] == str(runs["s0"]) and meta["rl_obs_mode"] == "paper"
     assert res["stats"]["rl"]["obs_mode"] == "paper"
     assert any(best in line and "obs_mode=paper" in line for line in lines)
+
+
+def test_custom_assembly_checkpoint_evaluates_with_its_assembly_only(tmp_path) -> None:
+    """A policy trained on a 6-task assembly: refused without that assembly (was a late
+    'mat1 and mat2 shapes cannot be multiplied' crash), evaluated with it."""
+    six = tmp_path / "six.yaml"
+    six.write_text(SIX_TASKS)
+    run = tmp_path / "train_six"
+    train(tiny_cfg(f"assembly={six}", "train.episodes=32"), run)
+    line = _refused(_cli(tmp_path / "refused", f"checkpoint={run}"), tmp_path / "refused")
+    assert "trained on assembly 'six'" in line and f"pass assembly={six}" in line
+    cfg = compose_config(["episodes=6", "logger=none", "output.figures=false",
+                          "schedulers=[static,rl]", "bootstrap.resamples=50",
+                          f"assembly={six}", f"checkpoint={run}"], config_name="evaluate")
+    res = evaluate(cfg, tmp_path / "eval", log=lambda s: None)
+    assert res["meta"]["assembly"]["name"] == "six" and res["meta"]["assembly"]["num_tasks"] == 6
+    assert res["stats"]["rl"]["total_time"]["n"] == 6
