@@ -356,7 +356,7 @@ def run_evaluation(settings: EvalSettings, problem: Problem, out_dir: str | Path
                                        paired_with=settings.paired_with)
              for n, r in results.items()}
     payload = {"meta": _meta(settings, problem, nominal, names, skipped, policy), "stats": stats}
-    files.write_text(out / "config.yaml", OmegaConf.to_yaml(OmegaConf.create(settings.config)))
+    files.write_text(out / "config.yaml", _config_used(settings, policy if "rl" in names else None))
     if settings.output.csv:
         header, rows = report.episode_rows(results, iterations)
         files.write_csv(out / "episodes.csv", header, rows)
@@ -392,6 +392,14 @@ def _meta(settings: EvalSettings, problem: Problem, nominal, names, skipped,
         "created": datetime.now(UTC).isoformat(timespec="seconds"),
         "versions": _versions(),
     }
+
+
+def _config_used(settings: EvalSettings, policy: LoadedPolicy | None) -> str:
+    """The resolved config as YAML, with ``env.obs_mode`` the layout ``rl`` actually ran with."""
+    cfg = OmegaConf.create(settings.config)
+    if policy is not None and cfg.get("env") is not None:
+        cfg.env.obs_mode = policy.obs_mode
+    return OmegaConf.to_yaml(cfg)
 
 
 def table_header(settings: EvalSettings, problem: Problem) -> str:

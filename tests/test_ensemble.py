@@ -241,3 +241,21 @@ def test_custom_assembly_checkpoint_evaluates_with_its_assembly_only(tmp_path) -
     res = evaluate(cfg, tmp_path / "eval", log=lambda s: None)
     assert res["meta"]["assembly"]["name"] == "six" and res["meta"]["assembly"]["num_tasks"] == 6
     assert res["stats"]["rl"]["total_time"]["n"] == 6
+
+
+def test_extended_checkpoint_runs_rl_in_its_obs_mode(tmp_path) -> None:
+    """rl's env takes the checkpoint's layout (recorded in results.json and config.yaml); asking
+    for another one is refused before anything is written."""
+    from omegaconf import OmegaConf
+
+    run = tmp_path / "train_ext"
+    train(tiny_cfg("env.obs_mode=extended", "train.episodes=32"), run)
+    cfg = compose_config(["episodes=6", "logger=none", "output.figures=false",
+                          "schedulers=[static,rl]", "bootstrap.resamples=50",
+                          f"checkpoint={run}"], config_name="evaluate")
+    res = evaluate(cfg, tmp_path / "eval", log=lambda s: None)
+    assert res["meta"]["rl_obs_mode"] == "extended" == res["stats"]["rl"]["obs_mode"]
+    assert OmegaConf.load(tmp_path / "eval" / "config.yaml").env.obs_mode == "extended"
+    line = _refused(_cli(tmp_path / "refused", f"checkpoint={run}", "env.obs_mode=paper"),
+                    tmp_path / "refused")
+    assert "env.obs_mode=paper but checkpoint" in line and "obs_mode=extended" in line
