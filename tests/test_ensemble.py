@@ -12,7 +12,14 @@ from torch import nn
 from hrc_torchrl.compare import _checkpoint_seed, _records_from_results
 from hrc_torchrl.config import compose_config, make_env
 from hrc_torchrl.errors import ConfigError
-from hrc_torchrl.evaluate import _load_policy, checkpoint_paths, evaluate, validate
+from hrc_torchrl.evaluate import (
+    EvalSettings,
+    checkpoint_paths,
+    eval_problem,
+    evaluate,
+    load_checkpoint_policy,
+    validate,
+)
 from hrc_torchrl.learn.checkpoint import (
     CheckpointError,
     atomic_torch_save,
@@ -107,8 +114,12 @@ def test_evaluate_with_an_ensemble_checkpoint_list(runs, tmp_path) -> None:
     assert checkpoint_paths(cfg) == [str(runs["s0"]), str(runs["s1"])]
     validate(cfg)
     lines: list[str] = []
-    policy, obs_mode = _load_policy(cfg, log=lines.append)
+    settings = EvalSettings.from_cfg(cfg)
+    loaded = load_checkpoint_policy(settings, eval_problem(cfg, settings), log=lines.append)
+    policy, obs_mode = loaded.module, loaded.obs_mode
     assert isinstance(policy.module[0].module, MeanQNet) and len(policy.module[0].module.nets) == 2
+    assert loaded.files == tuple(str((r / "checkpoints" / "best.pt").resolve())
+                                 for r in (runs["s0"], runs["s1"]))
     assert any("mean Q of 2 checkpoints" in line for line in lines)
     evaluate(cfg, tmp_path, policy=policy, policy_obs_mode=obs_mode, log=lambda s: None)
     res = json.loads((tmp_path / "results.json").read_text())
@@ -130,4 +141,121 @@ def test_checkpoint_list_errors(runs, tmp_path) -> None:
     with pytest.raises(ConfigError, match="not found: '/nonexistent/b.pt'"):
         validate(cfg(f"[{runs['s0']},/nonexistent/b.pt]"))
     with pytest.raises(ConfigError, match=r"reward\.kind"):
-        _load_policy(cfg(f"[{runs['s0']},{runs['other_reward']}]"), log=lambda s: None)
+        evaluate(cfg(f"[{runs['s0']},{runs['other_reward']}]"), tmp_path, log=lambda s: None)
+    assert not (tmp_path / "results.json").exists()
+
+
+# ---- a checkpoint carries what it was trained on ------------------------------------------------
+REPO = Path(__file__).resolve().parents[1]
+SIX_TASKS = """
+name: six
+tasks:
+  - {id: 1, agents: [operator], operator_mean: 0.5, operator_sd: 0.08}
+  - {id: 2, agents: [cobot], cobot_time: 0.4}
+  - {id: 3, agents: [cobot, operator], cobot_time: 0.6, operator_mean: 0.5, operator_sd: 0.1}
+  - {id: 4, agents: [cobot, operator], cobot_time: 0.3, operator_mean: 0.35, operator_sd: 0.05}
+  - {id: 5, agents: [operator], operator_mean: 0.4, operator_sd: 0.06}
+  - {id: 6, agents: [cobot], cobot_time: 0.7}
+"""
+
+
+def _cli(run_dir: Path, *overrides: str):
+    import os
+    import subprocess
+    import sys
+
+    env = {**os.environ, "OMP_NUM_THREADS": "1", "HYDRA_FULL_ERROR": "0"}
+    return subprocess.run([sys.executable, "-m", "hrc_torchrl.evaluate", "logger=none",
+                           "episodes=4", *overrides, f"hydra.run.dir={run_dir}"],
+                          capture_output=True, text=True, cwd=REPO, timeout=180, env=env)
+
+
+def _refused(proc, run_dir: Path) -> str:
+    assert proc.returncode == 2, proc.stderr[-2000:]
+    lines = proc.stderr.strip().splitlines()
+    assert len(lines) == 1 and lines[0].startswith("error: "), proc.stderr[-2000:]
+    assert not run_dir.exists(), sorted(p.name for p in run_dir.rglob("*"))  # nothing written
+    return lines[0]
+
+
+def test_checkpoint_of_another_assembly_or_obs_mode_is_refused_at_start_up(runs, tmp_path):
+    six = tmp_path / "six.yaml"
+    six.write_text(SIX_TASKS)
+    from hrc_torchrl.problem.assembly import load_assembly
+
+    folder, other = load_assembly("folder").identity, load_assembly(str(six)).identity
+    # the run's checkpoints predate the assembly entries: the assembly comes from its config
+    line = _refused(_cli(tmp_path / "a", f"checkpoint={runs['s0']}", f"assembly={six}"),
+                    tmp_path / "a")
+    assert f"trained on assembly 'folder' (hash {folder['hash']}, 20 tasks)" in line
+    assert f"uses 'six' (hash {other['hash']}, 6 tasks); pass assembly=folder" in line
+    # the checkpoint's own entries win over its config
+    ckpt = read_checkpoint(runs["s0"], prefer=("best.pt",))
+    ckpt["assembly"] = load_assembly(str(six)).to_dict()
+    ckpt["assembly_identity"], ckpt["scenario"] = other, "high_variance"
+    tagged = tmp_path / "tagged" / "best.pt"
+    atomic_torch_save(ckpt, tagged)
+    line = _refused(_cli(tmp_path / "b", f"checkpoint={tagged}"), tmp_path / "b")
+    assert f"trained on assembly 'six' (hash {other['hash']}, 6 tasks)" in line
+    assert f"this evaluation uses 'folder' (hash {folder['hash']}" in line
+    # env.obs_mode must be the checkpoint's (rl runs with it)
+    line = _refused(_cli(tmp_path / "c", f"checkpoint={runs['s0']}", "env.obs_mode=extended"),
+                    tmp_path / "c")
+    assert "env.obs_mode=extended but checkpoint" in line and "obs_mode=paper" in line
+
+
+def test_unreadable_checkpoint_is_one_line_naming_the_path_once(tmp_path):
+    bad = tmp_path / "bad.pt"
+    bad.write_bytes(b"not a torch file")
+    line = _refused(_cli(tmp_path / "run", f"checkpoint={bad}"), tmp_path / "run")
+    assert line.count(str(bad)) == 1 and "unreadable" in line
+    assert "http" not in line and "torch.load" not in line
+
+
+def test_results_record_the_checkpoint_files_and_obs_mode(runs, tmp_path) -> None:
+    cfg = compose_config(["episodes=8", "logger=none", "output.figures=false",
+                          "schedulers=[static,rl]", "bootstrap.resamples=100",
+                          f"checkpoint={runs['s0']}"], config_name="evaluate")
+    lines: list[str] = []
+    res = evaluate(cfg, tmp_path, log=lines.append)
+    best = str((runs["s0"] / "checkpoints" / "best.pt").resolve())
+    meta = json.loads((tmp_path / "results.json").read_text())["meta"]
+    assert meta["checkpoint_files"] == res["meta"]["checkpoint_files"] == [best]
+    assert meta["checkpoint"] == str(runs["s0"]) and meta["rl_obs_mode"] == "paper"
+    assert res["stats"]["rl"]["obs_mode"] == "paper"
+    assert any(best in line and "obs_mode=paper" in line for line in lines)
+
+
+def test_custom_assembly_checkpoint_evaluates_with_its_assembly_only(tmp_path) -> None:
+    """A policy trained on a 6-task assembly: refused without that assembly (was a late
+    'mat1 and mat2 shapes cannot be multiplied' crash), evaluated with it."""
+    six = tmp_path / "six.yaml"
+    six.write_text(SIX_TASKS)
+    run = tmp_path / "train_six"
+    train(tiny_cfg(f"assembly={six}", "train.episodes=32"), run)
+    line = _refused(_cli(tmp_path / "refused", f"checkpoint={run}"), tmp_path / "refused")
+    assert "trained on assembly 'six'" in line and f"pass assembly={six}" in line
+    cfg = compose_config(["episodes=6", "logger=none", "output.figures=false",
+                          "schedulers=[static,rl]", "bootstrap.resamples=50",
+                          f"assembly={six}", f"checkpoint={run}"], config_name="evaluate")
+    res = evaluate(cfg, tmp_path / "eval", log=lambda s: None)
+    assert res["meta"]["assembly"]["name"] == "six" and res["meta"]["assembly"]["num_tasks"] == 6
+    assert res["stats"]["rl"]["total_time"]["n"] == 6
+
+
+def test_extended_checkpoint_runs_rl_in_its_obs_mode(tmp_path) -> None:
+    """rl's env takes the checkpoint's layout (recorded in results.json and config.yaml); asking
+    for another one is refused before anything is written."""
+    from omegaconf import OmegaConf
+
+    run = tmp_path / "train_ext"
+    train(tiny_cfg("env.obs_mode=extended", "train.episodes=32"), run)
+    cfg = compose_config(["episodes=6", "logger=none", "output.figures=false",
+                          "schedulers=[static,rl]", "bootstrap.resamples=50",
+                          f"checkpoint={run}"], config_name="evaluate")
+    res = evaluate(cfg, tmp_path / "eval", log=lambda s: None)
+    assert res["meta"]["rl_obs_mode"] == "extended" == res["stats"]["rl"]["obs_mode"]
+    assert OmegaConf.load(tmp_path / "eval" / "config.yaml").env.obs_mode == "extended"
+    line = _refused(_cli(tmp_path / "refused", f"checkpoint={run}", "env.obs_mode=paper"),
+                    tmp_path / "refused")
+    assert "env.obs_mode=paper but checkpoint" in line and "obs_mode=extended" in line
