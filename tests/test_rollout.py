@@ -10,15 +10,14 @@ import pytest
 import torch
 from tensordict import TensorDict
 
-from hrc_torchrl.config import compose_config, make_env_from_cfg
+from hrc_torchrl.config import compose_config, make_env_from_cfg, problem_from_cfg
 from hrc_torchrl.errors import ConfigError
 from hrc_torchrl.evaluation.runner import (
     make_eval_env,
-    run_clairvoyant,
+    run_bound,
     run_scheduler,
     run_to_termination,
     sample_folders,
-    scenario_model,
 )
 from hrc_torchrl.problem.assembly import OPERATOR
 from hrc_torchrl.problem.operator_models import expected_durations
@@ -31,10 +30,11 @@ from hrc_torchrl.sim import HRCSchedulingEnv
 def _setup(scenario: str = "high_variance", episodes: int = 24):
     cfg = compose_config([f"scenario={scenario}", f"episodes={episodes}"],
                          config_name="evaluate")
-    model = scenario_model(cfg)
-    means = expected_durations(model, samples=int(cfg.dispatch.samples),
-                               seed=int(cfg.dispatch.seed))
-    return cfg, model, means, sample_folders(cfg, episodes, int(cfg.eval_seed))
+    problem = problem_from_cfg(cfg)
+    model = problem.operator_model
+    means = expected_durations(model, samples=int(cfg.scheduler.dispatch.samples),
+                               seed=int(cfg.scheduler.dispatch.seed))
+    return problem, model, means, sample_folders(problem, episodes, int(cfg.eval_seed))
 
 
 def _dispatch_to_end(env: HRCSchedulingEnv, means, td) -> torch.Tensor:
@@ -132,7 +132,7 @@ def test_infinite_caution_is_dispatch_and_never_beats_clairvoyant() -> None:
     r = RolloutScheduler(model, operator_means=means, samples=8)
     ours = run_scheduler(cfg, r, times, check_actions=True).total_time
     assert r.counts["switched"] > 0 and (ours != ref).any()
-    bound = run_clairvoyant(cfg, Clairvoyant(), times).total_time
+    bound = run_bound(cfg, Clairvoyant(), times).total_time
     assert (ours >= bound - 1e-4).all()
 
 
@@ -211,10 +211,10 @@ def test_evaluate_runs_rollout_and_validates_its_config(tmp_path: Path) -> None:
 
     base = ["episodes=12", "output.figures=false", "output.print_table=false", "logger=none"]
     with pytest.raises(ConfigError, match="rollout.samples"):
-        validate(compose_config([*base, "schedulers=[rollout]", "rollout.samples=1"],
+        validate(compose_config([*base, "schedulers=[rollout]", "scheduler.rollout.samples=1"],
                                 config_name="evaluate"))
     cfg = compose_config([*base, "schedulers=[dispatch,rollout]", "paired_with=[dispatch]",
-                          "rollout.samples=8"], config_name="evaluate")
+                          "scheduler.rollout.samples=8"], config_name="evaluate")
     stats = evaluate(cfg, tmp_path, log=lambda s: None)["stats"]
     info = stats["rollout"]
     assert info["samples"] == 8 and info["looked_ahead"] > 0 and info["rollouts"] > 0

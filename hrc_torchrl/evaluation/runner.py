@@ -78,11 +78,9 @@ def make_eval_env(problem: Problem, scheduler, times: torch.Tensor, *,
     (``scheduler.obs_mode``; None: the problem's)."""
     p = with_obs_mode(problem, scheduler.obs_mode)
     bank = OperatorTimeBank(p.assembly, times, device=device)
-    means = list(p.expected_means) if p.expected_means is not None else None
-    return HRCSchedulingEnv(
-        p.assembly, bank, num_envs=int(times.shape[0]), iterations=p.iterations,
-        stress=p.stress, reward=p.reward, obs_mode=p.obs_mode, allow_idle=scheduler.needs_idle,
-        log_schedule=log_schedule, device=device, seed=0, expected_means=means)
+    return HRCSchedulingEnv(dataclasses.replace(p, operator_model=bank),
+                            num_envs=int(times.shape[0]), allow_idle=scheduler.needs_idle,
+                            log_schedule=log_schedule, device=device, seed=0)
 
 
 def run_scheduler(problem: Problem, scheduler: Scheduler, times: torch.Tensor, *,
