@@ -28,7 +28,7 @@ STAGES = {
     "target update (SoftUpdate)": [("objectives/utils.py", "step"),
                                    ("hrc_torchrl/learn/dqn.py", "step")],
     "replay extend": [("replay_buffers/replay_buffers/tensordict.py", "extend")],
-    "validation evaluation": [("hrc_torchrl/train.py", "greedy_eval")],
+    "validation evaluation": [("hrc_torchrl/learn/validator.py", "__call__")],
     "checkpoint writes": [("hrc_torchrl/learn/checkpoint.py", "atomic_torch_save")],
     "logging (CSV, W&B)": [("hrc_torchrl/run_logger.py", "log")],
     "final evaluation": [("hrc_torchrl/train.py", "final_summary")],

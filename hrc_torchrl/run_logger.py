@@ -127,3 +127,28 @@ def _init_wandb(run_dir: Path, cfg: Mapping[str, Any], run_cfg: dict, run_name: 
         dir=str(run_dir), mode=mode, reinit="finish_previous",
         settings=wandb.Settings(console="off", x_disable_stats=True),
     )
+
+
+class TimingsLog:
+    """``timings.csv``: speeds and wall time per metrics row (kept out of ``metrics.csv`` so that
+    it stays deterministic). A resumed run appends to its file."""
+
+    HEADER = ("frames", "collect_sps", "update_sps", "wall_s")
+
+    def __init__(self, path: str | Path, resume: bool = False):
+        path = Path(path)
+        new_file = not (resume and path.exists())
+        self._f = open(path, "w" if new_file else "a", newline="")
+        self._w = csv.writer(self._f)
+        if new_file:
+            self._w.writerow(self.HEADER)
+
+    def log(self, frames: int, collect_sps: float, update_sps: float | None,
+            wall_s: float) -> None:
+        """Frames/s collected and gradient steps/s of the last batch, seconds since the start."""
+        self._w.writerow([frames, f"{collect_sps:.1f}",
+                          f"{update_sps:.1f}" if update_sps else "", f"{wall_s:.2f}"])
+        self._f.flush()
+
+    def close(self) -> None:
+        self._f.close()

@@ -49,7 +49,8 @@ from hrc_torchrl.learn.checkpoint import (
 from hrc_torchrl.problem.assembly import Assembly, default_conf_dir
 from hrc_torchrl.problem.operator_models import make_operator_model
 from hrc_torchrl.sim import HRCSchedulingEnv, StressConfig
-from hrc_torchrl.train import train, validate_train_cfg
+from hrc_torchrl.learn.settings import TrainSettings
+from hrc_torchrl.train import train
 
 REPO = Path(__file__).resolve().parents[1]
 FOLDER_YAML = default_conf_dir() / "assemblies" / "folder.yaml"
@@ -338,7 +339,7 @@ def test_unreadable_assembly_files(tmp_path: Path) -> None:
 # ================================================================================================
 # 2. bad overrides
 # ================================================================================================
-# (overrides, where it must fail: "env" = make_env_from_cfg, "train" = validate_train_cfg,
+# (overrides, where it must fail: "env" = make_env_from_cfg, "train" = TrainSettings.from_cfg,
 #  text the message must contain)
 BAD_OVERRIDES = [
     ("env.num_envs=abc", "train", "env.num_envs"),
@@ -421,13 +422,13 @@ def test_bad_override_is_a_config_error_naming_the_key(overrides: str, stage: st
     else:
         cfg = compose_config(overrides.split())
         with pytest.raises((ConfigError, AssemblyError)) as info:
-            validate_train_cfg(cfg) if stage == "train" else make_env_from_cfg(cfg)
+            TrainSettings.from_cfg(cfg) if stage == "train" else make_env_from_cfg(cfg)
     msg = str(info.value)
     assert fragment in msg, msg
     assert "\n" not in msg and len(msg) < 600, msg
 
 
-# keys validate_train_cfg (hrc_torchrl/train.py, which this suite may not edit) does not check:
+# training keys that TrainSettings.from_cfg (hrc_torchrl/learn/settings.py) must check itself:
 # each of these crashes later with a TypeError/ValueError/AttributeError deep in the loop, or
 # after run files have been written, or tries to allocate terabytes
 UNVALIDATED_TRAIN_KEYS = [
@@ -442,11 +443,11 @@ UNVALIDATED_TRAIN_KEYS = [
 
 
 @pytest.mark.parametrize("override", UNVALIDATED_TRAIN_KEYS)
-def test_validate_train_cfg_checks_every_key(override: str) -> None:
+def test_train_settings_check_every_key(override: str) -> None:
     cfg = compose_config([override])
     key = override.split("=")[0]
     with pytest.raises(ConfigError, match=re.escape(key)):
-        validate_train_cfg(cfg)
+        TrainSettings.from_cfg(cfg)
 
 
 @pytest.mark.parametrize("override", ["optim.lr=[", "optim.lr=]", "optim.lr=${",
@@ -458,7 +459,7 @@ def test_unparsable_override_is_a_config_error_naming_it(override: str) -> None:
 
 def test_override_with_extra_equals_is_a_string_value() -> None:
     with pytest.raises(ConfigError, match="optim.lr"):
-        validate_train_cfg(compose_config(["optim.lr=1=2="]))  # Hydra reads the string '1=2='
+        TrainSettings.from_cfg(compose_config(["optim.lr=1=2="]))  # Hydra reads the string '1=2='
 
 
 @pytest.mark.parametrize("override,exc_name,fragment", [

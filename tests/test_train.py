@@ -227,9 +227,9 @@ def test_wandb_offline_run_holds_metrics(tmp_path, monkeypatch):
 def test_interrupted_run_resumes_and_ends_where_uninterrupted_would(tmp_path, monkeypatch):
     full = train(tiny_cfg("train.episodes=96"), tmp_path / "full")
 
-    import hrc_torchrl.train as train_mod
+    import hrc_torchrl.learn.validator as validator
 
-    real_eval = train_mod.greedy_eval
+    real_eval = validator.greedy_eval
     calls = {"n": 0}
 
     def interrupt_on_second_eval(*a, **kw):
@@ -238,10 +238,10 @@ def test_interrupted_run_resumes_and_ends_where_uninterrupted_would(tmp_path, mo
             raise KeyboardInterrupt
         return real_eval(*a, **kw)
 
-    monkeypatch.setattr(train_mod, "greedy_eval", interrupt_on_second_eval)
+    monkeypatch.setattr(validator, "greedy_eval", interrupt_on_second_eval)
     with pytest.raises(SystemExit):
         train(tiny_cfg("train.episodes=96"), tmp_path / "cut")
-    monkeypatch.setattr(train_mod, "greedy_eval", real_eval)
+    monkeypatch.setattr(validator, "greedy_eval", real_eval)
     ckpt = read_checkpoint(tmp_path / "cut")
     stopped_at = ckpt["counters"]["frames"]
     assert 0 < stopped_at < full["frames"]
@@ -262,15 +262,15 @@ def test_interrupted_run_resumes_and_ends_where_uninterrupted_would(tmp_path, mo
 # ----------------------------------------------------------------------------- weight averaging
 def _record_greedy_evals(monkeypatch) -> list[tuple[int, dict]]:
     """Every greedy evaluation during training: (id of the network, a copy of its weights)."""
-    import hrc_torchrl.train as train_mod
+    import hrc_torchrl.learn.validator as validator
 
-    real_eval, calls = train_mod.greedy_eval, []
+    real_eval, calls = validator.greedy_eval, []
 
     def recording(actor, *a, **kw):
         calls.append((id(actor), {k: v.clone() for k, v in actor.state_dict().items()}))
         return real_eval(actor, *a, **kw)
 
-    monkeypatch.setattr(train_mod, "greedy_eval", recording)
+    monkeypatch.setattr(validator, "greedy_eval", recording)
     return calls
 
 
@@ -303,10 +303,10 @@ def test_weight_average_is_the_mean_of_the_online_weights_at_each_validation(tmp
 
 
 def test_weight_average_becomes_best_pt_when_it_validates_best(tmp_path, monkeypatch):
-    import hrc_torchrl.train as train_mod
+    import hrc_torchrl.learn.validator as validator
     from hrc_torchrl.learn.checkpoint import load_policy
 
-    real_eval, online, averages = train_mod.greedy_eval, {}, []
+    real_eval, online, averages = validator.greedy_eval, {}, []
     onlines = []  # the online weights at each validation, up to best.pt's
 
     def average_always_wins(actor, *a, **kw):
@@ -321,7 +321,7 @@ def test_weight_average_becomes_best_pt_when_it_validates_best(tmp_path, monkeyp
         # from the second fold on, when the mean of two snapshots differs from the online weights
         return {**out, "eval_return_mean": 1e9} if len(averages) >= 2 else out
 
-    monkeypatch.setattr(train_mod, "greedy_eval", average_always_wins)
+    monkeypatch.setattr(validator, "greedy_eval", average_always_wins)
     s = train(tiny_cfg("train.episodes=96", "train.weight_average_from=0.5"), tmp_path)
     assert s["best_is_weight_average"] is True
     best = read_checkpoint(tmp_path / "checkpoints/best.pt")
@@ -340,10 +340,10 @@ def test_weight_average_becomes_best_pt_when_it_validates_best(tmp_path, monkeyp
 
 
 def test_interrupted_weight_average_resumes_with_its_snapshots(tmp_path, monkeypatch):
-    import hrc_torchrl.train as train_mod
+    import hrc_torchrl.learn.validator as validator
 
     cfg = ("train.episodes=96", "train.weight_average_from=0.5")
-    real_eval, calls = train_mod.greedy_eval, {"n": 0}
+    real_eval, calls = validator.greedy_eval, {"n": 0}
 
     def interrupt_late(*a, **kw):
         calls["n"] += 1
@@ -351,10 +351,10 @@ def test_interrupted_weight_average_resumes_with_its_snapshots(tmp_path, monkeyp
             raise KeyboardInterrupt
         return real_eval(*a, **kw)
 
-    monkeypatch.setattr(train_mod, "greedy_eval", interrupt_late)
+    monkeypatch.setattr(validator, "greedy_eval", interrupt_late)
     with pytest.raises(SystemExit):
         train(tiny_cfg(*cfg), tmp_path / "cut")
-    monkeypatch.setattr(train_mod, "greedy_eval", real_eval)
+    monkeypatch.setattr(validator, "greedy_eval", real_eval)
     cut = read_checkpoint(tmp_path / "cut")
     assert cut["weight_average"] is not None and cut["weight_average"]["n_averaged"] >= 1
     resumed = train(tiny_cfg(*cfg, f"resume={tmp_path / 'cut'}"), tmp_path / "elsewhere")

@@ -202,6 +202,17 @@ def epsilon_at(frames: int, eps_init: float, eps_end: float, anneal_frames: int)
     return eps_init + frac * (eps_end - eps_init)
 
 
+class EpsilonSchedule:
+    """ε at a frame count: :func:`epsilon_at` with fixed ``eps_init``, ``eps_end`` and
+    ``anneal_frames``."""
+
+    def __init__(self, eps_init: float, eps_end: float, anneal_frames: int):
+        self.eps_init, self.eps_end, self.anneal_frames = eps_init, eps_end, anneal_frames
+
+    def __call__(self, frames: int) -> float:
+        return epsilon_at(frames, self.eps_init, self.eps_end, self.anneal_frames)
+
+
 class FusedDoubleDQNLoss(DQNLoss):
     """``DQNLoss(double_dqn=True, delay_value=True)`` for a :func:`make_qvalue_actor` actor, with a
     lean ``forward`` (the TD(0) target of TorchRL's default value estimator).
