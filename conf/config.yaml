@@ -1,16 +1,24 @@
-# Entry config of `python -m hrc_torchrl.train`. Groups mirror the pipeline stages:
-# problem (assembly, scenario, reward) -> env -> collector -> buffer -> network -> loss -> optim
-# -> logger / checkpoint. Table II (docs/model.md §6) values are the defaults.
+# Entry config of `python -m hrc_torchrl.train`. Each group holds the settings of one stage:
+# problem (assembly, scenario, reward) -> env -> collector (incl. ε-greedy) -> buffer -> network
+# -> loss -> optim -> train (budget, validation) -> logger / checkpointing. Table II
+# (docs/model.md §6) values are the defaults.
+# A scenario's own training settings (the paper's setups differ in budget and ε schedule) live
+# in the stage they belong to, in a file named after the scenario that Hydra adds when it exists:
+#   conf/train/scenario/stress.yaml       train.episodes: 500 (15 folders per episode)
+#   conf/collector/scenario/bimodal.yaml  collector.eps_anneal_iterations: 3000
+# Overrides on the command line (train.episodes=600) still win.
 defaults:
   - scenario: high_variance
   - reward: auto
   - env: default
   - collector: default
+  - optional collector/scenario@collector: ${scenario}
   - buffer: default
   - network: mlp
   - loss: ddqn
   - optim: adam
   - train: default
+  - optional train/scenario@train: ${scenario}
   - logger: wandb
   - checkpointing: default
   - _self_

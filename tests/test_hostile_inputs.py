@@ -46,10 +46,10 @@ from hrc_torchrl.learn.checkpoint import (
     load_policy,
     read_checkpoint,
 )
+from hrc_torchrl.learn.settings import TrainSettings
 from hrc_torchrl.problem.assembly import Assembly, default_conf_dir
 from hrc_torchrl.problem.operator_models import make_operator_model
 from hrc_torchrl.sim import HRCSchedulingEnv, StressConfig
-from hrc_torchrl.learn.settings import TrainSettings
 from hrc_torchrl.train import train
 
 REPO = Path(__file__).resolve().parents[1]
@@ -398,8 +398,9 @@ BAD_OVERRIDES = [
     ("optim.max_grad_norm=abc", "train", "optim.max_grad_norm"),
     ("loss.gamma=2", "train", "loss.gamma"),
     ("loss.tau=0", "train", "loss.tau"),
-    ("train.eps_init=1.5", "train", "train.eps_init"),
-    ("train.eps_end=-0.1", "train", "train.eps_end"),
+    ("collector.eps_init=1.5", "train", "collector.eps_init"),
+    ("collector.eps_end=-0.1", "train", "collector.eps_end"),
+    ("collector.eps_anneal_iterations=-1", "train", "collector.eps_anneal_iterations"),
     ("train.episodes=2.5", "train", "train.episodes"),
     ("train.episodes=0", "train", "train.episodes"),
     ("buffer.batch_size=abc", "train", "buffer.batch_size"),

@@ -181,6 +181,23 @@ def test_epsilon_schedule_is_linear_then_flat():
     assert epsilon_at(10**6, 1.0, 0.05, 1000) == pytest.approx(0.05)
 
 
+@pytest.mark.parametrize(("scenario", "episodes", "anneal"), [
+    ("high_variance", 6000, 2600), ("low_variance", 6000, 2600), ("measured", 6000, 2600),
+    ("bimodal", 6000, 3000), ("stress", 500, 2600)])
+def test_each_setup_trains_its_budget_from_the_stage_groups(scenario, episodes, anneal):
+    """The budget is in `train`, ε in `collector`; a scenario only names the problem, and its
+    setup's own values come from conf/{train,collector}/scenario/<name>.yaml."""
+    cfg = compose_config([f"scenario={scenario}"])
+    assert "train" not in cfg.scenario
+    assert cfg.train.episodes == episodes and cfg.collector.eps_anneal_iterations == anneal
+    assert (cfg.collector.eps_init, cfg.collector.eps_end) == (1.0, 0.05)
+    assert "eps_init" not in cfg.train
+    # the command line wins, and the evaluation config (no train/collector) composes the same
+    assert compose_config([f"scenario={scenario}", "train.episodes=5"]).train.episodes == 5
+    assert compose_config([f"scenario={scenario}"], config_name="evaluate").scenario.name == \
+        scenario
+
+
 # ----------------------------------------------------------------------------- end to end
 def test_tiny_training_writes_outputs_and_is_deterministic(tmp_path):
     s1 = train(tiny_cfg(), tmp_path / "a")

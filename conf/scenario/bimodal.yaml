@@ -13,6 +13,3 @@ operator_model:
   mixture_sigma: 0.05
 stress:
   enabled: false
-train:
-  episodes: 6000
-  eps_anneal_iterations: 3000

@@ -9,6 +9,3 @@ operator_model:
   truncate_frac: 0.1
 stress:
   enabled: false
-train:
-  episodes: 6000
-  eps_anneal_iterations: 2600

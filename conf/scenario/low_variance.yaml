@@ -9,6 +9,3 @@ operator_model:
   truncate_frac: 0.1        # truncated below at 10% of the task mean
 stress:
   enabled: false
-train:
-  episodes: 6000            # training length (episodes), docs/model.md §6
-  eps_anneal_iterations: 2600   # epsilon 1 -> 0.05 over this many folders

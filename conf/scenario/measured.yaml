@@ -6,6 +6,3 @@ operator_model:
   kind: lognormal
 stress:
   enabled: false
-train:
-  episodes: 6000
-  eps_anneal_iterations: 2600

@@ -18,6 +18,3 @@ stress:
   threshold: 0.6             # Lambda*, used by metrics and by reward=stress
   max_consecutive_rests: 10
   allow_rest: true
-train:
-  episodes: 500
-  eps_anneal_iterations: 2600

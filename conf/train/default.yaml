@@ -1,8 +1,7 @@
-# Training length and exploration (docs/model.md §6), taken from the scenario by default.
-episodes: ${scenario.train.episodes}
-eps_init: 1.0
-eps_end: 0.05
-eps_anneal_iterations: ${scenario.train.eps_anneal_iterations}   # folders; converted to frames
+# Training budget, validation and the final evaluation (docs/model.md §6). A scenario whose setup
+# trains for another budget has its own file in conf/train/scenario/ (scenario=stress:
+# conf/train/scenario/stress.yaml), added on top of this one; `train.episodes=...` wins over both.
+episodes: 6000              # training length (episodes)
 eval_every_frames: 5000     # greedy evaluation on the validation folders during training (0 disables)
 eval_episodes: 200
 eval_seed: 1000003          # evaluation folders: disjoint from the training seed

@@ -140,10 +140,10 @@ class TrainSettings:
                 raise ConfigError("train.weight_average_from averages the weights at each "
                                   "validation: it needs train.eval_every_frames > 0, got "
                                   f"{eval_every!r}")
-        anneal = integer("train.eps_anneal_iterations", 0)
+        anneal = integer("collector.eps_anneal_iterations", 0)
         eval_seed = integer("train.eval_seed", 0, 2**63 - 1)
         eps_init, eps_end = (check_number(k, get(k), unit=True)
-                             for k in ("train.eps_init", "train.eps_end"))
+                             for k in ("collector.eps_init", "collector.eps_end"))
         num_threads = optional("train.num_threads",
                                lambda k, v: check_int(k, v, minimum=1, maximum=1024))
         progress_bar = check_bool("train.progress_bar", get("train.progress_bar"))
