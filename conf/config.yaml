@@ -21,6 +21,7 @@ defaults:
   - optional train/scenario@train: ${scenario}
   - logger: wandb
   - checkpointing: default
+  - override hydra/job_logging: stdout   # log lines to the console only (no empty train.log per run)
   - _self_
 
 assembly: folder            # a name in conf/assemblies/ or a path to an assembly YAML (docs/assembly.md)
@@ -28,11 +29,12 @@ seed: 0                     # drives env, exploration, network init and replay s
 resume: null                # run directory or checkpoint file to continue from
 run_name: ${scenario.name}-ddqn-s${seed}-${now:%Y%m%d-%H%M%S}
 
+# run directories name the scenario, the assembly (its name, or a YAML path's stem) and the seed
 hydra:
   run:
-    dir: outputs/train/${scenario.name}/${now:%Y-%m-%d_%H-%M-%S}-s${seed}
+    dir: outputs/train/${scenario.name}/${now:%Y-%m-%d_%H-%M-%S}-${assembly_name:${assembly}}-s${seed}
   sweep:
     dir: multirun/train/${now:%Y-%m-%d_%H-%M-%S}
-    subdir: ${hydra.job.num}-${scenario.name}-s${seed}
+    subdir: ${hydra.job.num}-${scenario.name}-${assembly_name:${assembly}}-s${seed}
   job:
     chdir: false

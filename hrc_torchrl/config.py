@@ -279,3 +279,24 @@ def discard_stub_run_dir(run_dir: str | Path) -> bool:
         return False
     shutil.rmtree(run_dir)
     return True
+
+
+# ---- run directory names -----------------------------------------------------------------------
+def assembly_label(value: Any) -> str:
+    """A short name for an ``assembly`` config value, for run directory names: the name in
+    ``conf/assemblies/``, the stem of a YAML path, or an inline mapping's ``name`` (``custom``
+    without one); characters other than letters, digits, ``.``, ``_`` and ``-`` become ``_``."""
+    import re
+
+    if isinstance(value, str):
+        p = Path(value)
+        name = p.stem if p.suffix in (".yaml", ".yml") else p.name
+    elif isinstance(value, DictConfig | Mapping):
+        name = value.get("name")
+    else:
+        name = None
+    return re.sub(r"[^A-Za-z0-9._-]", "_", str(name)) if name else "custom"
+
+
+# ${assembly_name:${assembly}} in conf/config.yaml's hydra.run.dir / hydra.sweep.subdir
+OmegaConf.register_new_resolver("assembly_name", assembly_label, replace=True)

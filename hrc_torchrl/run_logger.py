@@ -1,8 +1,8 @@
 """Run logging: a metrics CSV that is always written, plus Weights & Biases (offline by default).
 
-The CSV (``metrics.csv`` in the run directory) has a fixed header (:data:`METRIC_COLUMNS`); each
-row is flushed as it is written. It holds no wall-clock values, so the same seed on CPU gives the
-same file (speeds go to ``timings.csv`` and to W&B). On resume, :meth:`RunLogger.truncate_after` drops rows newer than
+The CSV (``metrics.csv`` in the run directory) has a fixed header (:data:`METRIC_COLUMNS`, plus
+:data:`AVERAGE_COLUMNS` when the run averages weights); each row is flushed as it is written. It
+holds no wall-clock values, so the same seed on CPU gives the same file (speeds go to ``timings.csv`` and to W&B). On resume, :meth:`RunLogger.truncate_after` drops rows newer than
 the checkpoint so no row is duplicated. W&B never needs a login or the network: ``mode=offline``
 (default) stores the run under ``<run_dir>/wandb`` for a later ``wandb sync``.
 """
@@ -21,14 +21,15 @@ METRIC_COLUMNS = (
     "train_total_time_mean", "train_return_mean", "train_stress_above_share",
     "eval_total_time_mean", "eval_total_time_p95", "eval_return_mean", "eval_final_stress_mean",
     "eval_steps_above_share", "eval_rests_mean",
-    # the weight average (train.weight_average_from), validated on the same folders
-    "eval_avg_total_time_mean", "eval_avg_total_time_p95", "eval_avg_return_mean",
 )
+# the weight average (train.weight_average_from), validated on the same folders: only in the
+# files of runs that average
+AVERAGE_COLUMNS = ("eval_avg_total_time_mean", "eval_avg_total_time_p95", "eval_avg_return_mean")
 
 
 class RunLogger:
     def __init__(self, run_dir: str | Path, logger_cfg: Mapping[str, Any], run_cfg: dict,
-                 run_name: str, resume: bool = False):
+                 run_name: str, resume: bool = False, average_columns: bool = False):
         self.run_dir = Path(run_dir)
         self.csv_path = self.run_dir / "metrics.csv"
         self.backend = logger_cfg.get("backend", "none")
@@ -38,7 +39,8 @@ class RunLogger:
         self._f = open(self.csv_path, "w" if new_file else "a", newline="")
         # a resumed run keeps the header its file was started with (written by an older version,
         # it may lack newer columns): rows must match the header they are appended under
-        fieldnames = METRIC_COLUMNS if new_file else _header(self.csv_path) or METRIC_COLUMNS
+        columns = METRIC_COLUMNS + (AVERAGE_COLUMNS if average_columns else ())
+        fieldnames = columns if new_file else _header(self.csv_path) or columns
         self._w = csv.DictWriter(self._f, fieldnames=fieldnames, extrasaction="ignore")
         if new_file:
             self._w.writeheader()
@@ -79,7 +81,7 @@ class RunLogger:
             return 0
         with open(csv_path, newline="") as f:
             reader = csv.DictReader(f)
-            fieldnames = reader.fieldnames or list(METRIC_COLUMNS)
+            fieldnames = reader.fieldnames or list(METRIC_COLUMNS + AVERAGE_COLUMNS)
             rows, last = [], -1
             for r in reader:
                 # a torn or garbled row (power loss, full disk) ends the trusted part of the file

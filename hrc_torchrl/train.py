@@ -17,8 +17,9 @@ backward, clip, step, soft target update) -> log -> validate -> checkpoint. Its 
 
 from __future__ import annotations
 
-import json
+import logging
 import math
+import os
 import signal
 import sys
 import time
@@ -28,15 +29,16 @@ from typing import Any
 
 import hydra
 import torch
+import yaml
 from omegaconf import DictConfig, OmegaConf
 from torchrl.collectors import Collector
 from torchrl.data import LazyTensorStorage, TensorDictReplayBuffer
 
-from hrc_torchrl.config import make_env_from_cfg
+from hrc_torchrl.config import discard_stub_run_dir, make_env_from_cfg, refuse_unknown_appended_keys
 from hrc_torchrl.errors import AssemblyError, ConfigError
-from hrc_torchrl.files import write_json
+from hrc_torchrl.files import write_json, write_text
 from hrc_torchrl.learn import validator as validation
-from hrc_torchrl.learn.checkpoint import FORMAT, CheckpointError, check_compatible
+from hrc_torchrl.learn.checkpoint import FORMAT, CheckpointError, check_compatible, load_policy
 from hrc_torchrl.learn.checkpointer import Checkpointer, open_resume, seed_everything
 from hrc_torchrl.learn.dqn import EpsilonSchedule
 from hrc_torchrl.learn.learner import Learner
@@ -54,8 +56,12 @@ class _StopRequested(Exception):
     pass
 
 
-def train(cfg: DictConfig, run_dir: str | Path) -> dict[str, Any]:
-    """Train Double DQN as configured; return the final summary. See the module docstring."""
+def train(cfg: DictConfig, run_dir: str | Path, *, interactive: bool | None = None
+          ) -> dict[str, Any]:
+    """Train Double DQN as configured; return the final summary (``eval_summary.json``; its
+    ``run_dir`` is where the run was written: the original one when resuming). ``interactive``
+    (default: whether stderr is a terminal) decides ``train.progress_bar=auto``. See the module
+    docstring."""
     s = TrainSettings.from_cfg(cfg)
     ckpt, run_dir = open_resume(s.resume, cfg, Path(run_dir))
     if s.num_threads:
@@ -75,14 +81,17 @@ def train(cfg: DictConfig, run_dir: str | Path) -> dict[str, Any]:
     ckpt_er.prepare()
     if ckpt is None:
         (run_dir / "config.yaml").write_text(OmegaConf.to_yaml(cfg, resolve=True))
+        write_text(run_dir / "assembly.yaml", yaml.safe_dump(env.assembly.to_dict(),
+                                                             sort_keys=False))
     validate = _validator(s, learner, eval_env, ckpt_er)
     state = TrainState() if ckpt is None else _resumed(ckpt_er, ckpt, run_dir)
-    epsilon = EpsilonSchedule(s.eps_init, s.eps_end, s.eps_anneal_iterations * env.T)
-    logger = RunLogger(run_dir, s.logger, resolved, s.run_name, resume=ckpt is not None)
+    epsilon = _epsilon_schedule(s, env)
+    logger = RunLogger(run_dir, s.logger, resolved, s.run_name, resume=ckpt is not None,
+                       average_columns=s.weight_average_from is not None)
     timings = TimingsLog(run_dir / "timings.csv", resume=ckpt is not None)
     collector = Collector(env, learner.policy, frames_per_batch=s.frames_per_batch,
                           total_frames=-1, device=s.device, auto_register_policy_transforms=False)
-    bar = _ProgressBar(s.episodes, state.episodes, enabled=s.progress_bar)
+    bar = _ProgressBar(s.episodes, state.episodes, s.progress_bar, interactive)
     recent = RecentEpisodes()
     t_start = time.perf_counter() - state.wall_s
     if ckpt is None and s.eval_every_frames:
@@ -97,7 +106,7 @@ def train(cfg: DictConfig, run_dir: str | Path) -> dict[str, Any]:
             for batch in collector if state.episodes < s.episodes else ():
                 # ---- collect & store
                 t_collect = time.perf_counter() - t0
-                n = _store(batch, buffer, state, recent)
+                n = _store(batch, buffer, state, recent, s.episodes)
                 # ---- gradient updates: sample, loss, backward, clip, step, soft target update
                 t1 = time.perf_counter()
                 learner.set_progress(min(1.0, state.episodes / s.episodes))
@@ -149,19 +158,44 @@ def train(cfg: DictConfig, run_dir: str | Path) -> dict[str, Any]:
     return _finish(cfg, s, state, learner, ckpt_er, logger, run_dir)
 
 
-def _store(batch, buffer: TensorDictReplayBuffer, state: TrainState,
-           recent: RecentEpisodes) -> int:
+def _store(batch, buffer: TensorDictReplayBuffer, state: TrainState, recent: RecentEpisodes,
+           budget: int) -> int:
     """Count a collected batch ``[num_envs, steps]`` (frames, finished episodes) and store its
-    transitions; return its frames."""
+    transitions; return the frames counted.
+
+    Training stops at exactly ``budget`` episodes: the batch that reaches it is cut after the
+    step in which the ``budget``-th episode ends (its later steps are neither stored nor
+    counted), and episodes beyond the budget that end in that same step (other envs) are not
+    counted (their last transitions are stored, like those of the episodes still running).
+    """
+    done = batch["next", "done"].squeeze(-1)  # [E, S]
+    needed = budget - state.episodes
+    by_step = done.sum(0).cumsum(0)  # [S] episodes finished up to each step
+    if int(by_step[-1]) >= needed:
+        last = int(torch.searchsorted(by_step, torch.tensor(needed, dtype=by_step.dtype)))
+        batch, done = batch[:, :last + 1], done[:, :last + 1].clone()
+        ended = done[:, -1].nonzero().squeeze(-1)  # envs (in index order) ending at that step
+        done[ended[needed - int(done[:, :-1].sum()):], -1] = False
     n = batch.numel()
     state.frames += n
     state.batches += 1
-    done = batch["next", "done"].squeeze(-1)
     state.episodes += int(done.sum())
     if bool(done.any()):
         recent.add(batch["next", "episode"][done])
     buffer.extend(batch.select(*BUFFER_KEYS).reshape(-1))
     return n
+
+
+def _epsilon_schedule(s: TrainSettings, env) -> EpsilonSchedule:
+    """ε linear in frames over :meth:`TrainSettings.eps_anneal_folders` folders (``env.T``
+    decisions each); says so when the budget caps ``collector.eps_anneal_iterations``."""
+    folders = s.eps_anneal_folders(env.iterations)
+    if folders < s.eps_anneal_iterations:
+        print(f"[hrc_torchrl] ε anneals over {folders} folders, not collector."
+              f"eps_anneal_iterations={s.eps_anneal_iterations}: collector.eps_anneal_fraction="
+              f"{s.eps_anneal_fraction:g} of the budget (train.episodes={s.episodes} x "
+              f"{env.iterations} folders)")
+    return EpsilonSchedule(s.eps_init, s.eps_end, folders * env.T)
 
 
 def _finish(cfg: DictConfig, s: TrainSettings, state: TrainState, learner: Learner,
@@ -172,8 +206,7 @@ def _finish(cfg: DictConfig, s: TrainSettings, state: TrainState, learner: Learn
     final_path = checkpointer.save("final.pt", state)
     if checkpointer.averaged_snapshots:
         checkpointer.save("averaged.pt", state, policy=learner.weight_average.module)
-    summary = final_summary(learner.actor, cfg, s, state, final_path,
-                            checkpointer.averaged_snapshots)
+    summary = final_summary(cfg, s, state, run_dir, final_path, checkpointer.averaged_snapshots)
     write_json(run_dir / "eval_summary.json", summary)
     logger.log_summary({k: v for k, v in summary.items() if isinstance(v, (int, float))})
     logger.close()
@@ -221,11 +254,15 @@ def _sigterm_requests_stop():
 
 
 class _ProgressBar:
-    """A tqdm bar over the episode budget (``train.progress_bar``); does nothing when off."""
+    """A tqdm bar over the episode budget; does nothing when off. ``setting``:
+    ``train.progress_bar`` (True, False or "auto": on when ``interactive``, by default when
+    stderr is a terminal)."""
 
-    def __init__(self, total: int, done: int, enabled: bool):
+    def __init__(self, total: int, done: int, setting: bool | str, interactive: bool | None):
         self.total, self._bar = total, None
-        if enabled:
+        if interactive is None:
+            interactive = sys.stderr.isatty()
+        if setting is True or (setting == "auto" and interactive):
             from tqdm.auto import tqdm
 
             self._bar = tqdm(total=total, initial=min(done, total), unit="ep",
@@ -243,9 +280,13 @@ class _ProgressBar:
 
 def _header(env, resolved: dict[str, Any]) -> dict[str, Any]:
     """What every checkpoint of the run carries besides its state: format, the shape signature
-    (observation size, actions, observation mode, tasks) and the resolved config."""
+    (observation size, actions, observation mode, tasks), the resolved config, and the problem
+    actually trained on (the assembly as :meth:`~hrc_torchrl.problem.assembly.Assembly.to_dict`
+    writes it, its identity, the scenario)."""
     return {"format": FORMAT, "obs_dim": env.obs_dim, "num_actions": env.A,
-            "obs_mode": env.obs_mode, "num_tasks": env.T, "config": resolved}
+            "obs_mode": env.obs_mode, "num_tasks": env.T, "config": resolved,
+            "assembly": env.assembly.to_dict(), "assembly_identity": env.assembly.identity,
+            "scenario": resolved["scenario"]["name"]}
 
 
 def _validator(s: TrainSettings, learner: Learner, eval_env,
@@ -258,14 +299,20 @@ def _validator(s: TrainSettings, learner: Learner, eval_env,
         average_from_episodes=average_from)
 
 
-def final_summary(actor, cfg: DictConfig, s: TrainSettings, state: TrainState,
+def final_summary(cfg: DictConfig, s: TrainSettings, state: TrainState, run_dir: Path,
                   final_path: Path, averaged_snapshots: int = 0) -> dict[str, Any]:
-    """Greedy final policy on ``train.final_eval_episodes`` evaluation folders."""
+    """The run's policy, greedy on ``train.final_eval_episodes`` evaluation folders
+    (``train.eval_seed``): the policy ``evaluate checkpoint=<run dir>`` uses, read back from its
+    file (``best.pt`` when validation kept one, else ``final.pt``); ``checkpoint`` names it."""
+    best = final_path.with_name("best.pt")
+    path = best if s.keep_best and best.is_file() else final_path
+    actor, _ = load_policy(path, device=s.device)
     n = s.final_eval_episodes
     env = make_env_from_cfg(cfg, num_envs=n, seed=s.seed)
     stats = validation.greedy_eval(actor, env, validation.folder_bank(env, n, s.eval_seed))
-    return {"scenario": cfg.scenario.name, "seed": s.seed, "episodes_evaluated": n,
-            "eval_seed": s.eval_seed, "checkpoint": str(final_path),
+    return {"scenario": cfg.scenario.name, "assembly": env.assembly.identity, "seed": s.seed,
+            "run_dir": str(run_dir), "checkpoint": str(path), "final_checkpoint": str(final_path),
+            "episodes_evaluated": n, "eval_seed": s.eval_seed,
             "frames": state.frames, "train_episodes": state.episodes,
             "updates": state.updates, "wall_s": round(state.wall_s, 2),
             "best_checkpoint_frames": state.best_frames,
@@ -275,16 +322,62 @@ def final_summary(actor, cfg: DictConfig, s: TrainSettings, state: TrainState,
             if math.isfinite(state.best_return) else None, **stats}
 
 
+def format_summary(summary: dict[str, Any]) -> str:
+    """The few lines the CLI ends with: where the run is, which policy was evaluated, how it
+    did, and the command that compares it with the baselines."""
+    run_dir, ckpt = Path(summary["run_dir"]), Path(summary["checkpoint"])
+    asm = summary["assembly"]
+    which = (f"best greedy validation return, frame {summary['best_checkpoint_frames']}"
+             + (", weight average" if summary["best_is_weight_average"] else "")
+             if ckpt.name == "best.pt" else "the last policy")
+    return "\n".join([
+        f"run directory: {run_dir}",
+        f"trained:       {summary['train_episodes']} episodes, {summary['frames']} frames, "
+        f"{summary['updates']} updates in {summary['wall_s']:.0f} s; scenario "
+        f"{summary['scenario']}, assembly {asm['name']} ({asm['num_tasks']} tasks, "
+        f"{asm['hash']})",
+        f"checkpoint:    {ckpt.relative_to(run_dir) if ckpt.is_relative_to(run_dir) else ckpt}"
+        f" ({which})",
+        f"greedy on {summary['episodes_evaluated']} evaluation folders (eval_seed "
+        f"{summary['eval_seed']}): total time mean {summary['eval_total_time_mean']:.3f} min, "
+        f"p95 {summary['eval_total_time_p95']:.3f} min",
+        f"vs the baselines: python -m hrc_torchrl.evaluate scenario={summary['scenario']} "
+        f"checkpoint={run_dir}"])
+
+
+def _discard_stub(hydra_dir: Path) -> None:
+    """A refused run, or a resume (it continues in the original run directory), leaves only
+    Hydra's stub in its run directory: remove it, and the folders above it (below the working
+    directory) that it leaves empty."""
+    if not discard_stub_run_dir(hydra_dir):
+        return
+    cwd = Path.cwd().resolve()
+    for parent in hydra_dir.resolve().parents:
+        if parent == cwd or cwd not in parent.parents or any(parent.iterdir()):
+            break
+        parent.rmdir()
+
+
 @hydra.main(config_path=str(default_conf_dir()), config_name="config", version_base="1.3")
 def main(cfg: DictConfig) -> float:
     from hydra.core.hydra_config import HydraConfig
+    from hydra.types import RunMode
 
+    hydra_cfg = HydraConfig.get()
+    hydra_dir = Path(hydra_cfg.runtime.output_dir)
+    if "RL_LOGGING_LEVEL" not in os.environ:
+        # torchrl logs e.g. each storage's allocation at INFO, on stdout, with ANSI colour codes
+        logging.getLogger("torchrl").setLevel(logging.WARNING)
     try:
-        summary = train(cfg, HydraConfig.get().runtime.output_dir)
+        refuse_unknown_appended_keys(cfg, list(hydra_cfg.overrides.task))
+        summary = train(cfg, hydra_dir, interactive=sys.stderr.isatty()
+                        and hydra_cfg.mode != RunMode.MULTIRUN)
     except (ConfigError, AssemblyError, CheckpointError) as exc:
         print(f"error: {exc}", file=sys.stderr)
         sys.exit(2)
-    print(json.dumps(summary, indent=2))
+    finally:
+        _discard_stub(hydra_dir)
+    print(format_summary(summary))
     return summary["eval_total_time_mean"]  # the objective of Hydra sweepers (Optuna)
 
 

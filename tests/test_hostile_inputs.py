@@ -504,8 +504,8 @@ def test_cli_bad_override_exits_nonzero_naming_the_key_and_writes_nothing(cli_re
     for overrides, key, proc, run in cli_results:
         assert proc.returncode != 0, (overrides, proc.stdout[-2000:], proc.stderr[-2000:])
         assert key in proc.stdout + proc.stderr, (overrides, proc.stderr[-2000:])
-        written = sorted(p.name for p in run.iterdir()) if run.exists() else []
-        assert set(written) <= {".hydra", "train.log"}, (overrides, written)
+        # not even Hydra's stub (.hydra/, an empty log) is left behind
+        assert not run.exists(), (overrides, sorted(p.name for p in run.iterdir()))
 
 
 def test_cli_bad_override_prints_one_clear_line_without_traceback(cli_results) -> None:

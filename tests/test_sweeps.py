@@ -22,9 +22,8 @@ REPO = Path(__file__).resolve().parents[1]
 TINY = [
     "train.episodes=32", "env.num_envs=8", "collector.frames_per_batch=64",
     "collector.init_random_frames=64", "buffer.batch_size=32", "train.eval_every_frames=0",
-    "train.final_eval_episodes=16", "train.eval_episodes=8", "train.progress_bar=false",
-    "train.num_threads=1",
-]
+    "train.final_eval_episodes=16", "train.eval_episodes=8", "train.num_threads=1",
+]  # train.progress_bar stays `auto`: no bar in a multirun
 
 
 def multirun(sweep_dir: Path, *overrides: str) -> subprocess.CompletedProcess:
@@ -47,15 +46,20 @@ def check_job(job_dir: Path, seed: int) -> dict:
     assert (job_dir / "checkpoints" / "final.pt").stat().st_size > 0
     summary = json.loads((job_dir / "eval_summary.json").read_text())
     assert summary["seed"] == seed and summary["episodes_evaluated"] == 16
+    # no validation (train.eval_every_frames=0), so no best.pt: the final policy is evaluated
     assert summary["checkpoint"] == str(job_dir / "checkpoints" / "final.pt")
+    assert summary["assembly"]["name"] == "folder" and (job_dir / "assembly.yaml").is_file()
+    assert not list(job_dir.glob("*.log")), "an empty Hydra job log"
     return summary
 
 
 def test_joblib_launcher_runs_two_seeds(tmp_path: Path) -> None:
     proc = multirun(tmp_path, "hydra/launcher=local_parallel", "logger=none", "seed=0,1")
     assert "Joblib.Parallel(n_jobs=2" in proc.stdout + proc.stderr
+    assert "ep/s" not in proc.stderr, "progress bars of parallel jobs"
+    assert "\x1b[" not in proc.stdout, "ANSI escapes (torchrl's INFO log lines)"
     for seed in (0, 1):
-        check_job(tmp_path / f"{seed}-high_variance-s{seed}", seed)
+        check_job(tmp_path / f"{seed}-high_variance-folder-s{seed}", seed)
     # the multirun directory is what the cross-seed comparison reads
     rows = compare.compare(compare.load_records([tmp_path]))
     assert [(r.scheduler, r.source, r.runs, r.seeds) for r in rows] == \
@@ -66,7 +70,7 @@ def test_submitit_local_launcher_runs_two_seeds(tmp_path: Path) -> None:
     proc = multirun(tmp_path, "hydra/launcher=submitit_local_jobs", "logger=none", "seed=0,1")
     assert "Submitit 'local' sweep output dir" in proc.stdout + proc.stderr
     for seed in (0, 1):
-        check_job(tmp_path / f"{seed}-high_variance-s{seed}", seed)
+        check_job(tmp_path / f"{seed}-high_variance-folder-s{seed}", seed)
     # one submitit job (own process, own folder) per Hydra job, each with a result
     results = list((tmp_path / ".submitit").glob("*/*_result.pkl"))
     assert len(results) == 2
@@ -78,7 +82,7 @@ def test_optuna_sweeper_reports_best_value(tmp_path: Path) -> None:
     proc = multirun(tmp_path, "hydra/sweeper=optuna_ddqn", "hydra.sweeper.n_trials=2",
                     "logger=none")
     best = yaml.safe_load((tmp_path / "optimization_results.yaml").read_text())
-    trials = sorted(tmp_path.glob("[0-9]*-high_variance-s0"))
+    trials = sorted(tmp_path.glob("[0-9]*-high_variance-folder-s0"))
     assert len(trials) == 2
     values = [check_job(t, 0)["eval_total_time_mean"] for t in trials]
     # the objective is train.main's return value: the final greedy mean total time (minimised)
@@ -94,7 +98,7 @@ def test_wandb_offline_one_run_per_job(tmp_path: Path) -> None:
     multirun(tmp_path, "logger=wandb", "seed=0,1")
     ids = set()
     for seed in (0, 1):
-        job = tmp_path / f"{seed}-high_variance-s{seed}"
+        job = tmp_path / f"{seed}-high_variance-folder-s{seed}"
         check_job(job, seed)
         runs = list((job / "wandb").glob("offline-run-*"))
         assert len(runs) == 1, runs

@@ -209,7 +209,7 @@ def test_tiny_training_writes_outputs_and_is_deterministic(tmp_path):
             assert (run / f).is_file(), f
     assert (tmp_path / "a/metrics.csv").read_text() == (tmp_path / "b/metrics.csv").read_text()
     assert s1["eval_total_time_mean"] == s2["eval_total_time_mean"]
-    assert s1["train_episodes"] >= 64 and s1["updates"] > 0
+    assert s1["train_episodes"] == 64 and s1["updates"] > 0
     rows = read_rows(tmp_path / "a/metrics.csv")
     frames = [int(r["frames"]) for r in rows]
     assert frames == sorted(set(frames))
@@ -238,6 +238,130 @@ def test_wandb_offline_run_holds_metrics(tmp_path, monkeypatch):
     data = b"".join(p.read_bytes() for p in runs[0].glob("run-*.wandb"))
     for key in (b"eval_total_time_mean", b"loss", b"epsilon"):
         assert key in data
+
+
+# ----------------------------------------------------------------------------- budget, records
+@pytest.mark.parametrize(("overrides", "episodes"), [
+    (("train.episodes=64",), 64),  # 8 envs: several episodes end in each batch of 64 frames
+    (("scenario=stress", "train.episodes=5", "train.eval_episodes=4",
+      "train.final_eval_episodes=4", "train.eval_every_frames=1024"), 5),  # 8 end together
+])
+def test_training_stops_at_exactly_the_episode_budget(tmp_path, overrides, episodes):
+    s = train(tiny_cfg(*overrides), tmp_path)
+    assert s["train_episodes"] == episodes
+    final = read_checkpoint(tmp_path / "checkpoints/final.pt")
+    rows = read_rows(tmp_path / "metrics.csv")
+    assert final["counters"]["episodes"] == int(rows[-1]["episodes"]) == episodes
+    assert int(rows[-1]["frames"]) == s["frames"] == final["counters"]["frames"]
+
+
+def test_epsilon_anneal_follows_a_shortened_budget(tmp_path, capsys):
+    from hrc_torchrl.learn.settings import TrainSettings
+
+    # the documented setups are not capped: 2600 (3000) folders <= half of 6000
+    for scenario, folders in (("high_variance", 2600), ("bimodal", 3000), ("stress", 2600)):
+        cfg = compose_config([f"scenario={scenario}"])
+        assert TrainSettings.from_cfg(cfg).eps_anneal_folders(cfg.scenario.iterations) == folders
+    short = TrainSettings.from_cfg(compose_config(["train.episodes=600"]))
+    assert short.eps_anneal_folders(1) == 300
+    # a short run ends at eps_end (ε over the first 32 of 64 folders), and says so
+    train(tiny_cfg(), tmp_path)
+    assert "ε anneals over 32 folders" in capsys.readouterr().out
+    rows = read_rows(tmp_path / "metrics.csv")
+    assert float(rows[-1]["epsilon"]) == pytest.approx(0.05)
+    with pytest.raises(ConfigError, match="collector.eps_anneal_fraction"):
+        TrainSettings.from_cfg(compose_config(["collector.eps_anneal_fraction=0"]))
+
+
+def test_run_records_the_assembly_and_the_evaluated_checkpoint(tmp_path):
+    import json
+
+    import yaml
+
+    from hrc_torchrl.learn.checkpoint import load_policy
+    from hrc_torchrl.problem.assembly import Assembly, load_assembly
+
+    custom = tmp_path / "six.yaml"
+    folder = load_assembly("folder").to_dict()
+    custom.write_text(yaml.safe_dump({**folder, "name": "six", "tasks": folder["tasks"][:6]}))
+    s = train(tiny_cfg(f"assembly={custom}"), tmp_path / "run")
+    run = tmp_path / "run"
+    asm = Assembly.from_dict(yaml.safe_load((run / "assembly.yaml").read_text()))
+    assert asm.num_tasks == 6 and asm.identity == s["assembly"]
+    assert json.loads((run / "eval_summary.json").read_text())["assembly"]["name"] == "six"
+    for name in ("last.pt", "final.pt", "best.pt"):
+        ckpt = read_checkpoint(run / "checkpoints" / name)
+        assert ckpt["assembly"] == asm.to_dict() and ckpt["assembly_identity"] == asm.identity
+        assert ckpt["scenario"] == "high_variance"
+    # the summary evaluates what `evaluate checkpoint=<run>` loads: best.pt, read back
+    assert s["checkpoint"] == str(run / "checkpoints/best.pt")
+    assert s["final_checkpoint"] == str(run / "checkpoints/final.pt")
+    assert s["run_dir"] == str(run)
+    actor, _ = load_policy(run)
+    best = read_checkpoint(run / "checkpoints/best.pt")["actor"]
+    assert all(torch.equal(v, best[k]) for k, v in actor.state_dict().items())
+    # without weight averaging, no eval_avg_* columns
+    header = (run / "metrics.csv").read_text().splitlines()[0].split(",")
+    assert "eval_total_time_mean" in header and not any(c.startswith("eval_avg_") for c in header)
+
+
+def test_assembly_name_resolver_names_run_directories():
+    from omegaconf import OmegaConf
+
+    from hrc_torchrl.config import assembly_label
+
+    assert assembly_label("folder") == "folder"
+    assert assembly_label("some/dir/my line.yaml") == "my_line"
+    assert assembly_label(OmegaConf.create({"name": "inline", "tasks": []})) == "inline"
+    assert assembly_label({"tasks": []}) == "custom"
+    cfg = OmegaConf.create({"assembly": "x/six.yml", "d": "${assembly_name:${assembly}}-s0"})
+    assert cfg.d == "six-s0"
+
+
+def test_progress_bar_auto_shows_only_when_interactive(tmp_path, capsys):
+    train(tiny_cfg("train.progress_bar=auto", "train.episodes=16"), tmp_path / "a",
+          interactive=False)
+    assert "ep/s" not in capsys.readouterr().err
+    train(tiny_cfg("train.progress_bar=auto", "train.episodes=16"), tmp_path / "b",
+          interactive=True)
+    assert "16/16" in capsys.readouterr().err
+    with pytest.raises(ConfigError, match="train.progress_bar"):
+        train(tiny_cfg("train.progress_bar=sometimes"), tmp_path / "c")
+
+
+def test_cli_refuses_typos_leaves_nothing_behind_and_ends_with_a_summary(tmp_path):
+    import os
+    import subprocess
+    import sys
+
+    env = {**os.environ, "WANDB_MODE": "disabled", "OMP_NUM_THREADS": "1"}
+    tiny = [o for o in TINY if o != "train.progress_bar=false"]
+
+    def cli(*args):
+        return subprocess.run([sys.executable, "-m", "hrc_torchrl.train", *tiny, *args],
+                              cwd=tmp_path, env=env, capture_output=True, text=True, timeout=300)
+
+    # an appended typo: rc 2, one line naming it, no run directory
+    bad = cli("+optim.lrr=0.01")
+    assert bad.returncode == 2, bad.stderr[-2000:]
+    assert bad.stderr.strip().splitlines() == [bad.stderr.strip()] and "optim.lrr" in bad.stderr
+    assert not (tmp_path / "outputs").exists()
+    bad = cli("optim.lr=-1", "hydra.run.dir=refused")
+    assert bad.returncode == 2 and not (tmp_path / "refused").exists()
+    # a run: a human-readable ending, no ANSI escapes, no empty log file, the assembly in the name
+    ok = cli("train.episodes=16")
+    assert ok.returncode == 0, ok.stderr[-2000:]
+    (run,) = (tmp_path / "outputs/train/high_variance").iterdir()
+    assert run.name.endswith("-folder-s0")
+    assert f"run directory: {run}" in ok.stdout
+    assert "checkpoint:    checkpoints/best.pt" in ok.stdout and "total time mean" in ok.stdout
+    assert "\x1b[" not in ok.stdout + ok.stderr and "{" not in ok.stdout
+    assert not list(run.glob("*.log"))
+    # a resume continues in the original directory and leaves no new one
+    again = cli("train.episodes=32", f"resume={run}")
+    assert again.returncode == 0, again.stderr[-2000:]
+    assert list((tmp_path / "outputs/train/high_variance").iterdir()) == [run]
+    assert f"run directory: {run}" in again.stdout
 
 
 # ----------------------------------------------------------------------------- resume
@@ -277,15 +401,20 @@ def test_interrupted_run_resumes_and_ends_where_uninterrupted_would(tmp_path, mo
 
 
 # ----------------------------------------------------------------------------- weight averaging
+VALIDATION_FOLDERS = 16  # TINY's train.eval_episodes (the final evaluation uses 32)
+
+
 def _record_greedy_evals(monkeypatch) -> list[tuple[int, dict]]:
-    """Every greedy evaluation during training: (id of the network, a copy of its weights)."""
+    """Every greedy validation during training (not the final evaluation): (id of the network,
+    a copy of its weights)."""
     import hrc_torchrl.learn.validator as validator
 
     real_eval, calls = validator.greedy_eval, []
 
-    def recording(actor, *a, **kw):
-        calls.append((id(actor), {k: v.clone() for k, v in actor.state_dict().items()}))
-        return real_eval(actor, *a, **kw)
+    def recording(actor, env, times, **kw):
+        if times.shape[0] == VALIDATION_FOLDERS:
+            calls.append((id(actor), {k: v.clone() for k, v in actor.state_dict().items()}))
+        return real_eval(actor, env, times, **kw)
 
     monkeypatch.setattr(validator, "greedy_eval", recording)
     return calls
@@ -296,8 +425,7 @@ def test_weight_average_is_the_mean_of_the_online_weights_at_each_validation(tmp
     calls = _record_greedy_evals(monkeypatch)
     s = train(tiny_cfg("train.episodes=96", "train.weight_average_from=0.5"), tmp_path)
     online_id = calls[0][0]
-    # one online evaluation per validation row, then final_summary's (the final online policy)
-    online = [w for i, w in calls if i == online_id][:-1]
+    online = [w for i, w in calls if i == online_id]  # one per validation row
     rows = [r for r in read_rows(tmp_path / "metrics.csv") if r["eval_total_time_mean"]]
     assert len(online) == len(rows)
     folded = [k for k, r in enumerate(rows) if r["eval_avg_total_time_mean"]]
@@ -326,9 +454,11 @@ def test_weight_average_becomes_best_pt_when_it_validates_best(tmp_path, monkeyp
     real_eval, online, averages = validator.greedy_eval, {}, []
     onlines = []  # the online weights at each validation, up to best.pt's
 
-    def average_always_wins(actor, *a, **kw):
+    def average_always_wins(actor, env, times, **kw):
+        out = real_eval(actor, env, times, **kw)
+        if times.shape[0] != VALIDATION_FOLDERS:  # the final evaluation (of best.pt)
+            return out
         online.setdefault("id", id(actor))  # the first evaluation (frame 0) is the online network
-        out = real_eval(actor, *a, **kw)
         weights = {k: v.clone() for k, v in actor.state_dict().items()}
         if id(actor) == online["id"]:
             if len(averages) < 2:
@@ -341,6 +471,7 @@ def test_weight_average_becomes_best_pt_when_it_validates_best(tmp_path, monkeyp
     monkeypatch.setattr(validator, "greedy_eval", average_always_wins)
     s = train(tiny_cfg("train.episodes=96", "train.weight_average_from=0.5"), tmp_path)
     assert s["best_is_weight_average"] is True
+    assert s["checkpoint"] == str(tmp_path / "checkpoints/best.pt")  # what evaluate uses
     best = read_checkpoint(tmp_path / "checkpoints/best.pt")
     averaged = read_checkpoint(tmp_path / "checkpoints/averaged.pt")
     # ties go to the earlier snapshot, so best.pt is the average at its second fold...
@@ -383,11 +514,12 @@ def test_interrupted_weight_average_resumes_with_its_snapshots(tmp_path, monkeyp
 def test_resumed_run_appends_under_its_files_header(tmp_path):
     from hrc_torchrl.run_logger import METRIC_COLUMNS, RunLogger
 
-    old_columns = [c for c in METRIC_COLUMNS if not c.startswith("eval_avg_")]
+    old_columns = [c for c in METRIC_COLUMNS if c != "eval_rests_mean"]  # an older file
     (tmp_path / "metrics.csv").write_text(",".join(old_columns) + "\n" + "1" + "," * (
         len(old_columns) - 1) + "\n")
-    log = RunLogger(tmp_path, {"backend": "none"}, {}, "r", resume=True)
-    log.log({"frames": 2, "eval_total_time_mean": 6.1, "eval_avg_total_time_mean": 6.0})
+    log = RunLogger(tmp_path, {"backend": "none"}, {}, "r", resume=True, average_columns=True)
+    log.log({"frames": 2, "eval_total_time_mean": 6.1, "eval_avg_total_time_mean": 6.0,
+             "eval_rests_mean": 0.0})
     log.close()
     rows = read_rows(tmp_path / "metrics.csv")
     assert list(rows[0]) == old_columns and [r["frames"] for r in rows] == ["1", "2"]

@@ -9,5 +9,5 @@ final_eval_episodes: 1000   # evaluation of the final greedy policy (written to 
 weight_average_from: null   # stochastic weight averaging: from this fraction of `episodes` on, average the
                             # online weights at every validation; the average is validated and can be best.pt
                             # (checkpoints/averaged.pt holds the final average). null = off
-progress_bar: true
+progress_bar: auto          # a tqdm bar of episodes: true | false | auto (only when stderr is a terminal, never in a multirun)
 num_threads: 1              # torch intra-op threads; 1 is fastest for these small batched ops on CPU (null = torch default)

@@ -46,7 +46,8 @@ class TrainSettings:
     init_random_frames: int             # frames before the first gradient update
     eps_init: float
     eps_end: float
-    eps_anneal_iterations: int          # folders over which ε goes from eps_init to eps_end
+    eps_anneal_iterations: int          # folders over which ε goes from eps_init to eps_end ...
+    eps_anneal_fraction: float          # ... at most this fraction of the budget (in folders)
     # buffer
     buffer_size: int
     batch_size: int                     # <= buffer_size
@@ -66,7 +67,7 @@ class TrainSettings:
     final_eval_episodes: int
     weight_average_from: float | None   # fraction of episodes in [0, 1); None: off
     num_threads: int | None
-    progress_bar: bool
+    progress_bar: bool | str            # True, False or "auto" (only on an interactive terminal)
     # logger / checkpointing
     logger: dict[str, Any]
     log_every_frames: int
@@ -141,12 +142,17 @@ class TrainSettings:
                                   "validation: it needs train.eval_every_frames > 0, got "
                                   f"{eval_every!r}")
         anneal = integer("collector.eps_anneal_iterations", 0)
+        anneal_fraction = check_number("collector.eps_anneal_fraction",
+                                       get("collector.eps_anneal_fraction"), positive=True,
+                                       unit=True)
         eval_seed = integer("train.eval_seed", 0, 2**63 - 1)
         eps_init, eps_end = (check_number(k, get(k), unit=True)
                              for k in ("collector.eps_init", "collector.eps_end"))
         num_threads = optional("train.num_threads",
                                lambda k, v: check_int(k, v, minimum=1, maximum=1024))
-        progress_bar = check_bool("train.progress_bar", get("train.progress_bar"))
+        progress_bar = get("train.progress_bar")
+        if progress_bar != "auto":
+            progress_bar = check_bool("train.progress_bar (true, false or auto)", progress_bar)
         backend = check_choice("logger.backend", get("logger.backend"), LOGGER_BACKENDS)
         if backend == "wandb":
             check_choice("logger.mode", get("logger.mode"), WANDB_MODES)
@@ -176,7 +182,8 @@ class TrainSettings:
         return cls(
             seed=seed, device=torch.device(device), num_envs=num_envs,
             frames_per_batch=fpb, init_random_frames=init_random, eps_init=eps_init,
-            eps_end=eps_end, eps_anneal_iterations=anneal, buffer_size=size, batch_size=batch,
+            eps_end=eps_end, eps_anneal_iterations=anneal,
+            eps_anneal_fraction=anneal_fraction, buffer_size=size, batch_size=batch,
             network=network,
             loss={"gamma": gamma, "tau": tau, "double_dqn": double_dqn,
                   "loss_function": loss_function, "impl": impl},
@@ -187,3 +194,10 @@ class TrainSettings:
             num_threads=num_threads, progress_bar=progress_bar, logger=logger,
             log_every_frames=log_every, ckpt_every_frames=ckpt_every, save_buffer=save_buffer,
             keep_best=keep_best, resume=resume or None, run_name=str(get("run_name")))
+
+    def eps_anneal_folders(self, iterations: int) -> int:
+        """Folders over which ε anneals: ``collector.eps_anneal_iterations``, capped at
+        ``collector.eps_anneal_fraction`` of the budget (``train.episodes`` x ``iterations``
+        folders per episode), so that a shortened run still ends at ``eps_end``."""
+        budget = int(self.eps_anneal_fraction * self.episodes * iterations)
+        return min(self.eps_anneal_iterations, budget)
