@@ -5,8 +5,8 @@
   target of an uninterrupted run with ``final.pt`` written and a ``metrics.csv`` that has every
   row once, in order, with the rows from before each checkpoint kept byte-for-byte. A kill
   before the first checkpoint makes ``resume`` fail clearly and a fresh start works; SIGTERM
-  saves ``last.pt`` and exits 130; a torn metrics row or an already-finished checkpoint must
-  not break the resume (both xfail: bugs outside this suite's files).
+  saves ``last.pt`` and exits 130; a torn metrics row or an already-finished checkpoint does
+  not break the resume.
 - ``python -m hrc_torchrl.evaluate`` killed at random moments, and killed in the middle of
   writing ``results.json`` (deterministically, through the real pipeline), never leaves a
   half-written results file: it is absent, the previous complete one, or the new complete one.
@@ -196,7 +196,7 @@ def test_sigterm_saves_last_pt_exits_130_and_resumes(tmp_path: Path) -> None:
     rows = read_rows(run / "metrics.csv")
     assert int(rows[-1]["frames"]) <= stopped
     summary = train(compose_config([*no_ckpt, f"resume={run}"]), tmp_path / "elsewhere")
-    assert summary["train_episodes"] >= 200 and summary["frames"] > stopped
+    assert summary["train_episodes"] == 200 and summary["frames"] > stopped
     frames = [int(r["frames"]) for r in read_rows(run / "metrics.csv")]
     assert frames == sorted(set(frames)) and frames[-1] == summary["frames"]
 

@@ -786,6 +786,8 @@ def test_not_a_checkpoint_at_all(tmp_path: Path) -> None:
     with pytest.raises(CheckpointError, match="no checkpoint"):
         read_checkpoint(tmp_path / "empty_run")
     junk = tmp_path / "junk.pt"
-    junk.write_bytes(pickle.dumps({"format": "hrc_torchrl/ddqn-v1"}))  # a plain pickle
+    # a plain pickle (not a torch zip file), in the protocol torch.load expects, so that torch
+    # does not warn about the protocol before refusing it
+    junk.write_bytes(pickle.dumps({"format": "hrc_torchrl/ddqn-v1"}, protocol=2))
     with pytest.raises(CheckpointError):
         read_checkpoint(junk)
