@@ -1,18 +1,27 @@
 """Entry point: Double DQN training, ``python -m hrc_torchrl.train scenario=bimodal``.
 
-Leaves in the run directory: ``config.yaml`` (resolved config), ``metrics.csv`` (deterministic
-for a seed on CPU), ``timings.csv`` (steps/s, wall time), ``checkpoints/last.pt`` (every
-``checkpointing.every_frames``), ``checkpoints/final.pt`` (the last policy) and
+Leaves in the run directory (``outputs/train/<scenario>/<time>-<assembly>-s<seed>``):
+``config.yaml`` (resolved config), ``assembly.yaml`` (the assembly trained on), ``metrics.csv``
+(deterministic for a seed on CPU), ``timings.csv`` (steps/s, wall time), ``checkpoints/last.pt``
+(every ``checkpointing.every_frames``), ``checkpoints/final.pt`` (the last policy),
 ``checkpoints/best.pt`` (highest greedy validation return, frame 0 included),
 ``checkpoints/averaged.pt`` (with ``train.weight_average_from``: the weight average, see
-:mod:`hrc_torchrl.learn.validator`), ``eval_summary.json`` (final greedy policy on
-``train.final_eval_episodes`` evaluation folders), and ``wandb/`` (offline run).
+:mod:`hrc_torchrl.learn.validator`), ``eval_summary.json`` (the policy ``evaluate
+checkpoint=<run dir>`` uses, ``best.pt`` or else ``final.pt``, greedy on
+``train.final_eval_episodes`` evaluation folders; ``checkpoint`` names the file, ``assembly``
+the assembly's name, content hash and size), and ``wandb/`` (offline run). Every checkpoint
+also carries the assembly and the scenario. Training stops at exactly ``train.episodes``
+episodes.
 
 The loop, top to bottom: set ε -> collect a batch -> store -> k gradient updates (sample, loss,
 backward, clip, step, soft target update) -> log -> validate -> checkpoint. Its parts live in
 :mod:`hrc_torchrl.learn`: ``settings`` (the validated config), ``state`` (the counters),
 ``learner`` (networks, loss, optimizer), ``validator`` (greedy validation, weight average) and
 ``checkpointer`` (save / resume / best).
+
+The CLI refuses bad input (unknown keys included, even appended with ``+``) with one line and
+exit status 2, leaving no run directory; it ends with a few lines naming the run directory, the
+evaluated checkpoint and its greedy mean / p95 total time.
 """
 
 from __future__ import annotations
