@@ -181,7 +181,7 @@ def _store(batch, buffer: TensorDictReplayBuffer, state: TrainState, recent: Rec
     needed = budget - state.episodes
     by_step = done.sum(0).cumsum(0)  # [S] episodes finished up to each step
     if int(by_step[-1]) >= needed:
-        last = int(torch.searchsorted(by_step, torch.tensor(needed, dtype=by_step.dtype)))
+        last = int(torch.searchsorted(by_step, by_step.new_tensor(needed)))
         batch, done = batch[:, :last + 1], done[:, :last + 1].clone()
         ended = done[:, -1].nonzero().squeeze(-1)  # envs (in index order) ending at that step
         done[ended[needed - int(done[:, :-1].sum()):], -1] = False
