@@ -46,10 +46,11 @@ from hrc_torchrl.learn.checkpoint import (
     load_policy,
     read_checkpoint,
 )
+from hrc_torchrl.learn.settings import TrainSettings
 from hrc_torchrl.problem.assembly import Assembly, default_conf_dir
 from hrc_torchrl.problem.operator_models import make_operator_model
 from hrc_torchrl.sim import HRCSchedulingEnv, StressConfig
-from hrc_torchrl.train import train, validate_train_cfg
+from hrc_torchrl.train import train
 
 REPO = Path(__file__).resolve().parents[1]
 FOLDER_YAML = default_conf_dir() / "assemblies" / "folder.yaml"
@@ -344,7 +345,7 @@ def test_unreadable_assembly_files(tmp_path: Path) -> None:
 # ================================================================================================
 # 2. bad overrides
 # ================================================================================================
-# (overrides, where it must fail: "env" = make_env_from_cfg, "train" = validate_train_cfg,
+# (overrides, where it must fail: "env" = make_env_from_cfg, "train" = TrainSettings.from_cfg,
 #  text the message must contain)
 BAD_OVERRIDES = [
     ("env.num_envs=abc", "train", "env.num_envs"),
@@ -403,8 +404,9 @@ BAD_OVERRIDES = [
     ("optim.max_grad_norm=abc", "train", "optim.max_grad_norm"),
     ("loss.gamma=2", "train", "loss.gamma"),
     ("loss.tau=0", "train", "loss.tau"),
-    ("train.eps_init=1.5", "train", "train.eps_init"),
-    ("train.eps_end=-0.1", "train", "train.eps_end"),
+    ("collector.eps_init=1.5", "train", "collector.eps_init"),
+    ("collector.eps_end=-0.1", "train", "collector.eps_end"),
+    ("collector.eps_anneal_iterations=-1", "train", "collector.eps_anneal_iterations"),
     ("train.episodes=2.5", "train", "train.episodes"),
     ("train.episodes=0", "train", "train.episodes"),
     ("buffer.batch_size=abc", "train", "buffer.batch_size"),
@@ -427,13 +429,13 @@ def test_bad_override_is_a_config_error_naming_the_key(overrides: str, stage: st
     else:
         cfg = compose_config(overrides.split())
         with pytest.raises((ConfigError, AssemblyError)) as info:
-            validate_train_cfg(cfg) if stage == "train" else make_env_from_cfg(cfg)
+            TrainSettings.from_cfg(cfg) if stage == "train" else make_env_from_cfg(cfg)
     msg = str(info.value)
     assert fragment in msg, msg
     assert "\n" not in msg and len(msg) < 600, msg
 
 
-# keys validate_train_cfg (hrc_torchrl/train.py, which this suite may not edit) does not check:
+# training keys that TrainSettings.from_cfg (hrc_torchrl/learn/settings.py) must check itself:
 # each of these crashes later with a TypeError/ValueError/AttributeError deep in the loop, or
 # after run files have been written, or tries to allocate terabytes
 UNVALIDATED_TRAIN_KEYS = [
@@ -448,11 +450,11 @@ UNVALIDATED_TRAIN_KEYS = [
 
 
 @pytest.mark.parametrize("override", UNVALIDATED_TRAIN_KEYS)
-def test_validate_train_cfg_checks_every_key(override: str) -> None:
+def test_train_settings_check_every_key(override: str) -> None:
     cfg = compose_config([override])
     key = override.split("=")[0]
     with pytest.raises(ConfigError, match=re.escape(key)):
-        validate_train_cfg(cfg)
+        TrainSettings.from_cfg(cfg)
 
 
 @pytest.mark.parametrize("override", ["optim.lr=[", "optim.lr=]", "optim.lr=${",
@@ -464,7 +466,7 @@ def test_unparsable_override_is_a_config_error_naming_it(override: str) -> None:
 
 def test_override_with_extra_equals_is_a_string_value() -> None:
     with pytest.raises(ConfigError, match="optim.lr"):
-        validate_train_cfg(compose_config(["optim.lr=1=2="]))  # Hydra reads the string '1=2='
+        TrainSettings.from_cfg(compose_config(["optim.lr=1=2="]))  # Hydra reads the string '1=2='
 
 
 @pytest.mark.parametrize("override,exc_name,fragment", [
@@ -508,8 +510,8 @@ def test_cli_bad_override_exits_nonzero_naming_the_key_and_writes_nothing(cli_re
     for overrides, key, proc, run in cli_results:
         assert proc.returncode != 0, (overrides, proc.stdout[-2000:], proc.stderr[-2000:])
         assert key in proc.stdout + proc.stderr, (overrides, proc.stderr[-2000:])
-        written = sorted(p.name for p in run.iterdir()) if run.exists() else []
-        assert set(written) <= {".hydra", "train.log"}, (overrides, written)
+        # not even Hydra's stub (.hydra/, an empty log) is left behind
+        assert not run.exists(), (overrides, sorted(p.name for p in run.iterdir()))
 
 
 def test_cli_bad_override_prints_one_clear_line_without_traceback(cli_results) -> None:
@@ -790,6 +792,8 @@ def test_not_a_checkpoint_at_all(tmp_path: Path) -> None:
     with pytest.raises(CheckpointError, match="no checkpoint"):
         read_checkpoint(tmp_path / "empty_run")
     junk = tmp_path / "junk.pt"
-    junk.write_bytes(pickle.dumps({"format": "hrc_torchrl/ddqn-v1"}))  # a plain pickle
+    # a plain pickle (not a torch zip file), in the protocol torch.load expects, so that torch
+    # does not warn about the protocol before refusing it
+    junk.write_bytes(pickle.dumps({"format": "hrc_torchrl/ddqn-v1"}, protocol=2))
     with pytest.raises(CheckpointError):
         read_checkpoint(junk)

@@ -1,8 +1,7 @@
-# Training length and exploration (docs/model.md §6), taken from the scenario by default.
-episodes: ${scenario.train.episodes}
-eps_init: 1.0
-eps_end: 0.05
-eps_anneal_iterations: ${scenario.train.eps_anneal_iterations}   # folders; converted to frames
+# Training budget, validation and the final evaluation (docs/model.md §6). A scenario whose setup
+# trains for another budget has its own file in conf/train/scenario/ (scenario=stress:
+# conf/train/scenario/stress.yaml), added on top of this one; `train.episodes=...` wins over both.
+episodes: 6000              # training length (episodes)
 eval_every_frames: 5000     # greedy evaluation on the validation folders during training (0 disables)
 eval_episodes: 200
 eval_seed: 1000003          # evaluation folders: disjoint from the training seed
@@ -10,5 +9,5 @@ final_eval_episodes: 1000   # evaluation of the final greedy policy (written to 
 weight_average_from: null   # stochastic weight averaging: from this fraction of `episodes` on, average the
                             # online weights at every validation; the average is validated and can be best.pt
                             # (checkpoints/averaged.pt holds the final average). null = off
-progress_bar: true
+progress_bar: auto          # a tqdm bar of episodes: true | false | auto (only when stderr is a terminal, never in a multirun)
 num_threads: 1              # torch intra-op threads; 1 is fastest for these small batched ops on CPU (null = torch default)
