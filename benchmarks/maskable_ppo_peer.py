@@ -38,17 +38,18 @@ class SB3Policy:
 
 
 def evaluate_policies(scenario: str, episodes: int, policies: dict) -> dict:
-    from hrc_torchrl.config import compose_config
+    from hrc_torchrl.config import compose_config, problem_from_cfg
     from hrc_torchrl.evaluation.metrics import summary
     from hrc_torchrl.evaluation.runner import run_scheduler, sample_folders
     from hrc_torchrl.schedulers import PolicyScheduler
 
     cfg = compose_config([f"scenario={scenario}", f"episodes={episodes}"],
                          config_name="evaluate")
-    times = sample_folders(cfg, episodes, int(cfg.eval_seed))
+    problem = problem_from_cfg(cfg)
+    times = sample_folders(problem, episodes, int(cfg.eval_seed))
     out = {}
     for name, (policy, obs_mode) in policies.items():
-        res = run_scheduler(cfg, PolicyScheduler(policy, obs_mode=obs_mode, name=name), times)
+        res = run_scheduler(problem, PolicyScheduler(policy, obs_mode=obs_mode, name=name), times)
         out[name] = summary(res.total_time)
     return out
 
@@ -66,7 +67,7 @@ def main() -> None:
     from stable_baselines3.common.env_util import make_vec_env
 
     from hrc_torchrl.learn.checkpoint import load_policy
-    from hrc_torchrl.sim.gym_env import FolderAssemblyEnv
+    from hrc_torchrl.sim.gym_env import make_folder_env
 
     run = args.ddqn_run
     if run is None:
@@ -80,7 +81,7 @@ def main() -> None:
         last = list(csv.DictReader(f))[-1]
     ddqn_frames, ddqn_wall = int(last["frames"]), float(last["wall_s"])
 
-    venv = make_vec_env(lambda: FolderAssemblyEnv(scenario=args.scenario),
+    venv = make_vec_env(lambda: make_folder_env(scenario=args.scenario),
                         n_envs=args.n_envs, seed=args.seed)
     model = MaskablePPO("MlpPolicy", venv, seed=args.seed, verbose=0, device="cpu")
     t0 = time.perf_counter()

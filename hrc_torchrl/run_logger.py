@@ -47,7 +47,7 @@ class RunLogger:
             self._f.flush()
         self.wandb_run = None
         if self.backend == "wandb" and logger_cfg.get("mode", "offline") != "disabled":
-            self.wandb_run = _init_wandb(self.run_dir, logger_cfg, run_cfg, run_name)
+            self.wandb_run = init_wandb(self.run_dir, logger_cfg, run_cfg, run_name)
 
     def log(self, row: Mapping[str, Any]) -> None:
         clean = {k: _fmt(v) for k, v in row.items() if k in self._w.fieldnames}
@@ -115,7 +115,7 @@ def _fmt(v: Any) -> Any:
     return v
 
 
-def _init_wandb(run_dir: Path, cfg: Mapping[str, Any], run_cfg: dict, run_name: str):
+def init_wandb(run_dir: Path, cfg: Mapping[str, Any], run_cfg: dict, run_name: str):
     os.environ.setdefault("WANDB_SILENT", "true")
     import wandb
 

@@ -232,7 +232,7 @@ def test_resume_after_a_torn_metrics_row(tmp_path: Path, torn: str) -> None:
 
 # ---- evaluation -------------------------------------------------------------------------------
 EVAL_ARGS = ["hrc_torchrl.evaluate", "scenario=high_variance", "episodes=400",
-             "schedulers=[static,dispatch,random]", "dispatch.samples=2000", "logger=none"]
+             "schedulers=[static,dispatch,random]", "scheduler.dispatch.samples=2000", "logger=none"]
 
 
 def _complete_results(path: Path) -> dict:

@@ -49,6 +49,7 @@ from hrc_torchrl.learn.checkpoint import (
 from hrc_torchrl.learn.settings import TrainSettings
 from hrc_torchrl.problem.assembly import Assembly, default_conf_dir
 from hrc_torchrl.problem.operator_models import make_operator_model
+from hrc_torchrl.problem.problem import Problem
 from hrc_torchrl.sim import HRCSchedulingEnv, StressConfig
 from hrc_torchrl.train import train
 
@@ -190,8 +191,8 @@ def mutate(d: dict[str, Any], data: st.DataObject) -> None:
 def assert_env_runs(asm: Assembly, kind: str, seed: int) -> None:
     """A validated assembly: an env on it resets and steps, with finite outputs."""
     model = make_operator_model(asm, {"kind": kind, "sigma": 0.2, "sigma_mode": "absolute"})
-    env = HRCSchedulingEnv(asm, model, num_envs=3, iterations=2,
-                           stress=StressConfig(enabled=True), seed=seed)
+    env = HRCSchedulingEnv(Problem(asm, model, iterations=2, stress=StressConfig(enabled=True)),
+                           num_envs=3, seed=seed)
     td = env.reset()
     for _ in range(3):
         live = ~td["done"].squeeze(-1)

@@ -9,6 +9,3 @@ iterations: 1
 default_reward: elapsed          # the reward used by reward=auto (the default)
 stress:
   enabled: false
-train:
-  episodes: 6000
-  eps_anneal_iterations: 2600

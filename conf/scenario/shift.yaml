@@ -8,6 +8,3 @@ iterations: 10
 default_reward: elapsed          # the reward used by reward=auto (the default)
 stress:
   enabled: false
-train:
-  episodes: 600
-  eps_anneal_iterations: 2600
