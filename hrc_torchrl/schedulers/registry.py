@@ -18,7 +18,9 @@ from typing import Any
 
 from hrc_torchrl.errors import ConfigError, check_choice, check_int, check_number, short_repr
 from hrc_torchrl.problem.operator_models import expected_durations
+from hrc_torchrl.problem.pace import PacePrior
 from hrc_torchrl.problem.problem import Problem
+from hrc_torchrl.schedulers.adaptive import AdaptiveDispatchScheduler, RestAheadDispatchScheduler
 from hrc_torchrl.schedulers.bounds import Clairvoyant
 from hrc_torchrl.schedulers.dispatch import DispatchScheduler
 from hrc_torchrl.schedulers.policy import PolicyScheduler
@@ -87,6 +89,13 @@ def _needs_rest(problem: Problem, has_policy: bool) -> str | None:
     return None if rest else "static_rest needs the stress setup (rest enabled)"
 
 
+def _needs_rest_named(name: str) -> Callable[[Problem, bool], str | None]:
+    def check(problem: Problem, has_policy: bool) -> str | None:
+        return None if _needs_rest(problem, has_policy) is None else \
+            f"{name} needs the stress setup (rest enabled)"
+    return check
+
+
 def _needs_policy(problem: Problem, has_policy: bool) -> str | None:
     return None if has_policy else "no checkpoint given"
 
@@ -134,6 +143,27 @@ def _dispatch(greedy: bool) -> Callable[[BuildInputs], Built]:
     return build
 
 
+def pace_prior(inputs: BuildInputs) -> PacePrior:
+    """The prior of the adaptive rules: the problem's operator model (a population model's own
+    spreads; another model's Monte Carlo moments with the population defaults' spreads)."""
+    d = inputs.settings["dispatch"]
+    return PacePrior.from_model(inputs.problem.operator_model, inputs.problem.iterations,
+                                samples=int(d["samples"]), seed=int(d["seed"]))
+
+
+def _dispatch_adaptive(inputs: BuildInputs) -> Built:
+    prior = pace_prior(inputs)
+    sched = AdaptiveDispatchScheduler(prior, operator_means=dispatch_means(inputs))
+    return sched, {"rule": "replan", "expected_times": "online pace estimate",
+                   "prior": {"sd_operator": prior.sd_operator, "sd_folder": prior.sd_folder}}
+
+
+def _dispatch_rest_ahead(inputs: BuildInputs) -> Built:
+    sched = RestAheadDispatchScheduler(pace_prior(inputs), operator_means=dispatch_means(inputs))
+    return sched, {"rule": "replan", "rest": "anticipating",
+                   "expected_times": inputs.settings["dispatch"]["expected_times"]}
+
+
 def _rollout_kwargs(settings: Mapping[str, Mapping[str, Any]]) -> dict:
     r = settings.get("rollout") or {}
     return {k: r[k] for k in ("samples", "z", "seed", "max_envs", "max_tries") if k in r}
@@ -170,6 +200,9 @@ _SPECS = (
     SchedulerSpec("static_saa", _static_saa, _always, needs_idle=True, settings=("static_saa",)),
     SchedulerSpec("dispatch", _dispatch(False), _always, settings=("dispatch",)),
     SchedulerSpec("dispatch_greedy", _dispatch(True), _always, settings=("dispatch",)),
+    SchedulerSpec("dispatch_adaptive", _dispatch_adaptive, _always, settings=("dispatch",)),
+    SchedulerSpec("dispatch_rest_ahead", _dispatch_rest_ahead,
+                  _needs_rest_named("dispatch_rest_ahead"), settings=("dispatch",)),
     SchedulerSpec("rollout", _rollout,
                   _setup1_only("rollout simulates one folder per episode (setup 1) only"),
                   settings=("rollout", "dispatch")),

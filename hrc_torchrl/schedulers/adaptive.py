@@ -1,0 +1,211 @@
+"""Adaptive dispatching (docs/populations.md §4): ``dispatch`` re-planning on an online estimate
+of *this* operator's pace (``dispatch_adaptive``), and ``dispatch`` with a rest rule that
+anticipates the next folder's stress (``dispatch_rest_ahead``)."""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+
+import torch
+from tensordict import TensorDictBase
+
+from hrc_torchrl.problem.assembly import COBOT, OPERATOR
+from hrc_torchrl.problem.pace import PaceEstimate, PacePrior
+from hrc_torchrl.schedulers.dispatch import DispatchScheduler
+from hrc_torchrl.sim.makespan_estimate import MakespanPotential
+
+
+class PerEnvMakespanEstimate(MakespanPotential):
+    """:class:`~hrc_torchrl.sim.makespan_estimate.MakespanPotential` with operator expected
+    times per env, ``mu [N, T]`` (minutes, 0 where the operator cannot work), set by
+    :meth:`set_means` before each use; the cobot's times are the env's."""
+
+    def __init__(self, env, operator_means: Sequence[float], max_common: int = 12):
+        super().__init__(env, operator_means, max_common=max_common)
+        self._op_excl = env.feasible[OPERATOR] & ~env.feasible[COBOT]  # [T] operator-only tasks
+        self.set_means(self.mu.expand(env.num_envs, -1))
+
+    def set_means(self, mu: torch.Tensor) -> None:
+        """Per-env operator expected times ``mu [N, T]`` (float64 minutes)."""
+        self.mu_n = mu.to(torch.float64)
+        self.excl_o_n = self._op_excl.double() * self.mu_n  # [N, T]
+        self.mu_common = self.mu_n[:, self.common_idx]  # [N, k]
+        N = self.mu_n.shape[0]
+        ones = torch.ones(N, self.common_idx.numel(), dtype=torch.float64, device=mu.device)
+        self.fresh_n = self._split(self.excl_c.sum().expand(N), self.excl_o_n.sum(-1), ones,
+                                   self.mu_common)  # [N]
+
+    def _split(self, load_c, load_o, common_left, mu_common) -> torch.Tensor:
+        c_w = common_left * self.cob[self.common_idx]
+        o_w = common_left * mu_common
+        cob_sum = c_w.sum(-1, keepdim=True) - c_w @ self.bits.T
+        op_sum = o_w @ self.bits.T
+        return torch.maximum(load_c.unsqueeze(-1) + cob_sum,
+                             load_o.unsqueeze(-1) + op_sum).min(-1).values
+
+    def operator_share(self) -> torch.Tensor:
+        """The operator's load ``[N]`` (minutes) in the best split of a fresh folder."""
+        N = self.mu_n.shape[0]
+        c = self.cob[self.common_idx]
+        cob_sum = c.sum() - c @ self.bits.T  # [2^k]
+        op_sum = self.mu_common @ self.bits.T  # [N, 2^k]
+        load_o = self.excl_o_n.sum(-1, keepdim=True) + op_sum
+        best = torch.maximum(self.excl_c.sum() + cob_sum, load_o).argmin(-1, keepdim=True)
+        return load_o.gather(1, best).squeeze(-1).view(N)
+
+    def candidate_left(self, agent: torch.Tensor) -> torch.Tensor:
+        env, state = self.env, self.env.state
+        N = env.num_envs
+        t = state["clock"].double().view(N, 1)
+        busy, start = state["busy"], state["busy_start"]
+        bc, bo = busy[:, COBOT], busy[:, OPERATOR]
+        fc = torch.where(bc >= 0, start[:, COBOT].double() + self.cob[bc.clamp(min=0)],
+                         t.view(N))
+        mu_bo = self.mu_n.gather(1, bo.clamp(min=0).view(N, 1)).view(N)
+        fo = torch.where(bo >= 0, torch.maximum(start[:, OPERATOR].double() + mu_bo, t.view(N)),
+                         t.view(N))
+        rem = (~state["done"] & ~state["in_progress"]).double()  # [N, T]
+        lc = (rem @ self.excl_c).view(N, 1)
+        lo = (rem * self.excl_o_n).sum(-1).view(N, 1)
+        is_cobot = (agent == COBOT).view(N, 1)
+        commit_c = torch.where(is_cobot, t + self.cob - self.excl_c + lc, fc.view(N, 1) + lc)
+        commit_o = torch.where(is_cobot, fo.view(N, 1) + lo, t + self.mu_n - self.excl_o_n + lo)
+        rc = rem[:, self.common_idx].unsqueeze(1) * self._not_self  # [N, T, k]
+        end = self._split(commit_c, commit_o, rc, self.mu_common.unsqueeze(1))
+        to_start = (env.iterations - 1 - state["iter_index"]).double().view(N, 1)
+        return end - t + to_start * self.fresh_n.view(N, 1)
+
+
+class CompletionTracker:
+    """Recovers the operator's completed durations from successive env states.
+
+    A scheduler makes every assignment, so between two of its decisions the operator finishes at
+    most the task it was on. The state shows the completion (the task no longer in progress); its
+    time is the current clock, unless the cobot also finished exactly now (its end is known from
+    its fixed time), in which case the operator may have finished earlier with nothing to do, and
+    only the interval ``(previous decision, now]`` is known. :meth:`update` returns both kinds.
+    """
+
+    def __init__(self, env):
+        self.env = env
+        state = env.state
+        self.cob = env.cobot_time  # [T] float32, the env's own values (same float32 sums)
+        self.busy = state["busy"].clone()
+        self.start = state["busy_start"].clone()
+        self.clock = state["clock"].clone()
+        self.iter = state["iter_index"].clone()
+
+    def update(self) -> dict[str, torch.Tensor]:
+        """What changed since the last :meth:`record`: ``done [N]`` bool (the operator finished
+        ``task [N]`` started at ``start [N]``), ``exact [N]`` bool (its end is ``clock``),
+        ``low`` / ``high [N]`` (bounds of its duration where not exact, minutes), ``new_folder
+        [N]`` (folders ended since, 0 or 1) and ``new_episode [N]`` bool (the env was reset)."""
+        state = self.env.state
+        busy, start, clock, it = (state["busy"], state["busy_start"], state["clock"],
+                                  state["iter_index"])
+        new_episode = (clock < self.clock) | (it < self.iter)
+        pb, ps = self.busy[:, OPERATOR], self.start[:, OPERATOR]
+        done = (pb >= 0) & ((busy[:, OPERATOR] != pb) | (start[:, OPERATOR] != ps)
+                            | (it != self.iter)) & ~new_episode
+        cb = self.busy[:, COBOT]
+        cob_end = self.start[:, COBOT] + torch.index_select(self.cob, 0, cb.clamp(min=0))
+        cobot_now = (cb >= 0) & (cob_end == clock)
+        high = (clock - ps).double()
+        low = (self.clock - ps).double().clamp(min=0.0)
+        return {"done": done, "task": pb.clone(), "exact": done & ~cobot_now, "low": low,
+                "high": high, "new_folder": (it - self.iter).clamp(min=0) * ~new_episode,
+                "new_episode": new_episode}
+
+    def record(self, agent: torch.Tensor, action: torch.Tensor) -> None:
+        """Remember the state of this decision, with the assignment ``action [N]`` to ``agent``
+        about to be made (task ``action - 1`` starting now; 0: none)."""
+        state = self.env.state
+        self.busy.copy_(state["busy"])
+        self.start.copy_(state["busy_start"])
+        self.clock.copy_(state["clock"])
+        self.iter.copy_(state["iter_index"])
+        ar = torch.arange(self.busy.shape[0], device=self.busy.device)
+        task = action > 0
+        self.busy[ar[task], agent[task]] = action[task] - 1
+        self.start[ar[task], agent[task]] = state["clock"][task]
+
+
+class AdaptiveDispatchScheduler(DispatchScheduler):
+    """``dispatch_adaptive``: the re-planning ``dispatch`` rule whose operator expected times are
+    this operator's, from :class:`~hrc_torchrl.problem.pace.PaceEstimate` (prior: ``prior``,
+    the population; updated at every operator completion read from the env state: done flags,
+    start times, the clock; never ``state["hidden"]``), carried across the folders of an
+    episode. A completion whose time is only known to an interval enters as the predictive's
+    mean log-duration on that interval. The rest rule is ``dispatch``'s (``rest_ahead``: the
+    anticipating one of :class:`RestAheadDispatchScheduler`)."""
+
+    adapt = True
+
+    def __init__(self, prior: PacePrior, *, rest_ahead: bool = False,
+                 operator_means: Sequence[float] | None = None, name: str = "dispatch_adaptive",
+                 max_enum_common: int = 12):
+        super().__init__("replan", rest_at_threshold=not rest_ahead, max_enum_common=max_enum_common,
+                         operator_means=operator_means, name=name)
+        self.prior = prior
+        self.rest_ahead = rest_ahead
+
+    def reset(self, env) -> None:
+        super().reset(env)
+        k = len(env.assembly.common_tasks)
+        self.estimate = PerEnvMakespanEstimate(env, self.mu.tolist(), max_common=max(k, 1))
+        self.pace = PaceEstimate(self.prior, env.num_envs, device=env.device)
+        self.tracker = CompletionTracker(env)
+
+    def _observe(self) -> None:
+        c = self.tracker.update()
+        pace = self.pace
+        pace.reset(c["new_episode"])
+        dur = torch.where(c["exact"], c["high"], torch.exp(pace.interval_log_mean(
+            c["task"], c["low"], c["high"])))
+        pace.observe(c["done"], c["task"], dur)
+        pace.end_folder(c["new_folder"] > 0)
+
+    def act(self, td: TensorDictBase) -> torch.Tensor:
+        if self.adapt:
+            self._observe()
+            self.estimate.set_means(self.pace.expected())
+        action = super().act(td)
+        if self.rest_ahead:
+            action = torch.where(self._rest_ahead(td), torch.zeros_like(action), action)
+        self.tracker.record(td["agent"], action)
+        return action
+
+    def _stress_gain(self) -> torch.Tensor:
+        """Expected stress added by the next folder ``[N]``: λ × its expected stressing work
+        (the operator's load in the best split; with ``source=both`` the cobot's work too)."""
+        cfg = self.env.stress_cfg
+        work = self.estimate.operator_share()
+        if cfg.source == "both":
+            work = work + float(self.cob.sum())
+        return cfg.rate * work
+
+    def _rest_ahead(self, td: TensorDictBase) -> torch.Tensor:
+        """[N] bool: at a boundary where rest is valid, rest while Λ plus the next folder's
+        expected stress gain would reach Λ*; where even Λ = 0 would reach it, the reactive rule
+        (rest while Λ ≥ Λ*)."""
+        env = self.env
+        if not env.stress_cfg.rest_enabled:
+            return torch.zeros(td.batch_size, dtype=torch.bool, device=td.device)
+        thr = env.stress_cfg.threshold
+        stress = td["observation"][:, env.obs_layout["stress"]].squeeze(-1).double()
+        gain = self._stress_gain()
+        cross = torch.where(gain < thr, stress + gain >= thr, stress >= thr)
+        return env.at_boundary & td["action_mask"][:, 0] & cross
+
+
+class RestAheadDispatchScheduler(AdaptiveDispatchScheduler):
+    """``dispatch_rest_ahead`` (stress setup): ``dispatch`` on the population's expected times
+    (the same as ``dispatch``'s, no adaptation) with the anticipating rest rule: at a boundary,
+    rest while Λ plus the next folder's expected stress gain (λ × the expected stressing work of
+    the best split) would reach Λ*."""
+
+    adapt = False
+
+    def __init__(self, prior: PacePrior, *, operator_means: Sequence[float] | None = None,
+                 name: str = "dispatch_rest_ahead"):
+        super().__init__(prior, rest_ahead=True, operator_means=operator_means, name=name)
