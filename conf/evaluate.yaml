@@ -20,6 +20,8 @@ assembly: folder            # a name in conf/assemblies/ or a path to an assembl
 seed: 0                 # env seed (unused by the replayed folders; kept for the factory)
 episodes: 1000          # evaluation folders (episodes), the same for every scheduler
 eval_seed: 10000        # seeds the sampled folders; disjoint from training seeds (< 10000)
+replay: null            # a recorded-executions CSV (docs/populations.md §5): run on its folders
+                        # instead of sampled ones (episodes/eval_seed unused; missing entries imputed)
 checkpoint: null        # trained checkpoint (.pt or run dir) for `rl`; null = non-learning only
                         # a list [run_a,run_b,...]: `rl` is greedy on the mean of their Q-values
                         # it must have been trained on the same assembly (content hash);
@@ -42,7 +44,10 @@ logger:
 # rule (exclusive tasks first, longest first, common tasks to whichever agent frees first).
 # `rollout` (dispatch + a one-step Monte Carlo look-ahead, setup 1) is not in the default list:
 # 40-50 min per 1000 folders on 2 CPU cores; add it by name, e.g. "schedulers=[dispatch,rollout]".
-schedulers: [static, static_rest, static_saa, dispatch, dispatch_greedy, random, rl, clairvoyant]
+# dispatch_adaptive: dispatch on an online estimate of this operator's pace; dispatch_rest_ahead
+# (stress setup): dispatch with a rest rule that anticipates the next folder's stress.
+schedulers: [static, static_rest, static_saa, dispatch, dispatch_greedy, dispatch_adaptive,
+             dispatch_rest_ahead, random, rl, clairvoyant, clairvoyant_folders]
 # Paired differences (this scheduler - ref, mean total time, bootstrap CI): one `vs_<ref>` entry in
 # results.json and one table column per ref that was run, e.g. paired_with=[static,dispatch].
 paired_with: [static]

@@ -24,6 +24,7 @@ those typed objects. :func:`evaluate` is the same pipeline callable without Hydr
 
 from __future__ import annotations
 
+import dataclasses
 import platform
 import sys
 import time
@@ -41,6 +42,7 @@ from hrc_torchrl import files
 from hrc_torchrl.config import discard_stub_run_dir, problem_from_cfg, refuse_unknown_appended_keys
 from hrc_torchrl.errors import AssemblyError, ConfigError, check_choice, check_int, short_repr
 from hrc_torchrl.evaluation import figures, report
+from hrc_torchrl.evaluation.replay import load_replay
 from hrc_torchrl.evaluation.runner import (
     EpisodeResults,
     run_bound,
@@ -100,6 +102,7 @@ class EvalSettings:
     run_name: str
     num_threads: int | None = None
     config: Mapping[str, Any] = field(default_factory=dict)
+    replay: str | None = None
 
     @classmethod
     def from_cfg(cls, cfg: DictConfig, *, obs_mode_requested: bool | None = None
@@ -142,7 +145,18 @@ class EvalSettings:
             bootstrap=_plain(cfg.get("bootstrap")) or {}, output=output, logger=lcfg,
             run_name=str(cfg.get("run_name") or f"{cfg.scenario.name}-eval-e{cfg.eval_seed}"),
             num_threads=None if threads is None else check_int("num_threads", threads, minimum=1),
-            config=OmegaConf.to_container(cfg, resolve=True))
+            config=OmegaConf.to_container(cfg, resolve=True), replay=_replay_path(cfg))
+
+
+def _replay_path(cfg: DictConfig) -> str | None:
+    """``replay``: None, or the path of a recorded-executions CSV (docs/populations.md §5)."""
+    value = cfg.get("replay")
+    if value is None:
+        return None
+    if not isinstance(value, str) or not value.strip():
+        raise ConfigError(f"replay: expected the path of a recorded-executions CSV, got "
+                          f"{short_repr(_plain(value))}")
+    return value
 
 
 def _names(key: str, names) -> tuple[str, ...]:
@@ -338,13 +352,17 @@ def run_evaluation(settings: EvalSettings, problem: Problem, out_dir: str | Path
     """The evaluation of typed inputs: run, compute the statistics, write the outputs into
     ``out_dir``, log to W&B and print the table. Returns the content of ``results.json``."""
     t_start = time.perf_counter()
+    replayed = load_replay(settings.replay, problem) if settings.replay else None
+    if replayed is not None:  # the episodes are the recorded ones
+        settings = dataclasses.replace(settings, episodes=replayed.num_episodes)
     names, skipped = applicable(settings, problem, policy is not None, log)
     if settings.output.figures and not 0 <= settings.output.gantt_episode < settings.episodes:
         raise ConfigError(f"output.gantt_episode: expected 0..{settings.episodes - 1}, got "
                           f"{settings.output.gantt_episode}")
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
-    times = sample_folders(problem, settings.episodes, settings.eval_seed)
+    times = replayed.times if replayed is not None else \
+        sample_folders(problem, settings.episodes, settings.eval_seed)
     nominal = nominal_schedule(problem.assembly)
     inputs = registry.BuildInputs(
         problem, nominal, settings.scheduler, policy=policy.module if policy else None,
@@ -356,6 +374,8 @@ def run_evaluation(settings: EvalSettings, problem: Problem, out_dir: str | Path
                                        paired_with=settings.paired_with)
              for n, r in results.items()}
     payload = {"meta": _meta(settings, problem, nominal, names, skipped, policy), "stats": stats}
+    if replayed is not None:
+        payload["meta"]["replay"] = replayed.info()
     files.write_text(out / "config.yaml", _config_used(settings, policy if "rl" in names else None))
     if settings.output.csv:
         header, rows = report.episode_rows(results, iterations)
@@ -411,7 +431,14 @@ def table_header(settings: EvalSettings, problem: Problem) -> str:
 
 
 def _print_summary(settings, problem, payload, out, wandb_dir, log) -> None:
-    log(f"\n{table_header(settings, problem)}\n")
+    log(f"\n{table_header(settings, problem)}")
+    if "replay" in payload["meta"]:
+        r = payload["meta"]["replay"]
+        by = ", ".join(f"{k} {v}" for k, v in r["imputed_by"].items())
+        log(f"replayed from {r['file']}: {r['episodes']} episodes of {r['iterations']} recorded "
+            f"folders; {r['imputed']} of {r['entries']} operator entries imputed ({by}); "
+            f"{r['left_out_folders']} recorded folders left out")
+    log("")
     log(payload["table"])
     if problem.iterations > 1:
         log("\nper-iteration median (IQR) of the iteration time [min]\n")

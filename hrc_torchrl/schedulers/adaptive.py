@@ -1,6 +1,7 @@
 """Adaptive dispatching (docs/populations.md §4): ``dispatch`` re-planning on an online estimate
-of *this* operator's pace (``dispatch_adaptive``), and ``dispatch`` with a rest rule that
-anticipates the next folder's stress (``dispatch_rest_ahead``)."""
+of *this* operator's pace (``dispatch_adaptive``), ``dispatch`` with a rest rule that
+anticipates the next folder's stress (``dispatch_rest_ahead``), and the per-folder clairvoyant
+bound summed over an episode of several folders (``clairvoyant_folders``)."""
 
 from __future__ import annotations
 
@@ -11,6 +12,7 @@ from tensordict import TensorDictBase
 
 from hrc_torchrl.problem.assembly import COBOT, OPERATOR
 from hrc_torchrl.problem.pace import PaceEstimate, PacePrior
+from hrc_torchrl.schedulers.bounds import Clairvoyant
 from hrc_torchrl.schedulers.dispatch import DispatchScheduler
 from hrc_torchrl.sim.makespan_estimate import MakespanPotential
 
@@ -196,6 +198,20 @@ class AdaptiveDispatchScheduler(DispatchScheduler):
         gain = self._stress_gain()
         cross = torch.where(gain < thr, stress + gain >= thr, stress >= thr)
         return env.at_boundary & td["action_mask"][:, 0] & cross
+
+
+class FolderClairvoyant(Clairvoyant):
+    """``clairvoyant_folders``: for episodes of several folders with nothing carried between
+    them but the operator (no stress, no rest: an iteration starts when the previous one ends),
+    the sum over the episode's folders of each folder's clairvoyant optimum, a lower bound on
+    any scheduler's total time. :meth:`solve` takes ``[E, I, T]``."""
+
+    name = "clairvoyant_folders"
+
+    def solve(self, assembly, op_times: torch.Tensor):
+        episodes, folders, tasks = op_times.shape
+        ms, opt = super().solve(assembly, op_times.reshape(episodes * folders, 1, tasks))
+        return ms.reshape(episodes, folders).sum(1), opt.reshape(episodes, folders).all(1)
 
 
 class RestAheadDispatchScheduler(AdaptiveDispatchScheduler):

@@ -20,7 +20,11 @@ from hrc_torchrl.errors import ConfigError, check_choice, check_int, check_numbe
 from hrc_torchrl.problem.operator_models import expected_durations
 from hrc_torchrl.problem.pace import PacePrior
 from hrc_torchrl.problem.problem import Problem
-from hrc_torchrl.schedulers.adaptive import AdaptiveDispatchScheduler, RestAheadDispatchScheduler
+from hrc_torchrl.schedulers.adaptive import (
+    AdaptiveDispatchScheduler,
+    FolderClairvoyant,
+    RestAheadDispatchScheduler,
+)
 from hrc_torchrl.schedulers.bounds import Clairvoyant
 from hrc_torchrl.schedulers.dispatch import DispatchScheduler
 from hrc_torchrl.schedulers.policy import PolicyScheduler
@@ -94,6 +98,14 @@ def _needs_rest_named(name: str) -> Callable[[Problem, bool], str | None]:
         return None if _needs_rest(problem, has_policy) is None else \
             f"{name} needs the stress setup (rest enabled)"
     return check
+
+
+def _folders_bound(problem: Problem, has_policy: bool) -> str | None:
+    if problem.iterations == 1:
+        return "clairvoyant_folders is for episodes of several folders (clairvoyant: setup 1)"
+    if problem.stress.enabled:
+        return "clairvoyant_folders needs folders that carry nothing (stress disabled)"
+    return None
 
 
 def _needs_policy(problem: Problem, has_policy: bool) -> str | None:
@@ -194,6 +206,11 @@ def _clairvoyant(inputs: BuildInputs) -> Built:
     return Clairvoyant(time_limit_s=float(inputs.settings["clairvoyant"]["time_limit_s"])), {}
 
 
+def _clairvoyant_folders(inputs: BuildInputs) -> Built:
+    limit = float(inputs.settings["clairvoyant"]["time_limit_s"])
+    return FolderClairvoyant(time_limit_s=limit), {}
+
+
 _SPECS = (
     SchedulerSpec("static", _static(False), _always, needs_idle=True),
     SchedulerSpec("static_rest", _static(True), _needs_rest, needs_idle=True),
@@ -211,6 +228,8 @@ _SPECS = (
     SchedulerSpec("clairvoyant", _clairvoyant,
                   _setup1_only("clairvoyant is defined for setup 1 (one folder per episode) only"),
                   kind="bound", settings=("clairvoyant",)),
+    SchedulerSpec("clairvoyant_folders", _clairvoyant_folders, _folders_bound, kind="bound",
+                  settings=("clairvoyant",)),
 )
 
 #: name -> spec, in table order (the bound last)
