@@ -97,16 +97,26 @@ class PaceEstimate:
     :meth:`pace` its ``exp(mean)`` (1 = as the average operator).
     """
 
-    def __init__(self, prior: PacePrior, num_envs: int, device: torch.device | str = "cpu"):
+    FIELDS = ("u_mean", "u_var", "w", "wy", "count", "folder")
+
+    def __init__(self, prior: PacePrior, num_envs: int, device: torch.device | str = "cpu",
+                 state: dict[str, torch.Tensor] | None = None):
         dev = torch.device(device)
         self.prior = PacePrior(prior.base.to(dev), prior.log_var.to(dev), prior.sd_operator,
                                prior.sd_folder, prior.offsets.to(dev))
         self.n, self.device = int(num_envs), dev
-        z = torch.zeros(self.n, dtype=torch.float64, device=dev)
-        self.u_mean, self.u_var, self.w, self.wy = z.clone(), z.clone(), z.clone(), z.clone()
-        self.count = torch.zeros(self.n, dtype=torch.long, device=dev)
-        self.folder = torch.zeros(self.n, dtype=torch.long, device=dev)
+        state = self.new_state(self.n, dev) if state is None else state
+        # views of ``state``'s tensors, updated in place (an env keeps them in its env.state)
+        for name in self.FIELDS:
+            setattr(self, name, state[name])
         self.reset()
+
+    @staticmethod
+    def new_state(num_envs: int, device: torch.device | str = "cpu") -> dict[str, torch.Tensor]:
+        """Zeroed tensors ``[N]`` for :attr:`FIELDS` (float64; ``count``, ``folder``: int64)."""
+        f64, i64 = torch.float64, torch.int64
+        return {name: torch.zeros(num_envs, dtype=i64 if name in ("count", "folder") else f64,
+                                  device=device) for name in PaceEstimate.FIELDS}
 
     def reset(self, rows: torch.Tensor | None = None) -> None:
         """Start ``rows`` (bool ``[N]``; None: all) with the population prior."""
@@ -146,10 +156,11 @@ class PaceEstimate:
         obs = self.wy / self.w.clamp(min=1e-12) - self._offset()
         obs_var = sv2 + 1.0 / self.w.clamp(min=1e-12)
         gain = self.u_var / (self.u_var + obs_var)
-        self.u_mean = torch.where(seen, self.u_mean + gain * (obs - self.u_mean), self.u_mean)
-        self.u_var = torch.where(seen, (1.0 - gain) * self.u_var, self.u_var)
-        self.w = torch.where(rows, torch.zeros_like(self.w), self.w)
-        self.wy = torch.where(rows, torch.zeros_like(self.wy), self.wy)
+        self.u_mean.copy_(torch.where(seen, self.u_mean + gain * (obs - self.u_mean),
+                                      self.u_mean))
+        self.u_var.copy_(torch.where(seen, (1.0 - gain) * self.u_var, self.u_var))
+        self.w.masked_fill_(rows, 0.0)
+        self.wy.masked_fill_(rows, 0.0)
         self.folder += rows.long()
 
     def theta(self) -> tuple[torch.Tensor, torch.Tensor]:

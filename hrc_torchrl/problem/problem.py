@@ -8,11 +8,12 @@ stress model (docs/model.md §4), the reward (§5) and the observation layout (�
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 from hrc_torchrl.errors import ConfigError, short_repr
 from hrc_torchrl.problem.assembly import Assembly
-from hrc_torchrl.problem.operator_models import OperatorTimeModel
+from hrc_torchrl.problem.operator_models import OperatorTimeBank, OperatorTimeModel
+from hrc_torchrl.problem.pace import PacePrior
 from hrc_torchrl.problem.settings import OBS_MODES, RewardConfig, StressConfig
 
 
@@ -25,11 +26,16 @@ class Problem:
       operator cannot do a task); the env is given it, never builds one;
     - ``iterations``: folders per episode ``I`` (1 in setup 1, 15 in the stress setup);
     - ``stress``, ``reward``: the rules' settings; ``obs_mode``: ``paper`` | ``extended`` |
-      ``planning``;
+      ``planning`` | ``adaptive``;
     - ``expected_means``: the operator's expected duration per task (minutes, length ``T``) for
       the certainty-equivalent makespan estimate (shaping, planning observation), or None: the
       operator model's nominal means;
-    - ``scenario``: the scenario's name (reporting only).
+    - ``scenario``: the scenario's name (reporting only);
+    - ``fatigue``: the operator's durations are multiplied by ``exp(fatigue * Λ)`` at assignment
+      (docs/populations.md §2); None (the default) takes the operator model's ``fatigue``
+      (0 for a model without one);
+    - ``pace_prior``: the prior of the online pace estimate of ``obs_mode="adaptive"``
+      (:class:`~hrc_torchrl.problem.pace.PacePrior`); None: built from ``operator_model``.
 
     An invalid ``iterations`` or ``obs_mode`` raises :class:`~hrc_torchrl.errors.ConfigError`.
     Build a variant with :func:`dataclasses.replace` (e.g. another ``operator_model``: a bank of
@@ -44,6 +50,8 @@ class Problem:
     obs_mode: str = "paper"
     expected_means: tuple[float, ...] | None = None
     scenario: str = "custom"
+    fatigue: float | None = None
+    pace_prior: PacePrior | None = field(default=None, compare=False, repr=False)
 
     def __post_init__(self) -> None:
         if not isinstance(self.obs_mode, str) or self.obs_mode not in OBS_MODES:
@@ -53,6 +61,16 @@ class Problem:
                 or self.iterations < 1):
             raise ConfigError(f"iterations: expected a positive integer, got "
                               f"{short_repr(self.iterations)}")
+        # resolved here so that a variant on a bank of folders (dataclasses.replace) keeps them
+        if self.fatigue is None:
+            object.__setattr__(self, "fatigue", float(getattr(self.operator_model, "fatigue", 0.0)))
+        if self.obs_mode == "adaptive" and self.pace_prior is None:
+            if isinstance(self.operator_model, OperatorTimeBank):
+                raise ConfigError("obs_mode=adaptive: the pace estimate's prior comes from the "
+                                  "scenario's operator model; build the Problem with it first, "
+                                  "then replace the model by the bank of folders")
+            object.__setattr__(self, "pace_prior",
+                               PacePrior.from_model(self.operator_model, self.iterations))
         if self.expected_means is not None and len(self.expected_means) != self.assembly.num_tasks:
             raise ConfigError(f"expected_means: expected {self.assembly.num_tasks} entries (one "
                               f"per task), got {len(self.expected_means)}")
@@ -64,15 +82,18 @@ class Problem:
         ``operator_done`` To, ``cobot_busy`` Tc+1, ``operator_busy`` To+1, ``cobot_times`` Tc,
         ``stress`` 1, ``agent`` 2; extended: ``busy_elapsed`` 2, ``iteration_clock`` 1,
         ``iteration_index`` 1, ``at_boundary`` 1; planning: ``candidate_regret`` T,
-        ``minutes_left`` 1."""
+        ``minutes_left`` 1; adaptive: the planning fields (computed on this operator's expected
+        times) and ``pace`` 2 (posterior mean and sd of the log pace), ``pace_count`` 1."""
         asm = self.assembly
         tc, to = len(asm.cobot_tasks), len(asm.operator_tasks)
         widths = {"cobot_done": tc, "operator_done": to, "cobot_busy": tc + 1,
                   "operator_busy": to + 1, "cobot_times": tc, "stress": 1, "agent": 2}
-        if self.obs_mode in ("extended", "planning"):
+        if self.obs_mode in ("extended", "planning", "adaptive"):
             widths.update(busy_elapsed=2, iteration_clock=1, iteration_index=1, at_boundary=1)
-        if self.obs_mode == "planning":
+        if self.obs_mode in ("planning", "adaptive"):
             widths.update(candidate_regret=asm.num_tasks, minutes_left=1)
+        if self.obs_mode == "adaptive":
+            widths.update(pace=2, pace_count=1)
         layout, start = {}, 0
         for name, w in widths.items():
             layout[name] = slice(start, start + w)

@@ -55,17 +55,32 @@ class PerEnvMakespanEstimate(MakespanPotential):
         best = torch.maximum(self.excl_c.sum() + cob_sum, load_o).argmin(-1, keepdim=True)
         return load_o.gather(1, best).squeeze(-1).view(N)
 
+    def free_times(self) -> tuple[torch.Tensor, torch.Tensor]:
+        state = self.env.state
+        t = state["clock"].double()
+        busy, start = state["busy"], state["busy_start"]
+        bc, bo = busy[:, COBOT], busy[:, OPERATOR]
+        fc = torch.where(bc >= 0, start[:, COBOT].double() + self.cob[bc.clamp(min=0)], t)
+        mu_bo = self.mu_n.gather(1, bo.clamp(min=0).unsqueeze(-1)).squeeze(-1)
+        fo = torch.where(bo >= 0, torch.maximum(start[:, OPERATOR].double() + mu_bo, t), t)
+        return fc, fo
+
+    def __call__(self) -> torch.Tensor:
+        env, state = self.env, self.env.state
+        fc, fo = self.free_times()
+        rem = (~state["done"] & ~state["in_progress"]).double()
+        end = self._split(fc + rem @ self.excl_c, fo + (rem * self.excl_o_n).sum(-1),
+                          rem[:, self.common_idx], self.mu_common)
+        left = end - state["clock"].double()
+        to_start = (env.iterations - 1 - state["iter_index"]).double()
+        return torch.where(state["terminated"], torch.zeros_like(left),
+                           left + to_start * self.fresh_n)
+
     def candidate_left(self, agent: torch.Tensor) -> torch.Tensor:
         env, state = self.env, self.env.state
         N = env.num_envs
         t = state["clock"].double().view(N, 1)
-        busy, start = state["busy"], state["busy_start"]
-        bc, bo = busy[:, COBOT], busy[:, OPERATOR]
-        fc = torch.where(bc >= 0, start[:, COBOT].double() + self.cob[bc.clamp(min=0)],
-                         t.view(N))
-        mu_bo = self.mu_n.gather(1, bo.clamp(min=0).view(N, 1)).view(N)
-        fo = torch.where(bo >= 0, torch.maximum(start[:, OPERATOR].double() + mu_bo, t.view(N)),
-                         t.view(N))
+        fc, fo = self.free_times()
         rem = (~state["done"] & ~state["in_progress"]).double()  # [N, T]
         lc = (rem @ self.excl_c).view(N, 1)
         lo = (rem * self.excl_o_n).sum(-1).view(N, 1)
