@@ -47,7 +47,7 @@ logger:
 # dispatch_adaptive: dispatch on an online estimate of this operator's pace; dispatch_rest_ahead
 # (stress setup): dispatch with a rest rule that anticipates the next folder's stress.
 schedulers: [static, static_rest, static_saa, dispatch, dispatch_greedy, dispatch_adaptive,
-             dispatch_rest_ahead, random, rl, clairvoyant, clairvoyant_folders]
+             dispatch_rest_ahead, random, rl, clairvoyant]
 # Paired differences (this scheduler - ref, mean total time, bootstrap CI): one `vs_<ref>` entry in
 # results.json and one table column per ref that was run, e.g. paired_with=[static,dispatch].
 paired_with: [static]

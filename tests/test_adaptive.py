@@ -13,7 +13,7 @@ from hrc_torchrl.config import compose_config, problem_from_cfg
 from hrc_torchrl.evaluation.runner import make_eval_env, run_bound, run_scheduler, sample_folders
 from hrc_torchrl.problem.pace import PaceEstimate, PacePrior
 from hrc_torchrl.schedulers import registry
-from hrc_torchrl.schedulers.adaptive import AdaptiveDispatchScheduler
+from hrc_torchrl.schedulers.adaptive import AdaptiveDispatchScheduler, FolderClairvoyant
 from hrc_torchrl.schedulers.bounds import Clairvoyant
 from hrc_torchrl.schedulers.solver import nominal_schedule
 
@@ -133,15 +133,13 @@ def test_existing_rules_and_bounds_run_on_the_new_scenarios(scenario, folder_ass
         ran.append(name)
     assert "dispatch_adaptive" in ran and "static" in ran and "dispatch" in ran
     assert ("clairvoyant" in ran) == (scenario == "population")
-    assert ("clairvoyant_folders" in ran) == (scenario == "shift")
     assert ("dispatch_rest_ahead" in ran) == (scenario == "stress_fatigue")
 
 
 def test_folder_bound_is_the_sum_of_per_folder_optima(folder_assembly) -> None:
     problem, inputs = _problem("shift")
     times = sample_folders(problem, 5, 2)
-    bound, _ = registry.build("clairvoyant_folders", inputs)
-    total = run_bound(problem, bound, times).total_time
+    total = run_bound(problem, FolderClairvoyant(), times).total_time
     per_folder, _ = Clairvoyant().solve(folder_assembly, times.reshape(50, 1, -1))
     assert np.allclose(total, per_folder.reshape(5, 10).sum(1))
     dispatch = run_scheduler(problem, registry.build("dispatch", inputs)[0], times).total_time

@@ -1,7 +1,7 @@
 """Adaptive dispatching (docs/populations.md §4): ``dispatch`` re-planning on an online estimate
 of *this* operator's pace (``dispatch_adaptive``), ``dispatch`` with a rest rule that
 anticipates the next folder's stress (``dispatch_rest_ahead``), and the per-folder clairvoyant
-bound summed over an episode of several folders (``clairvoyant_folders``)."""
+bound summed over an episode of several folders (:class:`FolderClairvoyant`)."""
 
 from __future__ import annotations
 
@@ -216,12 +216,12 @@ class AdaptiveDispatchScheduler(DispatchScheduler):
 
 
 class FolderClairvoyant(Clairvoyant):
-    """``clairvoyant_folders``: for episodes of several folders with nothing carried between
+    """The clairvoyant bound of a shift: for episodes of several folders with nothing carried between
     them but the operator (no stress, no rest: an iteration starts when the previous one ends),
     the sum over the episode's folders of each folder's clairvoyant optimum, a lower bound on
     any scheduler's total time. :meth:`solve` takes ``[E, I, T]``."""
 
-    name = "clairvoyant_folders"
+    name = "clairvoyant_folders"  # not a registry entry: the evaluation lists one bound
 
     def solve(self, assembly, op_times: torch.Tensor):
         episodes, folders, tasks = op_times.shape

@@ -22,7 +22,6 @@ from hrc_torchrl.problem.pace import PacePrior
 from hrc_torchrl.problem.problem import Problem
 from hrc_torchrl.schedulers.adaptive import (
     AdaptiveDispatchScheduler,
-    FolderClairvoyant,
     RestAheadDispatchScheduler,
 )
 from hrc_torchrl.schedulers.bounds import Clairvoyant
@@ -98,14 +97,6 @@ def _needs_rest_named(name: str) -> Callable[[Problem, bool], str | None]:
         return None if _needs_rest(problem, has_policy) is None else \
             f"{name} needs the stress setup (rest enabled)"
     return check
-
-
-def _folders_bound(problem: Problem, has_policy: bool) -> str | None:
-    if problem.iterations == 1:
-        return "clairvoyant_folders is for episodes of several folders (clairvoyant: setup 1)"
-    if problem.stress.enabled:
-        return "clairvoyant_folders needs folders that carry nothing (stress disabled)"
-    return None
 
 
 def _needs_policy(problem: Problem, has_policy: bool) -> str | None:
@@ -206,11 +197,6 @@ def _clairvoyant(inputs: BuildInputs) -> Built:
     return Clairvoyant(time_limit_s=float(inputs.settings["clairvoyant"]["time_limit_s"])), {}
 
 
-def _clairvoyant_folders(inputs: BuildInputs) -> Built:
-    limit = float(inputs.settings["clairvoyant"]["time_limit_s"])
-    return FolderClairvoyant(time_limit_s=limit), {}
-
-
 _SPECS = (
     SchedulerSpec("static", _static(False), _always, needs_idle=True),
     SchedulerSpec("static_rest", _static(True), _needs_rest, needs_idle=True),
@@ -228,8 +214,6 @@ _SPECS = (
     SchedulerSpec("clairvoyant", _clairvoyant,
                   _setup1_only("clairvoyant is defined for setup 1 (one folder per episode) only"),
                   kind="bound", settings=("clairvoyant",)),
-    SchedulerSpec("clairvoyant_folders", _clairvoyant_folders, _folders_bound, kind="bound",
-                  settings=("clairvoyant",)),
 )
 
 #: name -> spec, in table order (the bound last)
