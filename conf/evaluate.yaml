@@ -44,10 +44,10 @@ logger:
 # rule (exclusive tasks first, longest first, common tasks to whichever agent frees first).
 # `rollout` (dispatch + a one-step Monte Carlo look-ahead, setup 1) is not in the default list:
 # 40-50 min per 1000 folders on 2 CPU cores; add it by name, e.g. "schedulers=[dispatch,rollout]".
-# dispatch_adaptive: dispatch on an online estimate of this operator's pace; dispatch_rest_ahead
-# (stress setup): dispatch with a rest rule that anticipates the next folder's stress.
-schedulers: [static, static_rest, static_saa, dispatch, dispatch_greedy, dispatch_adaptive,
-             dispatch_rest_ahead, random, rl, clairvoyant]
+# Also registered, add them by name (docs/populations.md §4): dispatch_adaptive (dispatch on an
+# online estimate of this operator's pace), dispatch_rest_ahead (stress setup: dispatch with a rest
+# rule that anticipates the next folder's stress), e.g. "schedulers=[dispatch,dispatch_adaptive]".
+schedulers: [static, static_rest, static_saa, dispatch, dispatch_greedy, random, rl, clairvoyant]
 # Paired differences (this scheduler - ref, mean total time, bootstrap CI): one `vs_<ref>` entry in
 # results.json and one table column per ref that was run, e.g. paired_with=[static,dispatch].
 paired_with: [static]
