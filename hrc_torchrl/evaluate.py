@@ -436,7 +436,7 @@ def _print_summary(settings, problem, payload, out, wandb_dir, log) -> None:
         r = payload["meta"]["replay"]
         by = ", ".join(f"{k} {v}" for k, v in r["imputed_by"].items())
         log(f"replayed from {r['file']}: {r['episodes']} episodes of {r['iterations']} recorded "
-            f"folders; {r['imputed']} of {r['entries']} operator entries imputed ({by}); "
+            f"folder(s); {r['imputed']} of {r['entries']} operator entries imputed ({by}); "
             f"{r['left_out_folders']} recorded folders left out")
     log("")
     log(payload["table"])

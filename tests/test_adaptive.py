@@ -182,3 +182,21 @@ def test_adaptive_never_reads_the_hidden_durations(folder_assembly) -> None:
     b = run_scheduler(problem, Peeking(registry.pace_prior(inputs),
                                        operator_means=registry.dispatch_means(inputs)), times)
     assert np.array_equal(a.total_time, b.total_time)
+
+
+def test_problem_keeps_fatigue_and_prior_when_the_model_is_replaced(folder_assembly) -> None:
+    import dataclasses
+
+    from hrc_torchrl.errors import ConfigError
+    from hrc_torchrl.problem.operator_models import OperatorTimeBank
+    from hrc_torchrl.problem.problem import Problem
+
+    problem, _ = _problem("stress_fatigue")
+    assert problem.fatigue == pytest.approx(0.2)
+    assert _problem("stress")[0].fatigue == 0.0  # a model without fatigue
+    bank = OperatorTimeBank(folder_assembly, sample_folders(problem, 2, 0))
+    assert dataclasses.replace(problem, operator_model=bank).fatigue == pytest.approx(0.2)
+    adaptive = dataclasses.replace(problem, obs_mode="planning")
+    assert adaptive.pace_prior is None  # only the adaptive layout needs it
+    with pytest.raises(ConfigError, match="obs_mode=adaptive: the pace estimate's prior"):
+        Problem(folder_assembly, bank, iterations=15, obs_mode="adaptive")
