@@ -580,3 +580,13 @@ class HRCSchedulingEnv(EnvBase):
                 "agent": "rest" if ag < 0 else AGENT_NAMES[int(ag)],
                 "start": s, "end": e, "iteration": int(it)})
         return out
+
+    # ------------------------------------------------------------------ live controllers
+    def observe(self) -> TensorDictBase:
+        """The output of :meth:`reset` / :meth:`step` (without ``reward``) for the current
+        :attr:`state`, after running its pending events: for a controller that writes
+        :attr:`state` itself (:mod:`hrc_torchrl.live.session`). It sets ``agent`` and ``mask``
+        as a step would; call it only where an idle agent can decide (or at an iteration
+        boundary, or terminated): otherwise the clock jumps to the next ``busy_end``."""
+        self._advance()
+        return self._output(reward=None)
