@@ -655,7 +655,8 @@ class LiveService:
             line = 1
             try:
                 session = self.create(head.get("scheduler"), sid, _replaying=True)
-                for line, rec in enumerate(records[1:], 2):
+                for rec in records[1:]:
+                    line += 1
                     session.apply(rec["event"])
             except (EventError, KeyError, TypeError) as exc:
                 raise JournalError(f"journal {str(self.journal.path(sid))!r} line {line} cannot "
