@@ -14,7 +14,7 @@ from __future__ import annotations
 
 import os
 import sys
-from collections.abc import Sequence
+from collections.abc import Mapping, Sequence
 
 TOKEN_ENV = "HRC_TORCHRL_API_TOKEN"
 LOOPBACK = ("127.0.0.1", "localhost", "::1")
@@ -39,8 +39,9 @@ def parse(argv: Sequence[str]) -> tuple[dict[str, str | None], list[str]]:
     return opts, overrides
 
 
-def build(argv: Sequence[str]):
-    """``(app, host, port)`` for the command line ``argv``; :class:`ConfigError` on bad input."""
+def build(argv: Sequence[str], env: Mapping[str, str] | None = None):
+    """``(app, host, port, service)`` for the command line ``argv`` (``env``: the environment the
+    token is read from; default ``os.environ``); :class:`ConfigError` on bad input."""
     from hrc_torchrl.config import compose_config
     from hrc_torchrl.errors import ConfigError, check_choice, check_int
     from hrc_torchrl.live.app import create_app
@@ -50,7 +51,7 @@ def build(argv: Sequence[str]):
     port = check_int("port", int(opts["port"]) if opts["port"].isdigit() else opts["port"],
                      minimum=1, maximum=65535)
     host = opts["host"]
-    token = os.environ.get(TOKEN_ENV) or None
+    token = (os.environ if env is None else env).get(TOKEN_ENV) or None
     if host not in LOOPBACK and token is None:
         raise ConfigError(f"host={host}: binding beyond the loopback interface needs an API token; "
                           f"set {TOKEN_ENV} (at least 16 characters)")
