@@ -334,3 +334,21 @@ def test_api_refuses_bad_requests_and_changes_nothing(client):
     assert client.post("/api/sessions", json={"scheduler": "static"}).status_code == 422
     assert (client.get("/api/sessions/s1").json(), journal.read_bytes()) == before
     assert json.loads(journal.read_bytes().splitlines()[-1])["event"]["type"] == "folder_started"
+
+
+def test_an_event_that_cannot_be_journalled_is_undone(tmp_path, monkeypatch):
+    svc = LiveService(_cfg(), scheduler="dispatch", journal=str(tmp_path))
+    sid = svc.create().id
+    svc.post(sid, {"type": "task_started", "t": 0.0, "agent": "cobot", "task": 18})
+    before = _snapshot(svc, sid)
+
+    def full_disk(*args, **kwargs):
+        raise OSError(28, "No space left on device")
+
+    monkeypatch.setattr(svc.journal, "append", full_disk)
+    with pytest.raises(OSError, match="No space"):
+        svc.post(sid, {"type": "task_finished", "t": 0.878, "agent": "cobot", "task": 18})
+    _unchanged(svc, sid, before)
+    monkeypatch.undo()
+    svc.post(sid, {"type": "task_finished", "t": 0.878, "agent": "cobot", "task": 18})
+    assert svc.get(sid).schedule[0]["end"] == pytest.approx(0.878)

@@ -359,6 +359,20 @@ class Session:
         if cfg.enabled:
             s["steps_above"][0] += int(bool(rules.above_threshold(s["stress"][0], cfg)))
 
+    def undo_point(self) -> tuple:
+        """What :meth:`restore` needs to take back the next event (cheap: the state and the
+        schedule rows an event can touch)."""
+        rows = {i: dict(self.schedule[i]) for i in self._open.values()}
+        return (self.env.state.clone(), self.resting_since, len(self.schedule), rows,
+                dict(self._open), self.events)
+
+    def restore(self, undo: tuple) -> None:
+        state, self.resting_since, n, rows, self._open, self.events = undo
+        self.env.state.update_(state)
+        del self.schedule[n:]
+        for i, row in rows.items():
+            self.schedule[i] = row
+
     # ------------------------------------------------------------------ decisions
     def decide(self, agent: str, t: float | None = None) -> Decision:
         """The scheduler's suggestion for ``agent`` at ``t`` (default: the last event's time);
@@ -616,17 +630,14 @@ class LiveService:
         sequence number. :class:`EventError` / :class:`UnknownSession`: nothing changed."""
         session = self.get(session_id)
         with self._locks[session_id]:
-            snapshot = session.env.state.clone(), session.resting_since, \
-                copy.deepcopy(session.schedule), dict(session._open), session.events
+            undo = session.undo_point() if self.journal is not None else None
             applied = session.apply(event)
             if self.journal is not None:
                 try:
                     self.journal.append(session_id, {"kind": "event", "seq": session.events,
                                                      "event": applied})
-                except OSError:  # not durable: undo, so state and journal agree
-                    session.env.state.update_(snapshot[0])
-                    (session.resting_since, session.schedule, session._open,
-                     session.events) = snapshot[1:]
+                except OSError:  # not durable: undo, so that state and journal agree
+                    session.restore(undo)
                     raise
             return {"seq": session.events, "event": applied}
 
