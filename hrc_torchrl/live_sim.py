@@ -85,6 +85,7 @@ def run(transport_factory, service, episodes: int, seed: int, noncompliance: flo
 
 def main(argv: Sequence[str] | None = None) -> int:
     import torch
+    from hydra.errors import HydraException
 
     from hrc_torchrl.config import compose_config
     from hrc_torchrl.errors import AssemblyError, ConfigError, check_choice, check_int, check_number
@@ -119,8 +120,8 @@ def main(argv: Sequence[str] | None = None) -> int:
         cfg = compose_config(overrides, config_name="evaluate")
         service = LiveService(cfg, scheduler=opts["scheduler"] or (
             "rl" if opts["checkpoint"] else "dispatch"), checkpoint=opts["checkpoint"])
-    except (ConfigError, AssemblyError) as exc:
-        print(f"error: {exc}", file=sys.stderr)
+    except (ConfigError, AssemblyError, HydraException) as exc:
+        print(f"error: {str(exc).splitlines()[0]}", file=sys.stderr)
         return 2
     token = os.environ.get("HRC_TORCHRL_API_TOKEN")
     summary = run(lambda: HttpTransport(opts["url"], token), service, episodes, seed, p,

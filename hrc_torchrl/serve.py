@@ -69,6 +69,7 @@ def build(argv: Sequence[str], env: Mapping[str, str] | None = None):
 def main(argv: Sequence[str] | None = None) -> int:
     import torch
     import uvicorn
+    from hydra.errors import HydraException
 
     from hrc_torchrl.errors import AssemblyError, ConfigError
     from hrc_torchrl.live.session import JournalError
@@ -76,8 +77,8 @@ def main(argv: Sequence[str] | None = None) -> int:
     torch.set_num_threads(1)
     try:
         app, host, port, service = build(list(sys.argv[1:] if argv is None else argv))
-    except (ConfigError, AssemblyError, JournalError) as exc:
-        print(f"error: {exc}", file=sys.stderr)
+    except (ConfigError, AssemblyError, JournalError, HydraException) as exc:
+        print(f"error: {str(exc).splitlines()[0]}", file=sys.stderr)
         return 2
     print(f"hrc_torchrl live: scheduler {service.default}, scenario {service.problem.scenario}, "
           f"{len(service.ids())} sessions resumed; http://{host}:{port}/ (API docs at /docs)",
