@@ -125,14 +125,15 @@ class Decision:
 
 
 class _Recorder:
-    """Calls a policy module and keeps its last output (the Q-values behind the action)."""
+    """Calls ``fn`` (a policy module, or the dispatch rule's scoring) and keeps its last output:
+    the scores behind the action, from the very call that chose it."""
 
-    def __init__(self, policy: Callable):
-        self.policy = policy
+    def __init__(self, fn: Callable):
+        self.fn = fn
         self.last = None
 
     def __call__(self, td):
-        self.last = self.policy(td)
+        self.last = self.fn(td)
         return self.last
 
 
@@ -160,6 +161,10 @@ class Session:
         if isinstance(scheduler, PolicyScheduler):
             self.recorder = _Recorder(scheduler.policy)
             scheduler.policy = self.recorder
+        elif isinstance(scheduler, DispatchScheduler) and scheduler.rule == "replan":
+            # the rule's estimates behind its choice, from the same call (not recomputed)
+            self.recorder = _Recorder(scheduler._replan_scores)
+            scheduler._replan_scores = self.recorder
         scheduler.reset(self.env)
         self.ids = [t.id for t in self.assembly.tasks]
         self._index = {str(i): k for k, i in enumerate(self.ids)}
@@ -400,6 +405,8 @@ class Session:
             if hold:
                 s["waiting"][0, other] = True
             td = self.env.observe()
+            if self.recorder is not None:
+                self.recorder.last = None
             with torch.no_grad():
                 action = int(self.scheduler.act(td)[0])
             scores, d.score_kind = self._scores(td)
@@ -416,14 +423,13 @@ class Session:
         return d
 
     def _scores(self, td) -> tuple[list[float] | None, str | None]:
-        if self.recorder is not None and self.recorder.last is not None:
-            q = self.recorder.last.get("action_value", None)
-            if q is not None:
-                return q.reshape(-1).tolist(), "q_value"
-        if isinstance(self.scheduler, DispatchScheduler) and self.scheduler.rule == "replan":
-            est = self.scheduler._replan_scores(td)[0].tolist()
-            return [None if not math.isfinite(x) else x for x in est], "minutes_left"
-        return None, None
+        last = None if self.recorder is None else self.recorder.last
+        if last is None:
+            return None, None
+        if isinstance(last, torch.Tensor):  # dispatch: est(j) [1, A], inf where invalid
+            return [x if math.isfinite(x) else None for x in last[0].tolist()], "minutes_left"
+        q = last.get("action_value", None)
+        return (None, None) if q is None else (q.reshape(-1).tolist(), "q_value")
 
     # ------------------------------------------------------------------ summaries
     def status(self) -> dict[str, Any]:
