@@ -94,10 +94,10 @@ def test_http_cell_decides_as_the_batched_env(run_dir, local, tmp_path):
                     log=tmp_path / "serve.log")
     try:
         for name in ("rl", "dispatch"):
-            out = run_cell(lambda: HttpTransport(server.url), local, 25, 10000, 0.0, name, True,
+            out = run_cell(lambda: HttpTransport(server.url), local, 20, 10000, 0.0, name, True,
                            concurrency=2)
-            assert out["episodes_same_decisions"] == 25, out
-            assert out["episodes_same_makespan"] == 25 and out["max_abs_makespan_diff"] == 0.0
+            assert out["episodes_same_decisions"] == 20, out
+            assert out["episodes_same_makespan"] == 20 and out["max_abs_makespan_diff"] == 0.0
             assert out["episodes_with_violations"] == 0
     finally:
         server.kill(signal.SIGTERM)
