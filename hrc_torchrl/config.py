@@ -152,7 +152,8 @@ def problem_from_cfg(cfg: DictConfig, *, obs_mode: str | None = None,
     means = tuple(expected_durations(model)) if needs else None
     return Problem(assembly, model, iterations=iterations, stress=stress, reward=reward,
                    obs_mode=obs_mode, expected_means=means,
-                   scenario=str(scen.get("name", "custom")))
+                   scenario=str(scen.get("name", "custom")),
+                   waiting=_bool("env.waiting", env_cfg.get("waiting", False)))
 
 
 def make_env_from_cfg(
@@ -162,7 +163,6 @@ def make_env_from_cfg(
     seed: int | None = None,
     device: str | None = None,
     operator_model: OperatorTimeModel | None = None,
-    allow_idle: bool = False,
     log_schedule: bool | None = None,
 ) -> HRCSchedulingEnv:
     """Build the env of a composed config; keyword arguments override ``cfg.env`` values.
@@ -179,7 +179,6 @@ def make_env_from_cfg(
                                                            env_cfg.get("device", "cpu"))
     log = _bool("log_schedule", log_schedule) if log_schedule is not None else \
         _bool("env.log_schedule", env_cfg.get("log_schedule", False))
-    allow_idle = _bool("allow_idle", allow_idle)
     if seed is None:
         seed = cfg.get("seed", 0)
     seed = None if seed is None else _seed("seed", seed)  # None: a random seed
@@ -195,8 +194,7 @@ def make_env_from_cfg(
             "parallel envs (env.num_envs, train.eval_episodes, ...) or fewer iterations")
     if operator_model is not None:
         problem = dataclasses.replace(problem, operator_model=operator_model)
-    return HRCSchedulingEnv(problem, num_envs=n, seed=seed, device=dev, log_schedule=log,
-                            allow_idle=allow_idle)
+    return HRCSchedulingEnv(problem, num_envs=n, seed=seed, device=dev, log_schedule=log)
 
 
 def make_env(
@@ -214,14 +212,13 @@ def make_env(
     scenario, ``elapsed`` otherwise).
     ``overrides`` are raw Hydra overrides (``["scenario.stress.eta=0.2"]``); other keyword
     arguments set ``env.<key>`` (``obs_mode="extended"``, ``log_schedule=True``, ...) or are passed
-    to the env constructor (``allow_idle``, ``operator_model``).
+    to the env constructor (``operator_model``).
     """
     if scenario not in _group_choices("scenario"):
         raise ConfigError(f"scenario={scenario!r}: unknown scenario; expected one of "
                           f"{_group_choices('scenario')}")
     reward = reward or "auto"
-    ctor = {k: env_overrides.pop(k) for k in ("allow_idle", "operator_model")
-            if k in env_overrides}
+    ctor = {k: env_overrides.pop(k) for k in ("operator_model",) if k in env_overrides}
     ovs = [f"scenario={scenario}", f"reward={reward}"]
     ovs += [f"env.{k}={'null' if v is None else v}" for k, v in env_overrides.items()]
     cfg = compose_config(ovs + list(overrides or []))

@@ -136,7 +136,7 @@ def test_list_scheduler_requires_idle_env(folder, nominal) -> None:
 
     env = make_env_from_cfg(cfg, num_envs=2, operator_model=OperatorTimeBank(folder, times))
     env.reset()
-    with pytest.raises(ValueError, match="allow_idle=True"):
+    with pytest.raises(ValueError, match="env.waiting=true"):
         static.reset(env)
 
 
@@ -352,7 +352,7 @@ def test_registry_builds_what_it_declares(scenario) -> None:
             continue
         obj, info = registry.build(name, inputs)
         assert obj.name == name, name
-        assert obj.needs_idle == spec.needs_idle, name
+        assert obj.waiting is (True if name.startswith("static") else None), name
         assert (spec.kind == "bound") == hasattr(obj, "solve") == (not obj.is_policy), name
         assert isinstance(info, dict)
     obj, info = registry.build("dispatch_greedy", inputs)

@@ -3,8 +3,8 @@
 Every function takes the typed :class:`~hrc_torchrl.problem.problem.Problem` (never a config).
 The evaluation folders are sampled once (:func:`sample_folders`: ``[E, I, T]`` operator times
 from the problem's operator model with a ``torch.Generator`` seeded by the evaluation seed). Every
-scheduler then gets its own env (``allow_idle`` for open-loop lists, the ``obs_mode`` a learned
-policy was trained on) with ``num_envs = E`` whose operator model replays those times
+scheduler then gets its own env (the wait action for open-loop lists, ``scheduler.waiting``;
+the ``obs_mode`` a learned policy was trained on) with ``num_envs = E`` whose operator model replays those times
 (:class:`~hrc_torchrl.problem.operator_models.OperatorTimeBank`), is reset once and runs every episode to termination
 (:func:`run_scheduler`), so all schedulers see identical folders and every comparison is paired.
 
@@ -74,12 +74,16 @@ def with_obs_mode(problem: Problem, obs_mode: str | None) -> Problem:
 def make_eval_env(problem: Problem, scheduler, times: torch.Tensor, *,
                   log_schedule: bool = False, device: str = "cpu") -> HRCSchedulingEnv:
     """The env for ``scheduler`` replaying ``times [E, I, T]`` (num_envs = E): built with
-    ``allow_idle`` when the scheduler needs it and with the observation layout it requires
-    (``scheduler.obs_mode``; None: the problem's)."""
+    the wait switch the scheduler requires (``scheduler.waiting``; None: the problem's
+    ``waiting``) and with the observation layout it requires (``scheduler.obs_mode``; None: the
+    problem's)."""
     p = with_obs_mode(problem, scheduler.obs_mode)
+    waiting = getattr(scheduler, "waiting", None)
+    if waiting is not None and waiting != p.waiting:
+        p = dataclasses.replace(p, waiting=waiting)
     bank = OperatorTimeBank(p.assembly, times, device=device)
     return HRCSchedulingEnv(dataclasses.replace(p, operator_model=bank),
-                            num_envs=int(times.shape[0]), allow_idle=scheduler.needs_idle,
+                            num_envs=int(times.shape[0]),
                             log_schedule=log_schedule, device=device, seed=0)
 
 

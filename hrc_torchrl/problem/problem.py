@@ -29,9 +29,12 @@ class Problem:
     - ``expected_means``: the operator's expected duration per task (minutes, length ``T``) for
       the certainty-equivalent makespan estimate (shaping, planning observation), or None: the
       operator model's nominal means;
-    - ``scenario``: the scenario's name (reporting only).
+    - ``scenario``: the scenario's name (reporting only);
+    - ``waiting``: whether action 0 inside an iteration means "wait" (the agent being decided
+      for idles until the next completion; docs/model.md §3, docs/waiting.md). False: the
+      paper's MDP, where an agent with an available task must take one.
 
-    An invalid ``iterations`` or ``obs_mode`` raises :class:`~hrc_torchrl.errors.ConfigError`.
+    An invalid ``iterations``, ``obs_mode`` or ``waiting`` raises :class:`~hrc_torchrl.errors.ConfigError`.
     Build a variant with :func:`dataclasses.replace` (e.g. another ``operator_model``: a bank of
     evaluation folders).
     """
@@ -44,8 +47,12 @@ class Problem:
     obs_mode: str = "paper"
     expected_means: tuple[float, ...] | None = None
     scenario: str = "custom"
+    waiting: bool = False
 
     def __post_init__(self) -> None:
+        if not isinstance(self.waiting, bool):
+            raise ConfigError(f"env.waiting: expected true or false, got "
+                              f"{short_repr(self.waiting)}")
         if not isinstance(self.obs_mode, str) or self.obs_mode not in OBS_MODES:
             raise ConfigError(f"obs_mode: expected one of {list(OBS_MODES)}, got "
                               f"{short_repr(self.obs_mode)}")

@@ -10,8 +10,9 @@ A scheduler is an object with
   operator durations (``env.op_times``, ``env.busy_end``), which a real scheduler does not know;
 - ``act(td) -> LongTensor [N]``: one action per env for the observation tensordict the env just
   returned (it reads ``td["action_mask"]``, ``td["agent"]`` and ``td["observation"]``);
-- ``needs_idle``: True for open-loop list schedulers, which must run in an env built with
-  ``allow_idle=True`` (action 0 = wait for the next completion);
+- ``waiting``: the env's wait switch the scheduler requires (``Problem.waiting``: action 0
+  inside an iteration = wait for the next completion); True for the open-loop list schedulers,
+  which idle whenever their next listed task is blocked; ``None``: the problem's (``env.waiting``);
 - ``obs_mode``: the observation layout the scheduler requires (``None``: any).
 
 Every ``act`` is vectorised over the N envs (no Python loop over episodes).
@@ -27,7 +28,7 @@ class Scheduler:
     """Base class: see the module docstring for the interface."""
 
     name: str = "scheduler"
-    needs_idle: bool = False
+    waiting: bool | None = None
     obs_mode: str | None = None
     is_policy: bool = True
 

@@ -22,7 +22,6 @@ class Clairvoyant:
 
     name = "clairvoyant"
     is_policy = False
-    needs_idle = False
     obs_mode = None
 
     def __init__(self, time_limit_s: float = 10.0):

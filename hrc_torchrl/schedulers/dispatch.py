@@ -43,6 +43,13 @@ class DispatchScheduler(Scheduler):
     ``dispatch_greedy``): exclusive tasks first, longest first, then common tasks longest first,
     taken by whichever agent frees first.
 
+    With the wait action (``env.waiting``, docs/waiting.md) ``replan`` also scores waiting: the
+    agent idles until the other (busy) agent's expected free time, then the remaining work is
+    split optimally (:meth:`~hrc_torchrl.sim.makespan_estimate.MakespanPotential.wait_left`); it
+    waits where that estimate is strictly less (by more than 1e-6 min) than every valid task's
+    ``est``. Without the wait action its decisions are those of the paper's MDP, unchanged.
+    ``greedy`` never waits.
+
     In the stress setup both rules rest at an iteration boundary while Λ ≥ Λ* (like
     ``static_rest``). The rule reads env state a real controller has (done / in-progress tasks,
     start times, the clock), never the sampled operator durations.
@@ -92,6 +99,16 @@ class DispatchScheduler(Scheduler):
         scores[:, 1:] = torch.where(mask[:, 1:], est, torch.full_like(est, math.inf))
         return scores
 
+    def _wait_better(self, td: TensorDictBase, best: torch.Tensor) -> torch.Tensor:
+        """[N] bool: waiting is valid, the other agent is busy, and waiting's estimate is
+        strictly below ``best [N]`` (the least ``est`` of a valid task)."""
+        state, agent = self.env.state, td["agent"]
+        other_busy = state["busy"].gather(1, (1 - agent).unsqueeze(-1)).squeeze(-1) >= 0
+        ok = td["action_mask"][:, 0] & ~state["at_boundary"] & ~state["terminated"] & other_busy
+        if not bool(ok.any()):
+            return ok
+        return ok & (self.estimate.wait_left(agent) < best - 1e-6)
+
     def act(self, td: TensorDictBase) -> torch.Tensor:
         mask, agent = td["action_mask"], td["agent"]
         N = mask.shape[0]
@@ -108,6 +125,9 @@ class DispatchScheduler(Scheduler):
         action = key.argmax(-1) + 1
         action = torch.where(task_ok.any(-1), action, torch.zeros(N, dtype=torch.long,
                                                                    device=mask.device))
+        if self.rule == "replan" and self.env.wait_enabled:
+            action = torch.where(self._wait_better(td, best.squeeze(-1)),
+                                 torch.zeros_like(action), action)
         if self.rest_at_threshold:
             action = torch.where(self._rest_now(td), torch.zeros_like(action), action)
         return action

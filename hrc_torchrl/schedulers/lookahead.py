@@ -100,7 +100,8 @@ class RolloutScheduler(Scheduler):
         base = self.base.act(td)
         mask = td["action_mask"][:, 1:]
         live = ~self.env.state["terminated"]
-        cand = mask & self.base.common & live.unsqueeze(-1)
+        # a wait of the rule (action 0) is kept as it is: only task choices are looked ahead
+        cand = mask & self.base.common & (live & (base > 0)).unsqueeze(-1)
         has_common = cand.any(-1)
         cand[has_common, (base[has_common] - 1).clamp(min=0)] = True  # the rule's own choice
         rows = (cand.sum(-1) > 1).nonzero().squeeze(-1)  # [n] states worth a look-ahead
@@ -193,7 +194,8 @@ class RolloutScheduler(Scheduler):
         """A simulation env of ``size`` envs (cached per size) and the rule bound to it."""
         if size not in self._sims:
             env = self.env
-            problem = Problem(env.assembly, self.model, iterations=1, stress=env.stress_cfg)
+            problem = Problem(env.assembly, self.model, iterations=1, stress=env.stress_cfg,
+                              waiting=env.wait_enabled)
             sim = HRCSchedulingEnv(problem, num_envs=size, device=env.device, seed=0)
             rule = DispatchScheduler(operator_means=self.operator_means, name="dispatch")
             rule.reset(sim)

@@ -56,7 +56,7 @@ class SchedulerSpec:
     """One registered scheduler or bound.
 
     ``build(inputs) -> (object, info)``; ``not_applicable(problem, has_policy) -> reason`` (None
-    when it applies); ``needs_idle``: its env is built with ``allow_idle=True``; ``kind``:
+    when it applies); ``kind``:
     ``"policy"`` (stepped in the env by ``run_scheduler``) or ``"bound"`` (``run_bound``: per-folder
     optimum with the times known); ``settings``: the blocks of the ``scheduler`` settings it
     reads, in ``conf/scheduler/<block>.yaml``.
@@ -65,7 +65,6 @@ class SchedulerSpec:
     name: str
     build: Callable[[BuildInputs], Built]
     not_applicable: Callable[[Problem, bool], str | None]
-    needs_idle: bool = False
     kind: str = "policy"
     settings: tuple[str, ...] = ()
 
@@ -165,9 +164,9 @@ def _clairvoyant(inputs: BuildInputs) -> Built:
 
 
 _SPECS = (
-    SchedulerSpec("static", _static(False), _always, needs_idle=True),
-    SchedulerSpec("static_rest", _static(True), _needs_rest, needs_idle=True),
-    SchedulerSpec("static_saa", _static_saa, _always, needs_idle=True, settings=("static_saa",)),
+    SchedulerSpec("static", _static(False), _always),
+    SchedulerSpec("static_rest", _static(True), _needs_rest),
+    SchedulerSpec("static_saa", _static_saa, _always, settings=("static_saa",)),
     SchedulerSpec("dispatch", _dispatch(False), _always, settings=("dispatch",)),
     SchedulerSpec("dispatch_greedy", _dispatch(True), _always, settings=("dispatch",)),
     SchedulerSpec("rollout", _rollout,

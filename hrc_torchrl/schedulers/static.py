@@ -30,7 +30,7 @@ class ListScheduler(Scheduler):
 
     Each agent keeps a pointer into its list (one per env). When the env asks for agent ``a``,
     the scheduler assigns the task at ``a``'s pointer if the action mask allows it, and otherwise
-    idles (action 0, which needs ``allow_idle=True``): the task is blocked by a predecessor that
+    waits (action 0; the env must have ``problem.waiting``): the task is blocked by a predecessor that
     the other agent has not finished, or ``a``'s list is exhausted while the other agent's
     remaining (common) tasks are available. When both lists are exhausted the next decision
     belongs to the next iteration (or a new episode) and both pointers restart, so the same lists
@@ -41,7 +41,7 @@ class ListScheduler(Scheduler):
     :func:`~hrc_torchrl.schedulers.solver.execute_orders` of the same lists.
     """
 
-    needs_idle = True
+    waiting = True  # run in an env with the wait action (docs/waiting.md)
 
     def __init__(self, assembly: Assembly, cobot_order: Sequence[int],
                  operator_order: Sequence[int], *, name: str = "static",
@@ -60,9 +60,9 @@ class ListScheduler(Scheduler):
         if env.assembly.num_tasks != self.assembly.num_tasks:
             raise ValueError(f"{self.name}: lists built for {self.assembly.num_tasks} tasks, the "
                              f"env has {env.assembly.num_tasks}")
-        if not env.allow_idle:
-            raise ValueError(f"{self.name}: an open-loop list scheduler needs an env built with "
-                             "allow_idle=True (make_env_from_cfg(..., allow_idle=True))")
+        if not env.wait_enabled:
+            raise ValueError(f"{self.name}: an open-loop list scheduler needs an env with the "
+                             "wait action (env.waiting=true, Problem(waiting=True))")
         dev = env.device
         L = max(1, *(len(o) for o in self.orders))
         table = torch.full((2, L), -1, dtype=torch.long, device=dev)

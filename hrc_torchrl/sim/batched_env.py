@@ -48,14 +48,16 @@ class HRCSchedulingEnv(EnvBase):
     Built from a :class:`~hrc_torchrl.problem.problem.Problem` (assembly, operator time model,
     ``iterations``, stress, reward, ``obs_mode``; :func:`hrc_torchrl.config.problem_from_cfg`
     builds it from the configs) and the batch: ``num_envs``, ``seed``, ``device``,
-    ``log_schedule`` (keep a per-env schedule, :meth:`schedule`), ``allow_idle`` (see Action).
+    ``log_schedule`` (keep a per-env schedule, :meth:`schedule`).
     Let ``T`` = number of tasks, ``Tc``/``To`` = tasks the cobot/operator may do, ``I`` =
     iterations per episode, ``N`` = ``num_envs``. All times are in **minutes**.
 
     Decision process: the clock jumps from event to event. A decision is needed whenever an agent
-    is idle and a task it may do is available (not done, not in progress, predecessors done); if
-    both are idle, the cobot is decided for first. An iteration ends when its last task completes
-    (barrier); in the stress setup the policy may then rest (action 0) before the next iteration.
+    is idle (and not waiting) and a task it may do is available (not done, not in progress,
+    predecessors done); if both are idle, the cobot is decided for first. An iteration ends when
+    its last task completes (barrier); in the stress setup the policy may then rest (action 0)
+    before the next iteration. With ``problem.waiting`` the policy may also let the agent wait
+    (action 0 inside an iteration, see Action).
 
     Observation (``"observation"``, float32, ``[N, D]``), ``obs_mode="paper"`` (docs/model.md Table I),
     concatenated in this order (slices in :attr:`obs_layout`):
@@ -93,11 +95,20 @@ class HRCSchedulingEnv(EnvBase):
     ``num_rests``, ``num_steps``, ``steps_above_threshold`` ``[N]`` (decision steps, task or rest,
     after which Λ ≥ Λ*), ``episode_return`` ``[N]`` (sum of rewards so far).
 
-    Action: ``Categorical(T+1)`` int64 ``[N]``; 0 = rest (valid only with stress enabled, at an
-    iteration boundary, at most ``max_consecutive_rests`` in a row), ``k >= 1`` = task index
-    ``k-1`` for the agent being decided for. With ``allow_idle=True`` (open-loop baselines only)
-    action 0 elsewhere means "stay idle until the next task completes". A forbidden action raises
-    ``ValueError`` and leaves the state unchanged.
+    Action: ``Categorical(T+1)`` int64 ``[N]``; ``k >= 1`` = task index ``k-1`` for the agent
+    being decided for; 0 = *idle*, whose meaning depends on the state:
+
+    - at an iteration boundary, **rest** (valid only with the stress setup's rest model, at most
+      ``max_consecutive_rests`` in a row): the clock advances ``rest_minutes``, Λ recovers;
+    - inside an iteration, **wait** (valid only with ``problem.waiting``, docs/waiting.md): the
+      agent being decided for stays idle until the next completion of a task. It is valid only
+      when that completion is bound to come: the other agent is busy, or it is idle with a task
+      it may start now (it is then decided for at the same instant, and cannot wait itself since
+      nobody is busy, so it starts one). Hence waiting never deadlocks. A wait is not a decision
+      step (``num_steps``) and is not logged; its reward is that of the minutes it lets pass.
+      Without ``problem.waiting`` (the paper's MDP) action 0 is masked inside an iteration.
+
+    A forbidden action raises ``ValueError`` and leaves the state unchanged.
 
     Reward ``[N, 1]`` (γ = 1): see :class:`~hrc_torchrl.problem.settings.RewardConfig` (the rules:
     :mod:`hrc_torchrl.sim.rules`, shared with the Gymnasium env). With ``elapsed``
@@ -126,7 +137,7 @@ class HRCSchedulingEnv(EnvBase):
     in_progress        [N, T]       bool  task being worked on
     busy               [N, 2]       i64   task index each agent works on (-1: idle)
     busy_start         [N, 2]       f32   clock at which that task started, minutes
-    waiting            [N, 2]       bool  agent idles until the next completion (allow_idle)
+    waiting            [N, 2]       bool  agent waits for the next completion (action 0)
     agent              [N]          i64   agent being decided for (0 cobot, 1 operator)
     at_boundary        [N]          bool  between two iterations (rest allowed)
     terminated         [N]          bool  the episode has ended
@@ -160,7 +171,6 @@ class HRCSchedulingEnv(EnvBase):
         seed: int | None = None,
         device: torch.device | str = "cpu",
         log_schedule: bool = False,
-        allow_idle: bool = False,
     ):
         if not isinstance(problem, Problem):
             raise TypeError(f"HRCSchedulingEnv: expected a hrc_torchrl.problem.problem.Problem "
@@ -176,7 +186,8 @@ class HRCSchedulingEnv(EnvBase):
         self.operator_model = problem.operator_model.to(device)
         self.num_envs, self.iterations = num_envs, problem.iterations
         self.stress_cfg, self.reward_cfg = problem.stress, problem.reward
-        self.obs_mode, self.allow_idle, self.log_schedule = problem.obs_mode, allow_idle, log_schedule
+        self.obs_mode, self.log_schedule = problem.obs_mode, log_schedule
+        self.wait_enabled = problem.waiting  # action 0 inside an iteration = wait
         self._build_static(problem)
         self._make_specs()
         self._alloc_state()
@@ -355,10 +366,10 @@ class HRCSchedulingEnv(EnvBase):
             torch.where(stressed, rules.stress_after_work(self.stress, dur, self.stress_cfg),
                         self.stress, out=self.stress)
         self.consecutive_rests.masked_fill_(is_task, 0)
-        # -- rest (boundary) or idle (open-loop baselines)
+        # -- rest (boundary) or wait (inside an iteration; the mask allows it only with waiting)
         if bool(is_rest.any()):
             self._apply_rest(is_rest)
-        if self.allow_idle:
+        if self.wait_enabled:
             self.waiting[ar[is_idle], agent[is_idle]] = True
         counted = is_task | is_rest
         self.num_steps += counted.long()
@@ -432,7 +443,9 @@ class HRCSchedulingEnv(EnvBase):
         avail_mask = avail & torch.index_select(self.feasible, 0, self.agent)
         live = ~self.terminated
         rest_ok = rules.rest_allowed(self.at_boundary, self.consecutive_rests, self.stress_cfg)
-        if self.allow_idle:
+        if self.wait_enabled:
+            # wait: the next completion is bound to come (the other agent is busy, or idle with a
+            # task it may start now: it is decided for next and cannot wait, nobody being busy)
             other = 1 - self.agent
             other_busy = self.busy[ar, other] >= 0
             other_can = ((self.busy[ar, other] < 0) & ~self.waiting[ar, other]
@@ -471,7 +484,7 @@ class HRCSchedulingEnv(EnvBase):
                             f"{type(action).__name__}")
         if action.dtype.is_floating_point or action.dtype == torch.bool or action.is_complex():
             raise TypeError(f"HRCSchedulingEnv.step: action must be an integer tensor (task index "
-                            f"+ 1, 0 = rest), got dtype {action.dtype}")
+                            f"+ 1, 0 = rest or wait), got dtype {action.dtype}")
         if action.device != self.device:
             raise ValueError(f"HRCSchedulingEnv.step: action is on {action.device}, the env on "
                              f"{self.device}")
@@ -493,7 +506,7 @@ class HRCSchedulingEnv(EnvBase):
             agents = [AGENT_NAMES[int(a)] for a in self.agent[bad]]
             raise ValueError(
                 f"HRCSchedulingEnv.step: action not allowed by the action mask at env indices "
-                f"{bad.tolist()}: action {action[bad].tolist()} for agent {agents} (0 = rest, "
+                f"{bad.tolist()}: action {action[bad].tolist()} for agent {agents} (0 = rest or wait, "
                 f"k = task index k-1; valid actions are True in td['action_mask'])")
         return action
 

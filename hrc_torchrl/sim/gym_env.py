@@ -122,10 +122,10 @@ class FolderAssemblyEnv(gym.Env):
     episode (1; 15 in the ``stress`` scenario). All times are in **minutes**.
 
     Decision process: the clock jumps from event to event (task completions). A step is needed
-    whenever an agent is idle and a task it may do is available (not done, not in progress,
-    predecessors done); if both are idle the cobot is decided for first. An iteration (folder) ends
-    when its last task completes (both agents wait for it); in the stress setup the policy may then
-    rest (action 0) before assigning the first task of the next folder.
+    whenever an agent is idle (and not waiting) and a task it may do is available (not done, not
+    in progress, predecessors done); if both are idle the cobot is decided for first. An iteration
+    (folder) ends when its last task completes (both agents wait for it); in the stress setup the
+    policy may then rest (action 0) before assigning the first task of the next folder.
 
     Observation: ``np.ndarray`` float32 ``(D,)``; ``D = 3*Tc + 2*To + 5`` (70 for the folder) with
     ``obs_mode="paper"`` (docs/model.md Table I), ``D + 5`` (75) with ``"extended"``. Fields, in order
@@ -160,9 +160,13 @@ class FolderAssemblyEnv(gym.Env):
     task id (``assembly.cobot_tasks`` / ``assembly.operator_tasks``).
 
     Action: ``Discrete(T+1)``; ``k >= 1`` assigns task index ``k-1`` (for the folder: task id
-    ``k``) to the agent being decided for; ``0`` = rest for ``rest_minutes`` (1 min; Λ ← (1-η)Λ,
-    or max(0, Λ-η) with ``rest_mode=subtract``), valid only with the stress model, at a folder boundary, at most ``max_consecutive_rests`` (10)
-    in a row. Valid actions: :meth:`action_masks` (bool ``(T+1,)``, the sb3-contrib
+    ``k``) to the agent being decided for; ``0`` = idle: at a folder boundary, rest for
+    ``rest_minutes`` (1 min; Λ ← (1-η)Λ, or max(0, Λ-η) with ``rest_mode=subtract``), valid only
+    with the stress model, at most ``max_consecutive_rests`` (10) in a row; inside a folder,
+    wait (only with ``problem.waiting``): the agent stays idle until the next task completion,
+    valid only when the other agent is busy or idle with a task it may start now, so it never
+    deadlocks; a wait is not counted in ``num_steps`` (the batched env's rule, docs/waiting.md).
+    Valid actions: :meth:`action_masks` (bool ``(T+1,)``, the sb3-contrib
     ``MaskablePPO`` convention) and ``info["action_mask"]`` (the same). A non-terminal state always
     has a valid action. An action the mask forbids (``invalid_action``):
 
@@ -268,6 +272,7 @@ class FolderAssemblyEnv(gym.Env):
         self._n_can0 = [int(self._agent_mask0[COBOT].sum()), int(self._agent_mask0[OPERATOR].sum())]
 
         self._stress_on = self.stress_cfg.enabled
+        self._wait_on = p.waiting  # action 0 inside a folder = wait for the next completion
         self._rest_minutes = _F32(self.stress_cfg.rest_minutes)
         self._ended_invalid = False
 
@@ -320,6 +325,7 @@ class FolderAssemblyEnv(gym.Env):
         self._iter = 0
         self._op_row = self._op_times[0]
         self._busy = [-1, -1]
+        self._waiting = [False, False]
         self._busy_start = [_ZERO, _ZERO]
         self._busy_end = [_INF, _INF]
         self._at_boundary = self._terminated = self._ended_invalid = False
@@ -364,20 +370,25 @@ class FolderAssemblyEnv(gym.Env):
             if self._stress_on and rules.work_stresses(agent, stress_cfg):
                 self._stress = rules.stress_after_work(self._stress, dur, stress_cfg)
             self._consecutive_rests = 0
-        else:  # rest, at a folder boundary
+        elif self._at_boundary:  # rest, at a folder boundary
             dur = _ZERO
             self._clock = self._clock + self._rest_minutes
             self._stress = rules.stress_after_rest(self._stress, stress_cfg)
             self._consecutive_rests += 1
             self._num_rests += 1
-        self._num_steps += 1
+        else:  # wait for the next completion (not a decision step)
+            dur = _ZERO
+            self._waiting[agent] = True
+        rest = not a and self._at_boundary
+        if a or rest:
+            self._num_steps += 1
+            if rules.above_threshold(self._stress, stress_cfg):
+                self._steps_above += 1
         stress_after = self._stress
-        if rules.above_threshold(stress_after, stress_cfg):
-            self._steps_above += 1
         self._advance()
 
         r = rules.step_reward(self.reward_cfg, elapsed=self._clock - clock_before, duration=dur,
-                              rest=not a, rest_minutes=self._rest_minutes,
+                              rest=rest, rest_minutes=self._rest_minutes,
                               stress_after=stress_after)
         self._return = self._return + r
         info = self._info()
@@ -435,12 +446,12 @@ class FolderAssemblyEnv(gym.Env):
 
     def _advance(self) -> None:
         """Run events (completions, folder ends) until a decision is due or the episode ends."""
-        busy, busy_end, n_can = self._busy, self._busy_end, self._n_can
+        busy, busy_end, n_can, waiting = self._busy, self._busy_end, self._n_can, self._waiting
         while True:
-            can_c = busy[COBOT] < 0 and n_can[COBOT] > 0
+            can_c = busy[COBOT] < 0 and not waiting[COBOT] and n_can[COBOT] > 0
             self._agent = COBOT if can_c else OPERATOR
             if can_c or self._terminated or self._at_boundary or (
-                    busy[OPERATOR] < 0 and n_can[OPERATOR] > 0):
+                    busy[OPERATOR] < 0 and not waiting[OPERATOR] and n_can[OPERATOR] > 0):
                 break
             e_c, e_o = busy_end
             t_next = e_c if e_c <= e_o else e_o
@@ -452,10 +463,15 @@ class FolderAssemblyEnv(gym.Env):
                 self._complete(COBOT)
             if busy[OPERATOR] >= 0 and e_o == t_next:
                 self._complete(OPERATOR)
+            waiting[COBOT] = waiting[OPERATOR] = False
             if self._n_done == self.T:
                 self._end_folder()
         self._rest_ok = self._terminated or rules.rest_allowed(
             self._at_boundary, self._consecutive_rests, self.stress_cfg)
+        if self._wait_on and not self._rest_ok and not self._at_boundary:
+            # wait: the next completion is bound to come (as in the batched env)
+            o = 1 - self._agent
+            self._rest_ok = busy[o] >= 0 or (not waiting[o] and n_can[o] > 0)
 
     def _complete(self, a: int) -> None:
         k = self._busy[a]
@@ -500,14 +516,14 @@ class FolderAssemblyEnv(gym.Env):
                                         "action (info['invalid_action']); call reset()")
         if isinstance(action, (bool, np.bool_)):
             raise TypeError("FolderAssemblyEnv.step: action must be an integer (task index + 1, "
-                            f"0 = rest), got {action!r}")
+                            f"0 = rest or wait), got {action!r}")
         try:
             a = operator.index(action)
         except TypeError:
             arr = np.asarray(action)
             if arr.size != 1 or arr.dtype.kind not in "iu":
                 raise TypeError("FolderAssemblyEnv.step: action must be an integer (task index "
-                                f"+ 1, 0 = rest), got {action!r}") from None
+                                f"+ 1, 0 = rest or wait), got {action!r}") from None
             a = int(arr.reshape(()))
         if a == 0:
             ok = self._rest_ok
@@ -528,7 +544,7 @@ class FolderAssemblyEnv(gym.Env):
         valid = np.flatnonzero(self.action_masks()).tolist()
         agent = ("cobot", "operator")[self._agent]
         raise ValueError(f"FolderAssemblyEnv.step: action {a} is not allowed by the action mask "
-                         f"for the {agent} (0 = rest, k = task index k-1); valid actions: {valid}")
+                         f"for the {agent} (0 = rest or wait, k = task index k-1); valid actions: {valid}")
 
     # ------------------------------------------------------------------ outputs
     def _observation(self) -> np.ndarray:

@@ -14,7 +14,8 @@ optimal policy, are unchanged; only the learning signal is denser (the one-step 
 an action is already its effect on the estimated makespan).
 
 :meth:`MakespanPotential.candidate_left` is the same estimate after each candidate assignment:
-the ``dispatch`` baseline's rule (take the least), and the ``obs_mode="planning"`` features.
+the ``dispatch`` baseline's rule (take the least), and the ``obs_mode="planning"`` features;
+:meth:`MakespanPotential.wait_left` the estimate after a wait (docs/waiting.md).
 """
 
 from __future__ import annotations
@@ -134,3 +135,19 @@ class MakespanPotential:
         end = self._best_split(commit_c, commit_o, rc)
         to_start = (env.iterations - 1 - state["iter_index"]).double().view(N, 1)
         return end - t + to_start * self.fresh_iteration
+
+    def wait_left(self, agent: torch.Tensor) -> torch.Tensor:
+        """Estimated minutes left ``[N]`` (float64) if ``agent [N]`` (idle, being decided for)
+        waits until the other agent's expected free time and the remaining work is then split
+        optimally: as :meth:`__call__` with the waiting agent's free time set to the other's
+        (meaningful where the other agent is busy). Waiting is worth it where this is less than
+        every :meth:`candidate_left` of a valid task: the tasks available now are better left to
+        the other agent, or to later."""
+        env, state = self.env, self.env.state
+        fc, fo = self.free_times()
+        free = torch.where(agent == COBOT, fo, fc)  # both agents free at the other's free time
+        rem = (~state["done"] & ~state["in_progress"]).double()  # [N, T] unstarted tasks
+        end = self._best_split(free + rem @ self.excl_c, free + rem @ self.excl_o,
+                               rem[:, self.common_idx])
+        to_start = (env.iterations - 1 - state["iter_index"]).double()
+        return end - state["clock"].double() + to_start * self.fresh_iteration
