@@ -47,7 +47,7 @@ PREC3 = {"name": "prec3", "tasks": [
 def tiny_env(data: dict = TINY4, num_envs: int = 1, **kw: Any) -> HRCSchedulingEnv:
     """Nominal times (sigma 0); ``kw``: the env's keywords and the Problem's fields."""
     asm = Assembly.from_dict(data)
-    env_kw = {k: kw.pop(k) for k in ("seed", "log_schedule", "allow_idle", "device") if k in kw}
+    env_kw = {k: kw.pop(k) for k in ("seed", "log_schedule", "device") if k in kw}
     env_kw.setdefault("seed", 0)
     return HRCSchedulingEnv(Problem(asm, GaussianTimeModel(asm, sigma=0.0), **kw),
                             num_envs=num_envs, **env_kw)
@@ -216,16 +216,16 @@ def test_precedence_blocks_tasks_until_predecessor_done() -> None:
            agent=td["agent"].item(), mask={0}, reward=-0.25, done=True)
 
 
-def test_allow_idle_with_precedence_matches_list_execution() -> None:
-    env = tiny_env(PREC3, allow_idle=True)
+def test_wait_with_precedence_matches_list_execution() -> None:
+    env = tiny_env(PREC3, waiting=True)
     td = env.reset()
-    # idle is offered because the other agent could work
+    # wait is offered because the other agent could work
     expect(env, td, clock=0.0, busy=(None, None), cobot_done=set(), operator_done=set(),
            agent=COBOT, mask={0, 1, 3})
     td = act(env, td, [1])
     expect(env, td, clock=0.0, busy=(1, None), cobot_done=set(), operator_done=set(),
            agent=OPERATOR, mask={0, 3}, reward=0.0)
-    td = act(env, td, [0])  # operator idles until the next completion (cobot's task 1 at 0.5)
+    td = act(env, td, [0])  # operator waits until the next completion (cobot's task 1 at 0.5)
     expect(env, td, clock=0.5, busy=(None, None), cobot_done={1}, operator_done=set(),
            agent=COBOT, mask={0, 3}, reward=-0.5)
     td = act(env, td, [3])
@@ -234,16 +234,16 @@ def test_allow_idle_with_precedence_matches_list_execution() -> None:
     td = act(env, td, [2])
     expect(env, td, clock=1.5, busy=(None, None), cobot_done={1, 3}, operator_done={2},
            agent=td["agent"].item(), mask={0}, reward=-1.0, done=True)
-    assert int(td["episode", "num_steps"][0]) == 3  # idling is not a decision step
+    assert int(td["episode", "num_steps"][0]) == 3  # waiting is not a decision step
     ms, _, _ = execute_orders(env.assembly, [0, 2], [1], [math.nan, 0.25, 0.5])
     assert ms == pytest.approx(1.5)
 
 
-def test_idle_not_offered_without_allow_idle_or_when_nobody_else_can_work() -> None:
-    env = tiny_env(PREC3, allow_idle=True)
+def test_wait_not_offered_without_waiting_or_when_nobody_else_can_work() -> None:
+    env = tiny_env(PREC3, waiting=True)
     td = env.reset()
     td = act(env, td, [3])  # cobot busy on 3 until 1.0; operator cannot work (2 is blocked)
-    # next decision: cobot at 1.0; operator idle with nothing available -> idle not offered
+    # next decision: cobot at 1.0; operator idle with nothing available -> wait not offered
     expect(env, td, clock=1.0, busy=(None, None), cobot_done={3}, operator_done=set(),
            agent=COBOT, mask={1}, reward=-1.0)
     env2 = tiny_env(PREC3)
@@ -452,8 +452,8 @@ def follow_lists(env: HRCSchedulingEnv, orders) -> tuple[TensorDictBase, float]:
 def test_nominal_static_schedule_gives_6_055(folder_assembly: Assembly) -> None:
     sched = nominal_schedule(folder_assembly)
     assert sched.makespan == pytest.approx(6.055, abs=1e-9)
-    env = HRCSchedulingEnv(Problem(folder_assembly, GaussianTimeModel(folder_assembly, sigma=0.0)),
-                           allow_idle=True, log_schedule=True, seed=0)
+    env = HRCSchedulingEnv(Problem(folder_assembly, GaussianTimeModel(folder_assembly, sigma=0.0),
+                                   waiting=True), log_schedule=True, seed=0)
     td, ret = follow_lists(env, sched.orders)
     assert float(td["episode", "total_time"][0]) == pytest.approx(6.055, abs=1e-5)
     assert ret == pytest.approx(-6.055, abs=1e-5)
@@ -466,7 +466,7 @@ def test_nominal_static_schedule_gives_6_055(folder_assembly: Assembly) -> None:
 
 def test_nominal_schedule_repeated_in_stress_scenario(folder_assembly: Assembly) -> None:
     sched = nominal_schedule(folder_assembly)
-    env = make_env("stress", num_envs=1, seed=0, allow_idle=True,
+    env = make_env("stress", num_envs=1, seed=0, waiting=True,
                    operator_model=GaussianTimeModel(folder_assembly, sigma=0.0))
     pos = [0, 0]
     td = env.reset()
@@ -954,7 +954,7 @@ def test_extended_obs_fields() -> None:
     assert o[lay["busy_elapsed"]].tolist() == [0.0, 0.0]
     assert float(o[lay["iteration_clock"]][0]) == 0.75
     # along the nominal folder schedule: elapsed time of each task in progress, from the log
-    folder = make_env("low_variance", obs_mode="extended", allow_idle=True, log_schedule=True,
+    folder = make_env("low_variance", obs_mode="extended", waiting=True, log_schedule=True,
                       operator_model=GaussianTimeModel(make_env().assembly, sigma=0.0))
     lay_f = folder.obs_layout
     sched = nominal_schedule(folder.assembly)

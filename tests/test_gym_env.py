@@ -54,10 +54,11 @@ def lockstep(batched: HRCSchedulingEnv, env: FolderAssemblyEnv, seed: int, polic
             np.testing.assert_array_equal(env.action_masks(), mask)
             assert env.agent == int(td["agent"][0])
             action = policy(mask, rng)
+            waits = action == 0 and not bool(batched.state["at_boundary"][0])
             td["action"] = torch.tensor([action])
             td = batched.step(td)["next"]
             obs, reward, terminated, truncated, info = env.step(action)
-            steps += 1
+            steps += not waits  # a wait is not a decision step
             assert reward == float(td["reward"][0, 0])
             assert terminated == bool(td["terminated"][0, 0]) and truncated is False
             ret += reward
@@ -119,6 +120,33 @@ def test_same_trajectory_with_precedence_and_ties() -> None:
         for seed, name in ((0, "lowest"), (1, "highest"), (2, "random")):
             problem = Problem(asm, GaussianTimeModel(asm, sigma=sigma), iterations=3,
                               stress=StressConfig(enabled=True, rate=0.3), obs_mode="extended")
+            batched = HRCSchedulingEnv(problem, seed=seed)
+            lockstep(batched, FolderAssemblyEnv(problem), seed, POLICIES[name])
+
+
+@pytest.mark.parametrize("scenario", ["low_variance", "stress"])
+def test_same_trajectory_with_waiting(scenario: str) -> None:
+    """Both envs implement the same wait action (``env.waiting=true``); ``lowest`` waits
+    whenever it may (and rests at every boundary in the stress setup)."""
+    env = make_folder_env(scenario, obs_mode="extended", overrides=["env.waiting=true"])
+    batched = make_env(scenario, num_envs=1, seed=0, obs_mode="extended", waiting=True)
+    for seed, name in ((0, "lowest"), (1, "random")):
+        batched.set_seed(seed)
+        lockstep(batched, env, seed, POLICIES[name], episodes=1)
+
+
+def test_same_trajectory_with_waiting_and_precedence() -> None:
+    asm = Assembly.from_dict({"name": "wait4", "tasks": [
+        {"id": 1, "agents": ["operator"], "operator_mean": 1.0},
+        {"id": 2, "agents": ["cobot"], "cobot_time": 0.25},
+        {"id": 3, "agents": ["cobot", "operator"], "cobot_time": 3.0, "operator_mean": 0.5},
+        {"id": 4, "agents": ["cobot"], "cobot_time": 0.25},
+    ], "precedence": [[1, 2]]})
+    for sigma in (0.0, 0.1):
+        for seed, name in ((0, "lowest"), (1, "highest"), (2, "random"), (3, "random")):
+            problem = Problem(asm, GaussianTimeModel(asm, sigma=sigma), iterations=3,
+                              stress=StressConfig(enabled=True, rate=0.3), obs_mode="extended",
+                              waiting=True)
             batched = HRCSchedulingEnv(problem, seed=seed)
             lockstep(batched, FolderAssemblyEnv(problem), seed, POLICIES[name])
 

@@ -1,7 +1,8 @@
 """Property-based tests of the simulator on generated assemblies (hypothesis).
 
 Generated: task counts 2–9, random feasibility (each task doable by >= 1 agent), random times,
-random precedence DAGs, 1–3 iterations, stress on or off; random valid policies, batched.
+random precedence DAGs, 1–3 iterations, stress on or off, the wait action on or off; random valid
+policies (and a wait-first policy: wait whenever allowed), batched.
 
 What the batched env promises about batches: every episode in a batch is driven by one shared
 ``torch.Generator``, so an episode's operator times depend on the batch size and reset pattern.
@@ -48,11 +49,27 @@ def assemblies(draw) -> Assembly:
     return Assembly.from_dict({"name": "gen", "tasks": tasks, "precedence": [list(e) for e in edges]})
 
 
+def check_wait_mask(env: HRCSchedulingEnv, td) -> None:
+    """Action 0 inside an iteration (wait) is valid iff waiting is on and the next completion is
+    bound to come: the other agent is busy, or idle (not waiting) with a task it may start."""
+    s = env.state
+    inside = ~s["at_boundary"] & ~s["terminated"]
+    ar = torch.arange(env.num_envs)
+    other = 1 - s["agent"]
+    avail = ~s["done"] & ~s["in_progress"]
+    if env.has_precedence:
+        avail &= ~((((~s["done"]).float() @ env._pred.T) > 0))
+    other_can = ((s["busy"][ar, other] < 0) & ~s["waiting"][ar, other]
+                 & (avail & env.feasible[other]).any(-1))
+    want = inside & env.wait_enabled & ((s["busy"][ar, other] >= 0) | other_can)
+    assert torch.equal(td["action_mask"][:, 0] & inside, want)
+
+
 def run_random(asm: Assembly, *, num_envs: int, iterations: int, stress: bool, seed: int,
-               sigma: float = 0.1):
+               sigma: float = 0.1, waiting: bool = False, wait_first: bool = False):
     problem = Problem(asm, GaussianTimeModel(asm, sigma=sigma), iterations=iterations,
                       stress=StressConfig(enabled=stress, rate=0.05, max_consecutive_rests=3),
-                      reward=RewardConfig(kind="elapsed"))
+                      reward=RewardConfig(kind="elapsed"), waiting=waiting)
     env = HRCSchedulingEnv(problem, num_envs=num_envs, log_schedule=True, seed=seed)
     td = env.reset()
     times = env.op_times.clone()
@@ -65,7 +82,11 @@ def run_random(asm: Assembly, *, num_envs: int, iterations: int, stress: bool, s
             break
         # the mask is never empty before termination
         assert (td["action_mask"][~done].any(-1)).all()
+        check_wait_mask(env, td)
         td = env.rand_action(td)
+        if wait_first:  # wait whenever allowed (never at a boundary: that would rest)
+            wait = td["action_mask"][:, 0] & ~env.state["at_boundary"] & ~done
+            td["action"] = torch.where(wait, 0, td["action"])
         td = env.step(td)
         nxt = td["next"]
         returns += nxt["reward"].squeeze(-1).double()
@@ -115,11 +136,14 @@ def lower_bounds(asm: Assembly, op_times: np.ndarray) -> float:
 
 @SETTINGS
 @given(asm=assemblies(), iterations=st.integers(1, 3), stress=st.booleans(),
-       seed=st.integers(0, 10_000))
-def test_invariants_on_generated_assemblies(asm, iterations, stress, seed):
+       seed=st.integers(0, 10_000), policy=st.sampled_from(["paper", "random", "wait_first"]))
+def test_invariants_on_generated_assemblies(asm, iterations, stress, seed, policy):
+    """``paper``: no wait action; ``random``: uniform over the valid actions, waits included;
+    ``wait_first``: wait whenever allowed (episodes still end: waiting never deadlocks)."""
     N = 6
     env, td, times, returns, _ = run_random(asm, num_envs=N, iterations=iterations,
-                                            stress=stress, seed=seed)
+                                            stress=stress, seed=seed, waiting=policy != "paper",
+                                            wait_first=policy == "wait_first")
     ep = td["episode"]
     total = ep["total_time"].double()
     # sum of elapsed rewards = -total time
@@ -141,10 +165,10 @@ def test_invariants_on_generated_assemblies(asm, iterations, stress, seed):
 
 
 @SETTINGS
-@given(asm=assemblies(), seed=st.integers(0, 10_000))
-def test_identical_seeds_give_identical_results(asm, seed):
-    a = run_random(asm, num_envs=4, iterations=2, stress=True, seed=seed)
-    b = run_random(asm, num_envs=4, iterations=2, stress=True, seed=seed)
+@given(asm=assemblies(), seed=st.integers(0, 10_000), waiting=st.booleans())
+def test_identical_seeds_give_identical_results(asm, seed, waiting):
+    a = run_random(asm, num_envs=4, iterations=2, stress=True, seed=seed, waiting=waiting)
+    b = run_random(asm, num_envs=4, iterations=2, stress=True, seed=seed, waiting=waiting)
     torch.testing.assert_close(a[2], b[2], equal_nan=True)  # operator times
     torch.testing.assert_close(a[4], b[4])  # actions
     torch.testing.assert_close(a[1]["episode"].to_dict(), b[1]["episode"].to_dict())
