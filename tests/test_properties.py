@@ -58,7 +58,7 @@ def check_wait_mask(env: HRCSchedulingEnv, td) -> None:
     other = 1 - s["agent"]
     avail = ~s["done"] & ~s["in_progress"]
     if env.has_precedence:
-        avail &= ~((((~s["done"]).float() @ env._pred.T) > 0))
+        avail &= ~(((~s["done"]).float() @ env._pred.T) > 0)
     other_can = ((s["busy"][ar, other] < 0) & ~s["waiting"][ar, other]
                  & (avail & env.feasible[other]).any(-1))
     want = inside & env.wait_enabled & ((s["busy"][ar, other] >= 0) | other_can)
