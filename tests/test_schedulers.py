@@ -352,7 +352,7 @@ def test_registry_builds_what_it_declares(scenario) -> None:
             continue
         obj, info = registry.build(name, inputs)
         assert obj.name == name, name
-        assert obj.waiting is (True if name.startswith("static") else None), name
+        assert getattr(obj, "waiting", None) is (True if name.startswith("static") else None), name
         assert (spec.kind == "bound") == hasattr(obj, "solve") == (not obj.is_policy), name
         assert isinstance(info, dict)
     obj, info = registry.build("dispatch_greedy", inputs)
