@@ -8,6 +8,7 @@ of training. One *env step* is one decision in one of the ``N`` parallel episode
     python benchmarks/env_throughput.py                       # all cores, high_variance, cpu
     python benchmarks/env_throughput.py --threads 1 --scenario stress --steps 100
     python benchmarks/env_throughput.py --device cuda --num-envs 4096 16384 65536
+    python benchmarks/env_throughput.py --threads 1 --num-envs 4096 --waiting   # with the wait action
 """
 
 from __future__ import annotations
@@ -30,9 +31,11 @@ def _sync(device: torch.device) -> None:
 
 
 def measure(scenario: str, num_envs: int, steps: int, warmup: int, device: str, seed: int,
-            reward: str | None = None) -> dict[str, float]:
-    """Time ``steps`` batched steps after ``warmup`` untimed ones; returns the rates."""
-    env = make_env(scenario, num_envs=num_envs, seed=seed, device=device, reward=reward)
+            reward: str | None = None, waiting: bool = False) -> dict[str, float]:
+    """Time ``steps`` batched steps after ``warmup`` untimed ones; returns the rates.
+    ``waiting``: ``env.waiting=true`` (the random actions then include waits)."""
+    kw = {"waiting": True} if waiting else {}
+    env = make_env(scenario, num_envs=num_envs, seed=seed, device=device, reward=reward, **kw)
     td = env.reset()
     for _ in range(warmup):
         td = env.rand_action(td)
@@ -59,6 +62,8 @@ def main(argv: list[str] | None = None) -> None:
     p.add_argument("--warmup", type=int, default=20, help="untimed batched steps first")
     p.add_argument("--num-envs", type=int, nargs="+", default=list(DEFAULT_NUM_ENVS))
     p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--waiting", action="store_true",
+                   help="env.waiting=true: action 0 inside a folder waits (docs/waiting.md)")
     args = p.parse_args(argv)
     if args.steps < 1 or args.warmup < 0 or args.threads < 1 or min(args.num_envs) < 1:
         p.error("--steps, --threads and --num-envs must be positive, --warmup non-negative")
@@ -69,7 +74,7 @@ def main(argv: list[str] | None = None) -> None:
     dev_name = (torch.cuda.get_device_name(torch.device(args.device))
                 if args.device.startswith("cuda") else platform.processor() or platform.machine())
     print(f"hrc_torchrl env throughput | scenario={args.scenario} reward={args.reward or 'default'}"
-          f" device={args.device} ({dev_name}) threads={torch.get_num_threads()}/"
+          f" waiting={args.waiting} device={args.device} ({dev_name}) threads={torch.get_num_threads()}/"
           f"{os.cpu_count()} cores | torch {torch.__version__}")
     print(f"rand_action + step_and_maybe_reset, {args.warmup} warm-up + {args.steps} timed "
           "batched steps per row")
@@ -78,7 +83,7 @@ def main(argv: list[str] | None = None) -> None:
     print("-" * len(header))
     for n in args.num_envs:
         r = measure(args.scenario, n, args.steps, args.warmup, args.device, args.seed,
-                    args.reward)
+                    args.reward, args.waiting)
         print(f"{n:>8} | {r['env_steps_per_s']:>13,.0f} | {r['batched_steps_per_s']:>15,.1f} | "
               f"{r['ms_per_batched_step']:>17.3f}", flush=True)
 
