@@ -234,3 +234,20 @@ def test_trained_policy_reaches_the_optimum(tmp_path: Path) -> None:
     assert proc.returncode == 0, proc.stderr[-2000:]
     summary = json.loads((run / "eval_summary.json").read_text())
     assert summary["eval_total_time_mean"] == pytest.approx(1.5, abs=1e-5)
+
+
+def test_wait_estimate_on_the_example() -> None:
+    """At 0.2 (cobot free, operator on A until 1.0): waiting is estimated at 1.5 - 0.2 minutes
+    left, taking C at 3.5 - 0.2; ``dispatch`` therefore waits (action 0)."""
+    from hrc_torchrl.sim.makespan_estimate import MakespanPotential
+
+    env = wait_env()
+    td = env.reset()
+    td = act(env, td, [D])
+    td = act(env, td, [A])
+    est = MakespanPotential(env, [1.0, 0.0, 0.5, 0.0])
+    assert float(est.wait_left(td["agent"])[0]) == pytest.approx(1.3)
+    assert float(est.candidate_left(td["agent"])[0, C - 1]) == pytest.approx(3.3)
+    rule = DispatchScheduler()
+    rule.reset(env)
+    assert rule.act(td).tolist() == [0]
