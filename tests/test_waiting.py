@@ -251,3 +251,22 @@ def test_wait_estimate_on_the_example() -> None:
     rule = DispatchScheduler()
     rule.reset(env)
     assert rule.act(td).tolist() == [0]
+
+
+@pytest.mark.parametrize("sigma", [0.0, 0.1])
+def test_rollout_keeps_the_rules_waits_and_simulates_with_waiting(sigma: float) -> None:
+    """The look-ahead over ``dispatch`` keeps a wait of the rule (it looks ahead over task
+    choices only; every action it takes is valid) and its simulations run with the wait
+    action; at sigma 0 it reaches the optimum, as the rule does."""
+    from hrc_torchrl.schedulers.lookahead import RolloutScheduler
+
+    cfg = compose_config([f"assembly={WAIT_YAML}", "scenario=low_variance",
+                          f"scenario.operator_model.sigma={sigma}", "env.waiting=true"])
+    problem = problem_from_cfg(cfg)
+    times = sample_folders(problem, 8, seed=0)
+    rule = run_scheduler(problem, DispatchScheduler(), times, check_actions=True)
+    look = RolloutScheduler(problem.operator_model, samples=8)
+    res = run_scheduler(problem, look, times, check_actions=True)
+    assert all(sim.wait_enabled for sim, _ in look._sims.values())
+    if sigma == 0.0:
+        assert res.total_time.tolist() == rule.total_time.tolist() == pytest.approx([1.5] * 8)
