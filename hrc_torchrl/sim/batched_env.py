@@ -76,7 +76,10 @@ class HRCSchedulingEnv(EnvBase):
 
     ``obs_mode="extended"`` appends: elapsed minutes of each agent's task in progress (2), minutes
     since the iteration started (1; at a boundary: minutes rested since the previous folder ended),
-    iteration index / I (1), 1 at an iteration boundary (1).
+    iteration index / I (1), 1 at an iteration boundary (1). With the wait action this is what a
+    policy needs to know why waiting pays: the other agent's expected remaining minutes are its
+    task's expected duration (a constant per task) minus its elapsed minutes, a linear function
+    of the busy one-hot and the elapsed field, so no field is added (docs/waiting.md).
     ``obs_mode="planning"`` (beyond the paper) appends to ``extended``: ``candidate_regret`` (T):
     for each valid task j, the certainty-equivalent minutes left after assigning j to the agent
     being decided for, minus those left now (0 where j is not valid), and ``minutes_left`` (1):
