@@ -209,7 +209,9 @@ class LoadedPolicy:
 def check_checkpoints(settings: EvalSettings, problem: Problem, log=print) -> list[dict]:
     """Read each checkpoint's header and refuse (one :class:`ConfigError` line naming the
     mismatch and what to pass) when it was trained on another assembly (content hash) than
-    ``problem``'s, or when ``env.obs_mode`` was set to another layout than its own. Returns one
+    ``problem``'s, when ``env.obs_mode`` was set to another layout than its own, or when it was
+    trained with another ``env.waiting`` than ``problem``'s (the policy would run with its wait
+    action masked, or offered one it never learned). Returns one
     ``{"file", "assembly", "scenario", "obs_mode"}`` per checkpoint (``file``: resolved path)."""
     out = []
     here = problem.assembly.identity
@@ -233,6 +235,13 @@ def check_checkpoints(settings: EvalSettings, problem: Problem, log=print) -> li
                 f"env.obs_mode={settings.obs_mode} but checkpoint {where!r} was trained with "
                 f"obs_mode={ident['obs_mode']}; drop env.obs_mode (rl runs with the "
                 "checkpoint's) or pass a checkpoint trained with it")
+        trained_waiting = bool((ck["config"].get("env") or {}).get("waiting", False))
+        if trained_waiting != problem.waiting:
+            want = str(trained_waiting).lower()
+            raise ConfigError(
+                f"checkpoint {where!r} was trained with env.waiting={want} but this evaluation "
+                f"has env.waiting={str(problem.waiting).lower()}; pass env.waiting={want} (the "
+                "wait action is part of the decision process every scheduler is compared on)")
         if ident["scenario"] is not None and ident["scenario"] != problem.scenario:
             log(f"note: the policy was trained on scenario {ident['scenario']!r}, evaluated on "
                 f"{problem.scenario!r}")

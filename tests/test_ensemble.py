@@ -259,3 +259,20 @@ def test_extended_checkpoint_runs_rl_in_its_obs_mode(tmp_path) -> None:
     line = _refused(_cli(tmp_path / "refused", f"checkpoint={run}", "env.obs_mode=paper"),
                     tmp_path / "refused")
     assert "env.obs_mode=paper but checkpoint" in line and "obs_mode=extended" in line
+
+
+def test_waiting_checkpoint_is_evaluated_with_waiting_only(runs, tmp_path) -> None:
+    """A policy trained with the wait action is refused where waiting is off (it would run with
+    its wait masked), and a paper-MDP policy where waiting is on; one line, nothing written."""
+    line = _refused(_cli(tmp_path / "a", f"checkpoint={runs['s0']}", "env.waiting=true"),
+                    tmp_path / "a")
+    assert "was trained with env.waiting=false" in line and "pass env.waiting=false" in line
+    run = tmp_path / "train_wait"
+    train(tiny_cfg("env.waiting=true", "train.episodes=32"), run)
+    line = _refused(_cli(tmp_path / "b", f"checkpoint={run}"), tmp_path / "b")
+    assert "was trained with env.waiting=true" in line and "pass env.waiting=true" in line
+    cfg = compose_config(["episodes=6", "logger=none", "output.figures=false",
+                          "schedulers=[static,rl]", "bootstrap.resamples=50", "env.waiting=true",
+                          f"checkpoint={run}"], config_name="evaluate")
+    res = evaluate(cfg, tmp_path / "eval", log=lambda s: None)
+    assert res["stats"]["rl"]["total_time"]["n"] == 6
