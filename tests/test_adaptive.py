@@ -200,3 +200,106 @@ def test_problem_keeps_fatigue_and_prior_when_the_model_is_replaced(folder_assem
     assert adaptive.pace_prior is None  # only the adaptive layout needs it
     with pytest.raises(ConfigError, match="obs_mode=adaptive: the pace estimate's prior"):
         Problem(folder_assembly, bank, iterations=15, obs_mode="adaptive")
+
+
+# ---- the adaptive observation and fatigue in the simulators ----------------------------------
+def _adaptive_env(scenario: str, num_envs: int, *extra: str, log: bool = False):
+    from hrc_torchrl.sim import HRCSchedulingEnv
+
+    cfg = compose_config([f"scenario={scenario}", *extra])
+    problem = problem_from_cfg(cfg, obs_mode="adaptive")
+    return HRCSchedulingEnv(problem, num_envs=num_envs, seed=1, log_schedule=log)
+
+
+def test_adaptive_observation_starts_at_the_prior_and_learns_from_completions(
+        folder_assembly) -> None:
+    from hrc_torchrl.evaluation.runner import run_to_termination
+
+    env = _adaptive_env("shift", 3, log=True)
+    td = env.reset()
+    prior = env.problem.pace_prior
+    lay = env.obs_layout
+    obs = td["observation"]
+    assert obs.shape[-1] == lay["pace_count"].stop == env.obs_dim
+    assert torch.allclose(obs[:, lay["pace"]][:, 0], prior.offsets[0].float())
+    sd0 = math.sqrt(prior.sd_operator ** 2 + prior.sd_folder ** 2)
+    assert torch.allclose(obs[:, lay["pace"]][:, 1], torch.tensor(sd0))
+    assert (obs[:, lay["pace_count"]] == 0).all()
+    run_to_termination(env, lambda td: env.rand_action(td))
+    # the same estimate rebuilt from the logged schedule (operator rows: end - start, per folder)
+    for e in range(3):
+        ref = PaceEstimate(prior, 1)
+        folder = 0
+        rows = sorted((r for r in env.schedule(e) if r["agent"] == "operator"),
+                      key=lambda r: (r["iteration"], r["end"]))
+        for r in rows:
+            while r["iteration"] > folder:
+                ref.end_folder(torch.tensor([True]))
+                folder += 1
+            k = folder_assembly.index_of(r["task"])
+            ref.observe(torch.tensor([True]), torch.tensor([k]),
+                        torch.tensor([r["end"] - r["start"]], dtype=torch.float64))
+        ref.end_folder(torch.tensor([True]))
+        assert int(env.state["pace", "count"][e]) == len(rows)
+        assert float(env.state["pace", "u_mean"][e]) == pytest.approx(float(ref.u_mean[0]),
+                                                                      abs=1e-5)
+        assert float(env.state["pace", "u_var"][e]) == pytest.approx(float(ref.u_var[0]),
+                                                                     rel=1e-6)
+
+
+def test_adaptive_planning_fields_use_this_operators_pace(folder_assembly) -> None:
+    """The minutes left of a fresh folder scale with the estimated pace: after a slow folder the
+    estimate of the next one is larger than the population's."""
+    env = _adaptive_env("shift", 1)
+    env.reset()
+    before = float(env._left[0])
+    env.pace.observe(torch.tensor([True]), torch.tensor([folder_assembly.operator_tasks[0]]),
+                     torch.tensor([5.0], dtype=torch.float64))  # a very slow completion
+    env.estimate.set_means(env.pace.expected())
+    assert float(env.estimate()[0]) > before + 0.5
+
+
+def test_checkpointless_export_layout_describes_the_adaptive_fields(folder_assembly) -> None:
+    from hrc_torchrl.live.export import observation_layout
+
+    layout = observation_layout(_adaptive_env("population", 1))
+    assert layout["pace"]["columns"] == ["mean", "sd"] and "pace_count" in layout
+
+
+def test_fatigue_lengthens_operator_tasks_with_stress(folder_assembly) -> None:
+    env = _adaptive_env("stress_fatigue", 1, "scenario.operator_model.fatigue=2.0")
+    td = env.reset()
+    checked = 0
+    while not bool(td["done"].all()) and checked < 5:
+        action = env.rand_action(td)["action"]
+        level = float(env.stress[0])
+        is_op = int(env.agent[0]) == 1 and int(action[0]) > 0
+        k, it = int(action[0]) - 1, int(env.iter_index[0])
+        td = env.step(td.set("action", action))["next"]
+        if is_op and level > 0:
+            sampled = float(env.state["hidden", "op_times"][0, it, k])
+            start = float(env.state["busy_start"][0, 1])
+            end = float(env.state["hidden", "busy_end"][0, 1])
+            if int(env.state["busy"][0, 1]) == k:
+                assert end - start == pytest.approx(sampled * math.exp(2.0 * level), rel=1e-5)
+                checked += 1
+    assert checked > 0
+
+
+def test_fatigue_same_trajectory_in_both_envs(folder_assembly) -> None:
+    import sys
+
+    from hrc_torchrl.config import make_env
+    from hrc_torchrl.sim.gym_env import FolderAssemblyEnv
+
+    sys.path.insert(0, str(__import__("pathlib").Path(__file__).parent))
+    from test_gym_env import POLICIES, lockstep
+
+    ov = ["scenario.operator_model.fatigue=1.0"]
+    problem = problem_from_cfg(compose_config(["scenario=stress_fatigue", *ov]), device="cpu")
+    assert problem.fatigue == 1.0
+    for name in ("random", "lowest"):
+        batched = make_env("stress_fatigue", num_envs=1, seed=0, overrides=ov)
+        batched.set_seed(3)
+        finals = lockstep(batched, FolderAssemblyEnv(problem), 3, POLICIES[name], episodes=1)
+        assert finals[0]["total_time"] > 0

@@ -336,6 +336,10 @@ _FIELDS: dict[str, tuple[str, str]] = {  # observation field -> (meaning, units)
                          "not a valid action)", "minutes"),
     "minutes_left": ("certainty-equivalent estimate of the minutes left in the episode",
                      "minutes"),
+    "pace": ("posterior mean and sd of the log of this operator's pace in the current folder "
+             "(0: the population average), from its completed tasks", "log scale"),
+    "pace_count": ("operator completions observed this episode / the operator's task count",
+                   "folders"),
 }
 
 
@@ -352,6 +356,7 @@ def _columns(name: str, assembly) -> list[str] | None:
         "operator_busy": operator + ["none"], "cobot_times": cobot,
         "agent": ["cobot", "operator"], "busy_elapsed": ["cobot", "operator"],
         "candidate_regret": [_task(assembly, i) for i in range(assembly.num_tasks)],
+        "pace": ["mean", "sd"],
     }.get(name)
 
 

@@ -14,83 +14,7 @@ from hrc_torchrl.problem.assembly import COBOT, OPERATOR
 from hrc_torchrl.problem.pace import PaceEstimate, PacePrior
 from hrc_torchrl.schedulers.bounds import Clairvoyant
 from hrc_torchrl.schedulers.dispatch import DispatchScheduler
-from hrc_torchrl.sim.makespan_estimate import MakespanPotential
-
-
-class PerEnvMakespanEstimate(MakespanPotential):
-    """:class:`~hrc_torchrl.sim.makespan_estimate.MakespanPotential` with operator expected
-    times per env, ``mu [N, T]`` (minutes, 0 where the operator cannot work), set by
-    :meth:`set_means` before each use; the cobot's times are the env's."""
-
-    def __init__(self, env, operator_means: Sequence[float], max_common: int = 12):
-        super().__init__(env, operator_means, max_common=max_common)
-        self._op_excl = env.feasible[OPERATOR] & ~env.feasible[COBOT]  # [T] operator-only tasks
-        self.set_means(self.mu.expand(env.num_envs, -1))
-
-    def set_means(self, mu: torch.Tensor) -> None:
-        """Per-env operator expected times ``mu [N, T]`` (float64 minutes)."""
-        self.mu_n = mu.to(torch.float64)
-        self.excl_o_n = self._op_excl.double() * self.mu_n  # [N, T]
-        self.mu_common = self.mu_n[:, self.common_idx]  # [N, k]
-        N = self.mu_n.shape[0]
-        ones = torch.ones(N, self.common_idx.numel(), dtype=torch.float64, device=mu.device)
-        self.fresh_n = self._split(self.excl_c.sum().expand(N), self.excl_o_n.sum(-1), ones,
-                                   self.mu_common)  # [N]
-
-    def _split(self, load_c, load_o, common_left, mu_common) -> torch.Tensor:
-        c_w = common_left * self.cob[self.common_idx]
-        o_w = common_left * mu_common
-        cob_sum = c_w.sum(-1, keepdim=True) - c_w @ self.bits.T
-        op_sum = o_w @ self.bits.T
-        return torch.maximum(load_c.unsqueeze(-1) + cob_sum,
-                             load_o.unsqueeze(-1) + op_sum).min(-1).values
-
-    def operator_share(self) -> torch.Tensor:
-        """The operator's load ``[N]`` (minutes) in the best split of a fresh folder."""
-        N = self.mu_n.shape[0]
-        c = self.cob[self.common_idx]
-        cob_sum = c.sum() - c @ self.bits.T  # [2^k]
-        op_sum = self.mu_common @ self.bits.T  # [N, 2^k]
-        load_o = self.excl_o_n.sum(-1, keepdim=True) + op_sum
-        best = torch.maximum(self.excl_c.sum() + cob_sum, load_o).argmin(-1, keepdim=True)
-        return load_o.gather(1, best).squeeze(-1).view(N)
-
-    def free_times(self) -> tuple[torch.Tensor, torch.Tensor]:
-        state = self.env.state
-        t = state["clock"].double()
-        busy, start = state["busy"], state["busy_start"]
-        bc, bo = busy[:, COBOT], busy[:, OPERATOR]
-        fc = torch.where(bc >= 0, start[:, COBOT].double() + self.cob[bc.clamp(min=0)], t)
-        mu_bo = self.mu_n.gather(1, bo.clamp(min=0).unsqueeze(-1)).squeeze(-1)
-        fo = torch.where(bo >= 0, torch.maximum(start[:, OPERATOR].double() + mu_bo, t), t)
-        return fc, fo
-
-    def __call__(self) -> torch.Tensor:
-        env, state = self.env, self.env.state
-        fc, fo = self.free_times()
-        rem = (~state["done"] & ~state["in_progress"]).double()
-        end = self._split(fc + rem @ self.excl_c, fo + (rem * self.excl_o_n).sum(-1),
-                          rem[:, self.common_idx], self.mu_common)
-        left = end - state["clock"].double()
-        to_start = (env.iterations - 1 - state["iter_index"]).double()
-        return torch.where(state["terminated"], torch.zeros_like(left),
-                           left + to_start * self.fresh_n)
-
-    def candidate_left(self, agent: torch.Tensor) -> torch.Tensor:
-        env, state = self.env, self.env.state
-        N = env.num_envs
-        t = state["clock"].double().view(N, 1)
-        fc, fo = self.free_times()
-        rem = (~state["done"] & ~state["in_progress"]).double()  # [N, T]
-        lc = (rem @ self.excl_c).view(N, 1)
-        lo = (rem * self.excl_o_n).sum(-1).view(N, 1)
-        is_cobot = (agent == COBOT).view(N, 1)
-        commit_c = torch.where(is_cobot, t + self.cob - self.excl_c + lc, fc.view(N, 1) + lc)
-        commit_o = torch.where(is_cobot, fo.view(N, 1) + lo, t + self.mu_n - self.excl_o_n + lo)
-        rc = rem[:, self.common_idx].unsqueeze(1) * self._not_self  # [N, T, k]
-        end = self._split(commit_c, commit_o, rc, self.mu_common.unsqueeze(1))
-        to_start = (env.iterations - 1 - state["iter_index"]).double().view(N, 1)
-        return end - t + to_start * self.fresh_n.view(N, 1)
+from hrc_torchrl.sim.makespan_estimate import PerEnvMakespanPotential
 
 
 class CompletionTracker:
@@ -169,7 +93,7 @@ class AdaptiveDispatchScheduler(DispatchScheduler):
     def reset(self, env) -> None:
         super().reset(env)
         k = len(env.assembly.common_tasks)
-        self.estimate = PerEnvMakespanEstimate(env, self.mu.tolist(), max_common=max(k, 1))
+        self.estimate = PerEnvMakespanPotential(env, self.mu.tolist(), max_common=max(k, 1))
         self.pace = PaceEstimate(self.prior, env.num_envs, device=env.device)
         self.tracker = CompletionTracker(env)
 

@@ -18,9 +18,10 @@ from torchrl.envs import EnvBase
 
 from hrc_torchrl.errors import ConfigError
 from hrc_torchrl.problem.assembly import AGENT_NAMES, COBOT, OPERATOR
+from hrc_torchrl.problem.pace import PaceEstimate
 from hrc_torchrl.problem.problem import Problem
 from hrc_torchrl.sim import rules
-from hrc_torchrl.sim.makespan_estimate import MakespanPotential
+from hrc_torchrl.sim.makespan_estimate import MakespanPotential, PerEnvMakespanPotential
 
 _INF = math.inf
 
@@ -85,6 +86,13 @@ class HRCSchedulingEnv(EnvBase):
     being decided for, minus those left now (0 where j is not valid), and ``minutes_left`` (1):
     the estimate now (:class:`~hrc_torchrl.sim.makespan_estimate.MakespanPotential`). They are computed from
     state a controller has plus the operator's *expected* durations, never the sampled ones.
+    ``obs_mode="adaptive"`` (docs/populations.md §4) computes those planning fields on *this*
+    operator's expected durations, from an online estimate of its pace
+    (:class:`~hrc_torchrl.problem.pace.PaceEstimate`, prior ``problem.pace_prior``, updated at
+    every operator completion with the clock minus the task's start, carried across the folders
+    of an episode), and appends ``pace`` (2: posterior mean and sd of the log pace of the
+    current folder; 0 = the population's average operator) and ``pace_count`` (1: completions
+    observed / To); the folder index is ``iteration_index``.
     The operator's sampled durations are not part of the observation. Note that with stress
     enabled Λ jumps by λΔ when an operator task is assigned (docs/model.md §4, eq. 1), so Δ can be read
     off the stress field, and ``reward=task_duration`` reveals Δ in the reward.
@@ -155,6 +163,11 @@ class HRCSchedulingEnv(EnvBase):
     mask               [N, T+1]     bool  the valid actions (as ``"action_mask"``)
     ================== ============ ===== ===================================================
 
+    With ``obs_mode="adaptive"``, ``state["pace"]``: the pace estimate's ``u_mean``, ``u_var``,
+    ``w``, ``wy`` ``[N]`` f64 and ``count``, ``folder`` ``[N]`` i64 (built from completions only).
+    With ``problem.fatigue`` > 0 an operator task assigned at stress Λ takes its sampled
+    duration × ``exp(fatigue Λ)`` (:func:`~hrc_torchrl.sim.rules.fatigued_duration`).
+
     ``state["hidden"]``, what a controller does not know: ``op_times`` ``[N, I, T]`` f32 (the
     sampled operator durations, minutes, NaN where the operator cannot work) and ``busy_end``
     ``[N, 2]`` f32 (the end of each task in progress, minutes; inf when idle). With
@@ -195,8 +208,14 @@ class HRCSchedulingEnv(EnvBase):
         self._make_specs()
         self._alloc_state()
         self.shaping = self.reward_cfg.shaping == "makespan"
+        self.fatigue = float(problem.fatigue or 0.0)  # durations x exp(fatigue * Λ) at assignment
         self.estimate = None  # certainty-equivalent makespan estimate, when something needs it
-        if self.shaping or self.obs_mode == "planning":
+        self.pace = None  # the online pace estimate (obs_mode="adaptive")
+        if self.obs_mode == "adaptive":
+            pace_state = {k: self.state["pace", k] for k in PaceEstimate.FIELDS}
+            self.pace = PaceEstimate(problem.pace_prior, num_envs, device, state=pace_state)
+            self.estimate = PerEnvMakespanPotential(self, self.pace.expected()[0].tolist())
+        elif self.shaping or self.obs_mode == "planning":
             means = list(problem.expected_means) if problem.expected_means is not None else \
                 self.operator_model.expected_times().tolist()
             try:
@@ -291,6 +310,8 @@ class HRCSchedulingEnv(EnvBase):
             "iteration_stress": zeros(n_iter), "mask": zeros(self.A, dtype=b),
             "hidden": TensorDict(hidden, batch_size=[N], device=dev),
         }
+        if self.obs_mode == "adaptive":
+            state["pace"] = TensorDict(PaceEstimate.new_state(N, dev), batch_size=[N], device=dev)
         if self.log_schedule:
             cap = n_iter * (T + max(self.stress_cfg.max_consecutive_rests, 0)) + 1
             # columns: action (task index + 1, 0 = rest), agent, start, end, iteration
@@ -299,7 +320,7 @@ class HRCSchedulingEnv(EnvBase):
         # locked: an entry can be updated in place, never replaced, so the names below stay views
         self.state = TensorDict(state, batch_size=[N], device=dev).lock_()
         for key in state:
-            if key not in ("hidden", "log"):
+            if key not in ("hidden", "log", "pace"):
                 setattr(self, key, self.state[key])
         self.op_times, self.busy_end = self.state["hidden", "op_times"], self.state["hidden", "busy_end"]
         if self.log_schedule:
@@ -330,6 +351,10 @@ class HRCSchedulingEnv(EnvBase):
                 getattr(self, name)[idx] = False
             self.busy[idx] = -1
             self.busy_end[idx] = _INF
+            if self.pace is not None:
+                rows = torch.zeros(self.num_envs, dtype=torch.bool, device=self.device)
+                rows[idx] = True
+                self.pace.reset(rows)
             self.iteration_times[idx] = 0.0
             self.iteration_stress[idx] = 0.0
             if self.log_schedule:
@@ -349,6 +374,7 @@ class HRCSchedulingEnv(EnvBase):
         k = (action - 1).clamp(min=0)
         op_dur = self.op_times.reshape(self.num_envs, -1).gather(
             1, (self.iter_index * self.T + k).unsqueeze(-1)).squeeze(-1)
+        op_dur = rules.fatigued_duration(op_dur, self.stress, self.fatigue)
         dur = torch.where(agent == COBOT, torch.index_select(self.cobot_time, 0, k), op_dur)
         dur = torch.where(is_task, dur, torch.zeros_like(dur))
         frozen = self.terminated.clone()  # terminated envs take action 0 as a no-op
@@ -433,6 +459,8 @@ class HRCSchedulingEnv(EnvBase):
             torch.where(advancing, t_next, self.clock, out=self.clock)
             fi, fa = finishing.nonzero(as_tuple=True)
             ft = self.busy[fi, fa]
+            if self.pace is not None and bool(finishing[:, OPERATOR].any()):
+                self._observe_operator(finishing[:, OPERATOR])
             self.done_by[fi, fa, ft] = True
             self.done[fi, ft] = True
             self.in_progress[fi, ft] = False
@@ -442,6 +470,8 @@ class HRCSchedulingEnv(EnvBase):
             iter_done = advancing & (self.done.sum(-1) == self.T)  # faster than .all(-1)
             if bool(iter_done.any()):
                 self._end_iteration(iter_done)
+                if self.pace is not None:
+                    self.pace.end_folder(iter_done)
         avail = self._available()
         avail_mask = avail & torch.index_select(self.feasible, 0, self.agent)
         live = ~self.terminated
@@ -456,8 +486,16 @@ class HRCSchedulingEnv(EnvBase):
             rest_ok |= live & ~self.at_boundary & (other_busy | other_can)
         torch.cat([(rest_ok | self.terminated).unsqueeze(-1), avail_mask & live.unsqueeze(-1)],
                   dim=-1, out=self.mask)
+        if self.pace is not None:  # this operator's expected times, from what it has done
+            self.estimate.set_means(self.pace.expected())
         if self.estimate is not None:
             self._left = self.estimate()  # [N] minutes left (float64), for shaping / observation
+
+    def _observe_operator(self, rows: torch.Tensor) -> None:
+        """The operator of ``rows [N]`` (bool) completes its task now: its duration (the clock
+        minus its start, what a controller sees) updates the pace estimate."""
+        task = self.busy[:, OPERATOR]
+        self.pace.observe(rows, task, (self.clock - self.busy_start[:, OPERATOR]).double())
 
     def _end_iteration(self, iter_done: torch.Tensor) -> None:
         ii = iter_done.nonzero().squeeze(-1)
@@ -521,16 +559,20 @@ class HRCSchedulingEnv(EnvBase):
         busy_c = torch.index_select(self._busy_onehot[COBOT], 0, self.busy[:, COBOT] + 1)
         busy_o = torch.index_select(self._busy_onehot[OPERATOR], 0, self.busy[:, OPERATOR] + 1)
         parts = [done, busy_c, busy_o, torch.index_select(self._agent_rows, 0, self.agent)]
-        if self.obs_mode in ("extended", "planning"):
+        if self.obs_mode in ("extended", "planning", "adaptive"):
             elapsed = torch.where(self.busy >= 0, self.clock.unsqueeze(-1) - self.busy_start,
                                   torch.zeros_like(self.busy_start))
             parts += [elapsed, (self.clock - self.iter_start).unsqueeze(-1),
                       (self.iter_index.to(f32) / self.iterations).unsqueeze(-1),
                       _as_f32(self.at_boundary).unsqueeze(-1)]
-        if self.obs_mode == "planning":
+        if self.obs_mode in ("planning", "adaptive"):
             regret = self.estimate.candidate_left(self.agent) - self._left.unsqueeze(-1)
             regret = torch.where(self.mask[:, 1:], regret, torch.zeros_like(regret))
             parts += [regret.to(f32), self._left.to(f32).unsqueeze(-1)]
+        if self.obs_mode == "adaptive":
+            mean, var = self.pace.theta()
+            parts += [torch.stack([mean, var.sqrt(), self.pace.count.double() / self.To], -1)
+                      .to(f32)]
         obs = torch.cat(parts, dim=-1)
         obs[:, self.obs_layout["stress"].start] = self.stress
         return obs

@@ -272,6 +272,7 @@ class FolderAssemblyEnv(gym.Env):
         self._n_can0 = [int(self._agent_mask0[COBOT].sum()), int(self._agent_mask0[OPERATOR].sum())]
 
         self._stress_on = self.stress_cfg.enabled
+        self._fatigue = float(p.fatigue or 0.0)  # operator durations x exp(fatigue * Λ)
         self._wait_on = p.waiting  # action 0 inside a folder = wait for the next completion
         self._rest_minutes = _F32(self.stress_cfg.rest_minutes)
         self._ended_invalid = False
@@ -353,7 +354,8 @@ class FolderAssemblyEnv(gym.Env):
         stress_cfg = self.stress_cfg
         if a:
             k = a - 1
-            dur = self._cobot_time[k] if agent == COBOT else self._op_row[k]
+            dur = self._cobot_time[k] if agent == COBOT else rules.fatigued_duration(
+                self._op_row[k], self._stress, self._fatigue)
             if self._at_boundary:  # the first assignment starts the next folder
                 self._iter_start = self._clock
                 self._at_boundary = False

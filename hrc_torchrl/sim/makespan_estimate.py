@@ -16,6 +16,7 @@ an action is already its effect on the estimated makespan).
 :meth:`MakespanPotential.candidate_left` is the same estimate after each candidate assignment:
 the ``dispatch`` baseline's rule (take the least), and the ``obs_mode="planning"`` features;
 :meth:`MakespanPotential.wait_left` the estimate after a wait (docs/waiting.md).
+:class:`PerEnvMakespanPotential` is the same with the operator's expected times per env.
 """
 
 from __future__ import annotations
@@ -151,3 +152,88 @@ class MakespanPotential:
                                rem[:, self.common_idx])
         to_start = (env.iterations - 1 - state["iter_index"]).double()
         return end - state["clock"].double() + to_start * self.fresh_iteration
+
+
+class PerEnvMakespanPotential(MakespanPotential):
+    """:class:`MakespanPotential` with the operator's expected times per env, ``mu [N, T]``
+    (minutes, 0 where the operator cannot work), set by :meth:`set_means` whenever they change
+    (an online estimate of this operator's pace: ``obs_mode="adaptive"``, ``dispatch_adaptive``).
+    ``operator_means [T]`` are the initial values of every env (and :attr:`mu`, used for
+    tie-breaks); the cobot's times are the env's."""
+
+    def __init__(self, env, operator_means: Sequence[float], max_common: int = 12):
+        super().__init__(env, operator_means, max_common=max_common)
+        self._op_excl = (env.feasible[OPERATOR] & ~env.feasible[COBOT]).double()  # [T]
+        self.set_means(self.mu.expand(env.num_envs, -1))
+
+    def set_means(self, mu: torch.Tensor) -> None:
+        """Per-env operator expected times ``mu [N, T]`` (minutes)."""
+        self.mu_n = mu.to(torch.float64)
+        self.excl_o_n = self._op_excl * self.mu_n  # [N, T]
+        self.mu_common = self.mu_n[:, self.common_idx]  # [N, k]
+        n = self.mu_n.shape[0]
+        every = torch.ones(n, self.common_idx.numel(), dtype=torch.float64, device=mu.device)
+        self.fresh_n = self._split(self.excl_c.sum().expand(n), self.excl_o_n.sum(-1), every,
+                                   self.mu_common)  # [N] minutes of a fresh iteration
+
+    def _split(self, load_c, load_o, common_left, mu_common) -> torch.Tensor:
+        """:meth:`MakespanPotential._best_split` with the operator's times ``mu_common``
+        broadcast against ``common_left [*B, k]``."""
+        c_w = common_left * self.cob[self.common_idx]
+        o_w = common_left * mu_common
+        cob_sum = c_w.sum(-1, keepdim=True) - c_w @ self.bits.T
+        op_sum = o_w @ self.bits.T
+        return torch.maximum(load_c.unsqueeze(-1) + cob_sum,
+                             load_o.unsqueeze(-1) + op_sum).min(-1).values
+
+    def operator_share(self) -> torch.Tensor:
+        """The operator's load ``[N]`` (minutes) in the best split of a fresh iteration."""
+        c = self.cob[self.common_idx]
+        cob_load = self.excl_c.sum() + c.sum() - c @ self.bits.T  # [2^k]
+        op_load = self.excl_o_n.sum(-1, keepdim=True) + self.mu_common @ self.bits.T  # [N, 2^k]
+        best = torch.maximum(cob_load, op_load).argmin(-1, keepdim=True)
+        return op_load.gather(1, best).squeeze(-1)
+
+    def free_times(self) -> tuple[torch.Tensor, torch.Tensor]:
+        state = self.env.state
+        t = state["clock"].double()
+        busy, start = state["busy"], state["busy_start"]
+        bc, bo = busy[:, COBOT], busy[:, OPERATOR]
+        fc = torch.where(bc >= 0, start[:, COBOT].double() + self.cob[bc.clamp(min=0)], t)
+        mu_bo = self.mu_n.gather(1, bo.clamp(min=0).unsqueeze(-1)).squeeze(-1)
+        fo = torch.where(bo >= 0, torch.maximum(start[:, OPERATOR].double() + mu_bo, t), t)
+        return fc, fo
+
+    def _left_from(self, load_c, load_o) -> torch.Tensor:
+        env, state = self.env, self.env.state
+        rem = (~state["done"] & ~state["in_progress"]).double()
+        end = self._split(load_c + rem @ self.excl_c, load_o + (rem * self.excl_o_n).sum(-1),
+                          rem[:, self.common_idx], self.mu_common)
+        to_start = (env.iterations - 1 - state["iter_index"]).double()
+        return end - state["clock"].double() + to_start * self.fresh_n
+
+    def __call__(self) -> torch.Tensor:
+        fc, fo = self.free_times()
+        left = self._left_from(fc, fo)
+        return torch.where(self.env.state["terminated"], torch.zeros_like(left), left)
+
+    def wait_left(self, agent: torch.Tensor) -> torch.Tensor:
+        fc, fo = self.free_times()
+        free = torch.where(agent == COBOT, fo, fc)
+        return self._left_from(free, free)
+
+    def candidate_left(self, agent: torch.Tensor) -> torch.Tensor:
+        env, state = self.env, self.env.state
+        N = env.num_envs
+        t = state["clock"].double().view(N, 1)
+        fc, fo = self.free_times()
+        rem = (~state["done"] & ~state["in_progress"]).double()  # [N, T]
+        lc = (rem @ self.excl_c).view(N, 1)
+        lo = (rem * self.excl_o_n).sum(-1).view(N, 1)
+        is_cobot = (agent == COBOT).view(N, 1)
+        commit_c = torch.where(is_cobot, t + self.cob - self.excl_c + lc, fc.view(N, 1) + lc)
+        commit_o = torch.where(is_cobot, fo.view(N, 1) + lo, t + self.mu_n - self.excl_o_n + lo)
+        rc = rem[:, self.common_idx].unsqueeze(1) * self._not_self  # [N, T, k]
+        end = self._split(commit_c, commit_o, rc, self.mu_common.unsqueeze(1))
+        to_start = (env.iterations - 1 - state["iter_index"]).double().view(N, 1)
+        return end - t + to_start * self.fresh_n.view(N, 1)

@@ -8,6 +8,7 @@ the same float32 roundings either way: the two envs call these and stay bit-iden
 
 from __future__ import annotations
 
+import math
 from typing import TypeVar
 
 import torch
@@ -43,6 +44,17 @@ def work_stresses(agent, stress: StressConfig):
     """Whether an assignment to ``agent`` (0 = cobot, 1 = operator) adds stress: the operator's
     work always, the cobot's with ``source="both"`` (eq. 1). Bool, like ``agent == 1``."""
     return (agent == OPERATOR) | (stress.source == "both")
+
+
+def fatigued_duration(duration: X, level: X, fatigue: float) -> X:
+    """The operator's duration when assigned at stress Λ = ``level``: ``duration * exp(fatigue Λ)``
+    (docs/populations.md §2; ``fatigue = 0``: unchanged). The factor is computed in float64 and
+    rounded to float32, so scalars and tensors give the same float32 bits."""
+    if fatigue == 0.0:
+        return duration
+    if isinstance(duration, torch.Tensor):
+        return duration * torch.exp(level.double() * fatigue).to(duration.dtype)
+    return duration * type(duration)(math.exp(float(level) * fatigue))
 
 
 def stress_after_work(level: X, duration: X, stress: StressConfig) -> X:

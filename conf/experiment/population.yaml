@@ -1,0 +1,17 @@
+# @package _global_
+# Beyond the paper: the recipe for the operator-population scenarios (docs/populations.md §6):
+#   python -m hrc_torchrl.train +experiment=population scenario=population   (or scenario=shift)
+# - observation `adaptive`: the planning features on this operator's expected times (an online
+#   estimate of its pace from its completed tasks, carried across a shift's folders) plus the
+#   estimate itself; every episode is a new operator of the population (domain randomisation);
+# - potential-based reward shaping (reward.shaping=makespan; leaves the optimal policy unchanged);
+# - the Q-network a residual on the rule those features encode (network.prior=makespan): the
+#   untrained greedy policy is dispatch_adaptive, and best.pt keeps it unless training improves
+#   on it on the validation folders.
+# The scenario's own budget (6000 folders) is kept: about 2 min on a busy 2-core CPU.
+env:
+  obs_mode: adaptive
+reward:
+  shaping: makespan
+network:
+  prior: makespan
