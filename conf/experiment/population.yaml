@@ -4,14 +4,9 @@
 # - observation `adaptive`: the planning features on this operator's expected times (an online
 #   estimate of its pace from its completed tasks, carried across a shift's folders) plus the
 #   estimate itself; every episode is a new operator of the population (domain randomisation);
-# - potential-based reward shaping (reward.shaping=makespan; leaves the optimal policy unchanged);
-# - the Q-network a residual on the rule those features encode (network.prior=makespan): the
-#   untrained greedy policy is dispatch_adaptive, and best.pt keeps it unless training improves
-#   on it on the validation folders.
-# The scenario's own budget (6000 folders) is kept: about 2 min on a busy 2-core CPU.
+# - potential-based reward shaping (reward.shaping=makespan; leaves the optimal policy unchanged).
+# The scenario's own budget is kept (6000 folders: about 2 min on a busy 2-core CPU).
 env:
   obs_mode: adaptive
 reward:
   shaping: makespan
-network:
-  prior: makespan
