@@ -303,3 +303,13 @@ def test_fatigue_same_trajectory_in_both_envs(folder_assembly) -> None:
         batched.set_seed(3)
         finals = lockstep(batched, FolderAssemblyEnv(problem), 3, POLICIES[name], episodes=1)
         assert finals[0]["total_time"] > 0
+
+
+def test_population_recipe_builds_an_adaptive_env(folder_assembly) -> None:
+    from hrc_torchrl.config import make_env_from_cfg
+
+    for scenario in ("population", "shift"):
+        cfg = compose_config(["+experiment=population", f"scenario={scenario}"])
+        env = make_env_from_cfg(cfg, num_envs=2, seed=0)
+        assert env.obs_mode == "adaptive" and env.shaping and env.pace is not None
+        assert env.reset()["observation"].shape == (2, env.obs_dim)
