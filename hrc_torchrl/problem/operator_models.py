@@ -237,8 +237,8 @@ class PopulationTimeModel(OperatorTimeModel):
     The generator is consumed in a fixed order whatever the parameter values (``u`` ``[E]``, ``f``
     ``[E]``, ``v`` ``[E, I]``, ``z`` ``[E, I, K]``), so models that differ only in their parameters
     see common random numbers. Samples are clamped to ``[MIN_MINUTES, MAX_MINUTES]`` (never active
-    at realistic parameters). ``fatigue`` is carried, not applied: an environment that models it
-    multiplies a duration by ``exp(fatigue * stress)`` at assignment time.
+    at realistic parameters). ``fatigue`` is carried, not applied: the environments multiply an
+    operator duration by ``exp(fatigue * stress)`` at assignment time (``Problem.fatigue``).
 
     Build it with :meth:`from_cfg` (``make_operator_model``), which validates every parameter;
     the constructor takes already-validated values (``task_means``/``task_log_sd``: ``[K]`` over
