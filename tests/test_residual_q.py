@@ -80,7 +80,7 @@ def test_prior_is_minus_the_regret_plus_the_tie_break():
 
 def test_residual_needs_the_planning_observation():
     env = make_env("high_variance", num_envs=1, obs_mode="extended")
-    with pytest.raises(ConfigError, match="env.obs_mode=planning"):
+    with pytest.raises(ConfigError, match=r"env.obs_mode in \['planning', 'adaptive'\]"):
         make_qvalue_actor(env.obs_dim, env.action_spec_unbatched, RESIDUAL, env=env)
     with pytest.raises(ConfigError, match="network.prior"):
         make_qvalue_actor(env.obs_dim, env.action_spec_unbatched, {"prior": "heuristic"})
@@ -161,3 +161,20 @@ def test_resume_of_a_checkpoint_from_before_network_prior():
     validate_resume({"path": "old.pt", "config": old}, cfg)
     with pytest.raises(ConfigError, match="network.prior"):
         validate_resume({"path": "old.pt", "config": old}, tiny_cfg("network.prior=makespan"))
+
+
+def test_residual_on_the_adaptive_observation_reads_this_operators_regret():
+    """``obs_mode=adaptive`` carries the rule's regret on this operator's estimated times: the
+    residual prior accepts it (training and loading check the same list) and starts at it."""
+    from hrc_torchrl.config import compose_config
+    from hrc_torchrl.learn.settings import TrainSettings
+
+    env = make_env("population", num_envs=4, obs_mode="adaptive")
+    actor = make_qvalue_actor(env.obs_dim, env.action_spec_unbatched, RESIDUAL, env=env)
+    td = env.reset()
+    obs = td["observation"]
+    q = actor.module[0](TensorDict({"observation": obs}, [4]))["action_value"]
+    regret = torch.nn.functional.pad(obs[:, env.obs_layout["candidate_regret"]], (1, 0))
+    torch.testing.assert_close(q, actor.module[0].module.tie_break[td["agent"]] - regret)
+    TrainSettings.from_cfg(compose_config(["scenario=population", "env.obs_mode=adaptive",
+                                           "network.prior=makespan"]))

@@ -37,6 +37,9 @@ from hrc_torchrl.sim.makespan_estimate import tie_break_rank
 
 ACTIVATIONS = {"relu": nn.ReLU, "tanh": nn.Tanh, "elu": nn.ELU}
 PRIORS = ("none", "makespan")
+# observation layouts that carry the rule's per-task regret (``candidate_regret``), which the
+# residual prior reads: ``planning`` (population means) and ``adaptive`` (this operator's pace)
+PRIOR_OBS_MODES = ("planning", "adaptive")
 LOSS_FUNCTIONS = ("l2", "l1", "smooth_l1")
 LOSS_IMPLS = ("fused", "torchrl")
 
@@ -105,9 +108,9 @@ class ResidualQNet(nn.Module):
 def _residual_on_dispatch(mlp: nn.Module, env, tie_eps: float) -> ResidualQNet:
     """``mlp`` (its output layer zeroed) as the residual on ``env``'s dispatch prior."""
     obs_mode = getattr(env, "obs_mode", None)
-    if obs_mode != "planning":
+    if obs_mode not in PRIOR_OBS_MODES:
         raise ConfigError(f"network.prior=makespan reads the planning features: it needs "
-                          f"env.obs_mode=planning, got {obs_mode!r}")
+                          f"env.obs_mode in {list(PRIOR_OBS_MODES)}, got {obs_mode!r}")
     est = env.estimate
     own = torch.stack([est.cob, est.mu]).float()  # [2, T] each agent's (expected) durations
     exclusive = (env.feasible.sum(0) == 1).float()  # [T]

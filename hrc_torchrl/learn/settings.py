@@ -80,7 +80,13 @@ class TrainSettings:
     @classmethod
     def from_cfg(cls, cfg: DictConfig) -> TrainSettings:
         """Validate and read every training key of ``cfg``; see the module docstring."""
-        from hrc_torchrl.learn.dqn import ACTIVATIONS, LOSS_FUNCTIONS, LOSS_IMPLS, PRIORS
+        from hrc_torchrl.learn.dqn import (
+            ACTIVATIONS,
+            LOSS_FUNCTIONS,
+            LOSS_IMPLS,
+            PRIOR_OBS_MODES,
+            PRIORS,
+        )
 
         def get(key: str) -> Any:
             return OmegaConf.select(cfg, key)
@@ -119,9 +125,10 @@ class TrainSettings:
         if prior == "makespan":
             network["tie_break"] = check_number("network.tie_break", get("network.tie_break"),
                                                 nonneg=True, maximum=1e-3)
-            if get("env.obs_mode") != "planning":
+            if get("env.obs_mode") not in PRIOR_OBS_MODES:
                 raise ConfigError(f"network.prior=makespan reads the planning features: it needs "
-                                  f"env.obs_mode=planning, got {get('env.obs_mode')!r}")
+                                  f"env.obs_mode in {list(PRIOR_OBS_MODES)}, got "
+                                  f"{get('env.obs_mode')!r}")
         size = integer("buffer.size", 1)
         batch = integer("buffer.batch_size", 1)
         fpb = integer("collector.frames_per_batch", 1)
