@@ -66,8 +66,8 @@ def main() -> None:
     from sb3_contrib import MaskablePPO
     from stable_baselines3.common.env_util import make_vec_env
 
+    from hrc_torchrl.config import make_folder_env
     from hrc_torchrl.learn.checkpoint import load_policy
-    from hrc_torchrl.sim.gym_env import make_folder_env
 
     run = args.ddqn_run
     if run is None:

@@ -38,9 +38,8 @@ from torchrl.data import Binary
 from torchrl.envs import EnvBase, GymWrapper, ParallelEnv, SerialEnv
 from torchrl.envs.gym_like import default_info_dict_reader
 
-from hrc_torchrl.config import make_env
+from hrc_torchrl.config import make_env, make_folder_env
 from hrc_torchrl.sim.batched_env import uniform_valid
-from hrc_torchrl.sim.gym_env import make_folder_env
 
 
 class Budget:

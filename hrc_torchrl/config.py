@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import dataclasses
+import functools
 import numbers
 from collections.abc import Mapping
 from pathlib import Path
@@ -22,6 +23,7 @@ from hrc_torchrl.problem.operator_models import (
 from hrc_torchrl.problem.problem import Problem
 from hrc_torchrl.problem.settings import OBS_MODES, RewardConfig, StressConfig
 from hrc_torchrl.sim import HRCSchedulingEnv
+from hrc_torchrl.sim.gym_env import ENV_ID, FolderAssemblyEnv
 
 SCENARIOS = ("low_variance", "high_variance", "bimodal", "stress", "measured")
 # num_envs * iterations * tasks: the size of the operator-time table (4 bytes per entry), the
@@ -296,3 +298,58 @@ def assembly_label(value: Any) -> str:
 
 # ${assembly_name:${assembly}} in conf/config.yaml's hydra.run.dir / hydra.sweep.subdir
 OmegaConf.register_new_resolver("assembly_name", assembly_label, replace=True)
+
+
+# ---- the Gymnasium env of a named scenario (the registered entry point) -----------------------
+@functools.lru_cache(maxsize=32)
+def _scenario_problem(scenario: str, reward: str | None, obs_mode: str,
+                      overrides: tuple[str, ...]) -> Problem:
+    # Composing Hydra configs takes tens of ms; a vector of thousands of envs shares one result.
+    # Every part is immutable or stateless (operator models keep no state between samples).
+    cfg = compose_config([f"scenario={scenario}", f"reward={reward or 'auto'}", *overrides])
+    return problem_from_cfg(cfg, obs_mode=obs_mode, device="cpu")
+
+
+def make_folder_env(
+    scenario: str = "high_variance",
+    reward: str | None = None,
+    obs_mode: str = "paper",
+    overrides: list[str] | tuple[str, ...] | None = None,
+    *,
+    operator_model: OperatorTimeModel | None = None,
+    invalid_action: str = "terminate",
+    render_mode: str | None = None,
+) -> FolderAssemblyEnv:
+    """:class:`FolderAssemblyEnv` of a named scenario from ``conf/`` (the registered entry point:
+    ``gymnasium.make("hrc_torchrl/FolderAssembly-v0", scenario=..., ...)`` passes these).
+
+    Args:
+        scenario: a ``conf/scenario`` name (``low_variance``, ``high_variance``, ``bimodal``,
+            ``stress``, ``measured``).
+        reward: a ``conf/reward`` name; ``None`` = the scenario's default (``reward=auto``).
+        obs_mode: ``"paper"`` or ``"extended"``.
+        overrides: raw Hydra overrides, e.g. ``["scenario.stress.eta=0.2"]``.
+        operator_model: replaces the scenario's operator time model (e.g. an
+            :class:`~hrc_torchrl.problem.operator_models.OperatorTimeBank` for common random
+            numbers).
+        invalid_action, render_mode: as :class:`FolderAssemblyEnv`.
+    """
+    if not isinstance(obs_mode, str):
+        raise ConfigError(f"obs_mode: expected 'paper' or 'extended', got {short_repr(obs_mode)}")
+    if overrides is not None and not isinstance(overrides, list | tuple):
+        raise ConfigError(f"overrides: expected a list of 'key=value' strings, got "
+                          f"{short_repr(overrides)}")
+    problem = _scenario_problem(scenario, reward, obs_mode, tuple(overrides or ()))
+    if operator_model is not None:
+        problem = dataclasses.replace(problem, operator_model=operator_model)
+    return FolderAssemblyEnv(problem, invalid_action=invalid_action, render_mode=render_mode)
+
+
+
+def register_envs() -> None:
+    """Register ``"hrc_torchrl/FolderAssembly-v0"`` (:func:`make_folder_env`) with Gymnasium
+    (idempotent; ``import hrc_torchrl`` does it)."""
+    import gymnasium as gym
+
+    if ENV_ID not in gym.registry:
+        gym.register(ENV_ID, entry_point="hrc_torchrl.config:make_folder_env")

@@ -213,7 +213,7 @@ def _adaptive_env(scenario: str, num_envs: int, *extra: str, log: bool = False):
 
 def test_adaptive_observation_starts_at_the_prior_and_learns_from_completions(
         folder_assembly) -> None:
-    from hrc_torchrl.evaluation.runner import run_to_termination
+    from hrc_torchrl.sim.episodes import run_to_termination
 
     env = _adaptive_env("shift", 3, log=True)
     td = env.reset()

@@ -16,12 +16,19 @@ from torchrl.data import Binary
 from torchrl.envs import ActionMask, GymWrapper, TransformedEnv, check_env_specs
 from torchrl.envs.gym_like import default_info_dict_reader
 
-from hrc_torchrl.config import SCENARIOS, compose_config, make_env, problem_from_cfg
+from hrc_torchrl.config import (
+    SCENARIOS,
+    compose_config,
+    make_env,
+    make_folder_env,
+    problem_from_cfg,
+    register_envs,
+)
 from hrc_torchrl.problem.assembly import Assembly
 from hrc_torchrl.problem.operator_models import GaussianTimeModel
 from hrc_torchrl.problem.problem import Problem
 from hrc_torchrl.sim import HRCSchedulingEnv, StressConfig
-from hrc_torchrl.sim.gym_env import ENV_ID, FolderAssemblyEnv, make_folder_env, register_envs
+from hrc_torchrl.sim.gym_env import ENV_ID, FolderAssemblyEnv
 
 STATS = ("total_time", "iteration_times", "iteration_stress", "num_rests", "num_steps",
          "steps_above_threshold", "episode_return")
@@ -153,7 +160,7 @@ def test_same_trajectory_with_waiting_and_precedence() -> None:
 
 def test_from_cfg_matches_scenario_constructor() -> None:
     cfg = compose_config(["scenario=bimodal", "env.obs_mode=extended"])
-    a, b = FolderAssemblyEnv.from_cfg(cfg), make_folder_env("bimodal", obs_mode="extended")
+    a, b = FolderAssemblyEnv(problem_from_cfg(cfg, device="cpu")), make_folder_env("bimodal", obs_mode="extended")
     np.testing.assert_array_equal(a.reset(seed=7)[0], b.reset(seed=7)[0])
     np.testing.assert_array_equal(a.operator_times, b.operator_times)
 

@@ -9,13 +9,12 @@ import pytest
 import torch
 from test_env import TINY4, act, tiny_env
 
-from hrc_torchrl.config import compose_config, make_env, make_env_from_cfg
+from hrc_torchrl.config import compose_config, make_env, make_env_from_cfg, make_folder_env
 from hrc_torchrl.errors import ConfigError
 from hrc_torchrl.problem.assembly import Assembly
 from hrc_torchrl.problem.operator_models import GaussianTimeModel
 from hrc_torchrl.problem.problem import Problem
 from hrc_torchrl.sim import HRCSchedulingEnv, RewardConfig
-from hrc_torchrl.sim.gym_env import make_folder_env
 from hrc_torchrl.sim.makespan_estimate import MakespanPotential
 
 

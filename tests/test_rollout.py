@@ -16,7 +16,6 @@ from hrc_torchrl.evaluation.runner import (
     make_eval_env,
     run_bound,
     run_scheduler,
-    run_to_termination,
     sample_folders,
 )
 from hrc_torchrl.problem.assembly import OPERATOR
@@ -25,6 +24,7 @@ from hrc_torchrl.problem.problem import Problem
 from hrc_torchrl.schedulers import Clairvoyant, DispatchScheduler
 from hrc_torchrl.schedulers.lookahead import RolloutScheduler
 from hrc_torchrl.sim import HRCSchedulingEnv
+from hrc_torchrl.sim.episodes import run_to_termination
 
 
 def _setup(scenario: str = "high_variance", episodes: int = 24):

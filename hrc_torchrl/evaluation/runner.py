@@ -17,19 +17,17 @@ from __future__ import annotations
 
 import dataclasses
 import time
-from collections.abc import Callable
 from dataclasses import dataclass, field
 
 import numpy as np
 import torch
-from tensordict import TensorDictBase
-from torchrl.envs.utils import ExplorationType, set_exploration_type
 
 from hrc_torchrl.problem.operator_models import OperatorTimeBank, expected_durations
 from hrc_torchrl.problem.operator_models import sample_folders as draw_folders
 from hrc_torchrl.problem.problem import Problem
 from hrc_torchrl.schedulers import Clairvoyant, Scheduler
 from hrc_torchrl.sim import HRCSchedulingEnv
+from hrc_torchrl.sim.episodes import run_to_termination
 
 
 @dataclass
@@ -152,29 +150,3 @@ def run_gantt(problem: Problem, scheduler: Scheduler, times: torch.Tensor, episo
         td.set("action", scheduler.act(td))
         td = env.step(td)["next"]
     return env.schedule(0), float(td["episode", "total_time"][0])
-
-
-def run_to_termination(env,
-                       policy: Callable[[TensorDictBase], TensorDictBase],
-                       max_steps: int | None = None,
-                       td: TensorDictBase | None = None) -> TensorDictBase:
-    """Step ``policy`` greedily until every episode of ``env`` has terminated.
-
-    ``policy`` reads the observation tensordict and writes ``"action"`` ``[N]``. ``td`` is the
-    output of an ``env.reset()`` the caller already did (else the env is reset here). Returns the
-    final ``episode`` statistics ``[N]`` (see :class:`~hrc_torchrl.sim.HRCSchedulingEnv`).
-    """
-    # an iteration needs at most T assignments, T idles and the rests at its boundary
-    limit = max_steps or env.iterations * (2 * env.T + env.stress_cfg.max_consecutive_rests + 2) + 10
-    td = env.reset() if td is None else td
-    with set_exploration_type(ExplorationType.DETERMINISTIC), torch.no_grad():
-        for _ in range(limit + 1):
-            done = td["done"].squeeze(-1)
-            if bool(done.all()):
-                return td["episode"]
-            td = policy(td)
-            # terminated episodes take the placeholder action 0 (a no-op) until the batch ends
-            td.set("action", torch.where(done, torch.zeros_like(td["action"]), td["action"]))
-            td = env.step(td)["next"]
-    raise RuntimeError(f"run_to_termination: {int((~done).sum())} episodes did not terminate "
-                       f"within {limit} steps")

@@ -4,7 +4,7 @@ Validation runs the greedy policy (no exploration) on a fixed bank of folders dr
 ``train.eval_seed`` (:func:`~hrc_torchrl.problem.operator_models.sample_folders`), so every
 validation of a run sees the same operator times (common random numbers) and model selection
 (``best.pt``) never sees ``hrc_torchrl.evaluate``'s test folders. Episodes run through the
-evaluation runner (:func:`~hrc_torchrl.evaluation.runner.run_to_termination`).
+evaluation runner (:func:`~hrc_torchrl.sim.episodes.run_to_termination`).
 
 Weight averaging (``train.weight_average_from``, stochastic weight averaging, Izmailov et al.
 2018): from that fraction of ``train.episodes`` on, the online network's weights at every
@@ -18,10 +18,10 @@ from __future__ import annotations
 import torch
 from torch.optim.swa_utils import AveragedModel
 
-from hrc_torchrl.evaluation.runner import run_to_termination
 from hrc_torchrl.learn.checkpointer import Checkpointer
 from hrc_torchrl.learn.state import TrainState
 from hrc_torchrl.problem.operator_models import OperatorTimeBank, sample_folders
+from hrc_torchrl.sim.episodes import run_to_termination
 
 AVERAGE_PREFIX = "eval_avg_"
 

@@ -38,12 +38,12 @@ from collections.abc import Sequence
 import torch
 from tensordict import TensorDict, TensorDictBase
 
-from hrc_torchrl.evaluation.runner import run_to_termination
 from hrc_torchrl.problem.assembly import COBOT, OPERATOR
 from hrc_torchrl.problem.operator_models import OperatorTimeModel
 from hrc_torchrl.problem.problem import Problem
 from hrc_torchrl.schedulers import DispatchScheduler, Scheduler
 from hrc_torchrl.sim import HRCSchedulingEnv
+from hrc_torchrl.sim.episodes import run_to_termination
 
 
 class RolloutScheduler(Scheduler):

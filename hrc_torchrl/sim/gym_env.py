@@ -5,8 +5,8 @@ It owns a plain Python/NumPy implementation of the dynamics of
 ``MaskablePPO``, ``SyncVectorEnv``, any ``gymnasium.make`` consumer), and its registration under
 ``"hrc_torchrl/FolderAssembly-v0"``. It does not parse configs: it takes the same
 :class:`~hrc_torchrl.problem.problem.Problem` as the batched env (built by
-:func:`hrc_torchrl.config.problem_from_cfg`; :func:`make_folder_env`, the registered entry point,
-builds it from a scenario name), and the stress, rest and reward rules are the batched env's
+:func:`hrc_torchrl.config.problem_from_cfg`; :func:`hrc_torchrl.config.make_folder_env`, the
+registered entry point, builds it from a scenario name), and the stress, rest and reward rules are the batched env's
 (:mod:`hrc_torchrl.sim.rules`).
 
 The step path uses no torch: state lives in Python scalars and small preallocated NumPy arrays,
@@ -20,8 +20,6 @@ batched env samples them for ``num_envs=1``.
 
 from __future__ import annotations
 
-import dataclasses
-import functools
 import math
 import operator
 from typing import Any
@@ -33,7 +31,6 @@ from gymnasium import spaces
 
 from hrc_torchrl.errors import MAX_MINUTES, ConfigError, short_repr
 from hrc_torchrl.problem.assembly import COBOT, OPERATOR
-from hrc_torchrl.problem.operator_models import OperatorTimeModel
 from hrc_torchrl.problem.problem import Problem
 from hrc_torchrl.sim import rules
 
@@ -50,7 +47,7 @@ _F32_MAX = float(np.finfo(np.float32).max)
 def _check_problem(p: Problem) -> Problem:
     if not isinstance(p, Problem):
         raise TypeError(f"FolderAssemblyEnv: expected a hrc_torchrl.problem.problem.Problem (see "
-                        f"config.problem_from_cfg, or make_folder_env), got {type(p).__name__}")
+                        f"config.problem_from_cfg, or config.make_folder_env), got {type(p).__name__}")
     if p.operator_model.device.type != "cpu":
         raise ConfigError(f"FolderAssemblyEnv: the operator model is on {p.operator_model.device}; "
                           "build the problem on cpu (operator times are drawn with a CPU "
@@ -65,59 +62,13 @@ def _check_problem(p: Problem) -> Problem:
     return p
 
 
-@functools.lru_cache(maxsize=32)
-def _scenario_problem(scenario: str, reward: str | None, obs_mode: str,
-                      overrides: tuple[str, ...]) -> Problem:
-    # Composing Hydra configs takes tens of ms; a vector of thousands of envs shares one result.
-    # Every part is immutable or stateless (operator models keep no state between samples).
-    from hrc_torchrl.config import compose_config, problem_from_cfg
-
-    cfg = compose_config([f"scenario={scenario}", f"reward={reward or 'auto'}", *overrides])
-    return problem_from_cfg(cfg, obs_mode=obs_mode, device="cpu")
-
-
-def make_folder_env(
-    scenario: str = "high_variance",
-    reward: str | None = None,
-    obs_mode: str = "paper",
-    overrides: list[str] | tuple[str, ...] | None = None,
-    *,
-    operator_model: OperatorTimeModel | None = None,
-    invalid_action: str = "terminate",
-    render_mode: str | None = None,
-) -> FolderAssemblyEnv:
-    """:class:`FolderAssemblyEnv` of a named scenario from ``conf/`` (the registered entry point:
-    ``gymnasium.make("hrc_torchrl/FolderAssembly-v0", scenario=..., ...)`` passes these).
-
-    Args:
-        scenario: a ``conf/scenario`` name (``low_variance``, ``high_variance``, ``bimodal``,
-            ``stress``, ``measured``).
-        reward: a ``conf/reward`` name; ``None`` = the scenario's default (``reward=auto``).
-        obs_mode: ``"paper"`` or ``"extended"``.
-        overrides: raw Hydra overrides, e.g. ``["scenario.stress.eta=0.2"]``.
-        operator_model: replaces the scenario's operator time model (e.g. an
-            :class:`~hrc_torchrl.problem.operator_models.OperatorTimeBank` for common random
-            numbers).
-        invalid_action, render_mode: as :class:`FolderAssemblyEnv`.
-    """
-    if not isinstance(obs_mode, str):
-        raise ConfigError(f"obs_mode: expected 'paper' or 'extended', got {short_repr(obs_mode)}")
-    if overrides is not None and not isinstance(overrides, list | tuple):
-        raise ConfigError(f"overrides: expected a list of 'key=value' strings, got "
-                          f"{short_repr(overrides)}")
-    problem = _scenario_problem(scenario, reward, obs_mode, tuple(overrides or ()))
-    if operator_model is not None:
-        problem = dataclasses.replace(problem, operator_model=operator_model)
-    return FolderAssemblyEnv(problem, invalid_action=invalid_action, render_mode=render_mode)
-
-
 class FolderAssemblyEnv(gym.Env):
     """Two agents (cobot, operator) assemble ``I`` folders; each step assigns one task.
 
     The same process as :class:`~hrc_torchrl.sim.HRCSchedulingEnv` with ``num_envs=1`` (docs/model.md
     §3–§5), as a single-episode ``gymnasium.Env``, built from the same
     :class:`~hrc_torchrl.problem.problem.Problem` (``FolderAssemblyEnv(problem)``; from a scenario
-    name: :func:`make_folder_env` or ``gymnasium.make``). Let ``T`` = number of tasks (20 for the
+    name: :func:`hrc_torchrl.config.make_folder_env` or ``gymnasium.make``). Let ``T`` = number of tasks (20 for the
     default folder), ``Tc``/``To`` = tasks the cobot/operator may do (13/13), ``I`` = folders per
     episode (1; 15 in the ``stress`` scenario). All times are in **minutes**.
 
@@ -299,16 +250,6 @@ class FolderAssemblyEnv(gym.Env):
         self._rng = torch.Generator(device="cpu")
         self._rng_seeded = False
         self._op_times: np.ndarray | None = None
-
-    @classmethod
-    def from_cfg(cls, cfg: Any, *, invalid_action: str = "terminate",
-                 render_mode: str | None = None) -> FolderAssemblyEnv:
-        """From a composed Hydra config (``compose_config([...])``): the problem of
-        :func:`~hrc_torchrl.config.problem_from_cfg`, the batched env's."""
-        from hrc_torchrl.config import problem_from_cfg
-
-        return cls(problem_from_cfg(cfg, device="cpu"), invalid_action=invalid_action,
-                   render_mode=render_mode)
 
     # ------------------------------------------------------------------ Gymnasium API
     def reset(self, *, seed: int | None = None,
@@ -567,9 +508,3 @@ class FolderAssemblyEnv(gym.Env):
 
     def _info(self) -> dict[str, Any]:
         return {"action_mask": self.action_masks()}
-
-
-def register_envs() -> None:
-    """Register ``"hrc_torchrl/FolderAssembly-v0"`` with Gymnasium (idempotent)."""
-    if ENV_ID not in gym.registry:
-        gym.register(ENV_ID, entry_point="hrc_torchrl.sim.gym_env:make_folder_env")
