@@ -87,7 +87,7 @@ def evaluate_run(run_dir: Path | list[Path], out_dir: Path, scenario: str, episo
                  schedulers: list[str] | None, extra: list[str]) -> dict:
     """Evaluate one training run's policy, or (a list of run dirs) their seed ensemble."""
     from hrc_torchrl.config import compose_config
-    from hrc_torchrl.evaluate import _load_policy, evaluate
+    from hrc_torchrl.evaluate import evaluate
 
     if isinstance(run_dir, list):
         ckpt = "[" + ",".join(str(_policy_checkpoint(r)) for r in run_dir) + "]"
@@ -98,8 +98,7 @@ def evaluate_run(run_dir: Path | list[Path], out_dir: Path, scenario: str, episo
     if schedulers:
         ovs.append(f"schedulers=[{','.join(schedulers)}]")
     cfg = compose_config(ovs, config_name="evaluate")
-    policy, obs_mode = _load_policy(cfg, log=lambda s: None)
-    return evaluate(cfg, out_dir, policy=policy, policy_obs_mode=obs_mode, log=lambda s: None)
+    return evaluate(cfg, out_dir, log=lambda s: None)  # checks and loads cfg.checkpoint
 
 
 # ----------------------------------------------------------------------------- report helpers

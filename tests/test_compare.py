@@ -251,7 +251,7 @@ def test_evaluation_logs_table_and_figures_to_offline_wandb(eval_runs: list[Path
 
 def test_evaluation_logger_config_is_validated() -> None:
     from hrc_torchrl.errors import ConfigError
-    from hrc_torchrl.evaluate import validate
+    from hrc_torchrl.evaluation.settings import validate
 
     with pytest.raises(ConfigError, match="logger.backend: expected one of"):
         validate(compose_config(["logger.backend=tensorboard"], config_name="evaluate"))

@@ -12,14 +12,9 @@ from torch import nn
 from hrc_torchrl.compare import _checkpoint_seed, _records_from_results
 from hrc_torchrl.config import compose_config, make_env
 from hrc_torchrl.errors import ConfigError
-from hrc_torchrl.evaluate import (
-    EvalSettings,
-    checkpoint_paths,
-    eval_problem,
-    evaluate,
-    load_checkpoint_policy,
-    validate,
-)
+from hrc_torchrl.evaluate import evaluate
+from hrc_torchrl.evaluation.policies import load_checkpoint_policy
+from hrc_torchrl.evaluation.settings import EvalSettings, checkpoint_paths, eval_problem, validate
 from hrc_torchrl.learn.checkpoint import (
     CheckpointError,
     atomic_torch_save,

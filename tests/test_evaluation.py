@@ -135,7 +135,7 @@ def _eval_cfg(*overrides: str):
 
 
 def test_validate_errors() -> None:
-    from hrc_torchrl.evaluate import validate
+    from hrc_torchrl.evaluation.settings import validate
 
     with pytest.raises(ConfigError, match="episodes"):
         validate(_eval_cfg("episodes=0"))
@@ -349,7 +349,7 @@ def test_refused_cli_runs_leave_nothing_behind(tmp_path: Path, override: str, ma
 
 
 def test_scheduler_block_that_is_not_a_mapping_is_one_clear_error() -> None:
-    from hrc_torchrl.evaluate import validate
+    from hrc_torchrl.evaluation.settings import validate
 
     with pytest.raises(ConfigError, match=r"scheduler\.random: expected a mapping of settings, "
                                           r"got 7"):

@@ -207,7 +207,8 @@ def test_rollout_arguments_and_setup(folder_assembly) -> None:
 
 
 def test_evaluate_runs_rollout_and_validates_its_config(tmp_path: Path) -> None:
-    from hrc_torchrl.evaluate import evaluate, validate
+    from hrc_torchrl.evaluate import evaluate
+    from hrc_torchrl.evaluation.settings import validate
 
     base = ["episodes=12", "output.figures=false", "output.print_table=false", "logger=none"]
     with pytest.raises(ConfigError, match="rollout.samples"):
