@@ -25,6 +25,8 @@ those typed objects. :func:`evaluate` is the same pipeline callable without Hydr
 
 from __future__ import annotations
 
+import logging
+import os
 import sys
 from collections.abc import Callable
 from pathlib import Path
@@ -66,6 +68,9 @@ def main(cfg: DictConfig) -> None:
     from hydra.core.hydra_config import HydraConfig
 
     hc = HydraConfig.get()
+    if "RL_LOGGING_LEVEL" not in os.environ:
+        # torchrl logs e.g. each storage's allocation at INFO, on stdout, with ANSI colour codes
+        logging.getLogger("torchrl").setLevel(logging.WARNING)
     try:
         refuse_unknown_appended_keys(cfg, list(hc.overrides.task), config_name="evaluate")
         settings = EvalSettings.from_cfg(

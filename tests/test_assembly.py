@@ -263,22 +263,22 @@ _BIMODAL = {"kind": "bimodal", "sigma": 0.05, "mixture_task": 14, "mixture_prob"
             "mixture_shift": 1.0, "mixture_sigma": 0.05}
 
 INVALID_MODELS = [
-    ({"kind": "uniform"}, "operator_model.kind", "'uniform'"),
-    ({}, "operator_model.kind", "None"),
-    ({**_GAUSS, "sigma": -0.05}, "operator_model.sigma", "-0.05"),
-    ({**_GAUSS, "sigma": None}, "operator_model.sigma", "None"),
-    ({**_GAUSS, "sigma": math.nan}, "operator_model.sigma", "nan"),
-    ({**_GAUSS, "sigma_mode": "percent"}, "operator_model.sigma_mode", "'percent'"),
-    ({**_GAUSS, "truncate_frac": 1.5}, "operator_model.truncate_frac", "1.5"),
-    ({**_GAUSS, "truncate_frac": -0.1}, "operator_model.truncate_frac", "-0.1"),
-    ({**_BIMODAL, "mixture_prob": 1.5}, "operator_model.mixture_prob", "1.5"),
-    ({**_BIMODAL, "mixture_prob": -0.1}, "operator_model.mixture_prob", "-0.1"),
-    ({**_BIMODAL, "mixture_prob": None}, "operator_model.mixture_prob", "None"),
-    ({**_BIMODAL, "mixture_shift": -1.0}, "operator_model.mixture_shift", "-1.0"),
-    ({**_BIMODAL, "mixture_sigma": -0.05}, "operator_model.mixture_sigma", "-0.05"),
-    ({**_BIMODAL, "mixture_task": 99}, "operator_model.mixture_task", "99"),
-    ({**_BIMODAL, "mixture_task": "14"}, "operator_model.mixture_task", "'14'"),
-    ({**_BIMODAL, "mixture_task": 11}, "operator_model.mixture_task", "11"),  # cobot-only task
+    ({"kind": "uniform"}, "scenario.operator_model.kind", "'uniform'"),
+    ({}, "scenario.operator_model.kind", "None"),
+    ({**_GAUSS, "sigma": -0.05}, "scenario.operator_model.sigma", "-0.05"),
+    ({**_GAUSS, "sigma": None}, "scenario.operator_model.sigma", "None"),
+    ({**_GAUSS, "sigma": math.nan}, "scenario.operator_model.sigma", "nan"),
+    ({**_GAUSS, "sigma_mode": "percent"}, "scenario.operator_model.sigma_mode", "'percent'"),
+    ({**_GAUSS, "truncate_frac": 1.5}, "scenario.operator_model.truncate_frac", "1.5"),
+    ({**_GAUSS, "truncate_frac": -0.1}, "scenario.operator_model.truncate_frac", "-0.1"),
+    ({**_BIMODAL, "mixture_prob": 1.5}, "scenario.operator_model.mixture_prob", "1.5"),
+    ({**_BIMODAL, "mixture_prob": -0.1}, "scenario.operator_model.mixture_prob", "-0.1"),
+    ({**_BIMODAL, "mixture_prob": None}, "scenario.operator_model.mixture_prob", "None"),
+    ({**_BIMODAL, "mixture_shift": -1.0}, "scenario.operator_model.mixture_shift", "-1.0"),
+    ({**_BIMODAL, "mixture_sigma": -0.05}, "scenario.operator_model.mixture_sigma", "-0.05"),
+    ({**_BIMODAL, "mixture_task": 99}, "scenario.operator_model.mixture_task", "99"),
+    ({**_BIMODAL, "mixture_task": "14"}, "scenario.operator_model.mixture_task", "'14'"),
+    ({**_BIMODAL, "mixture_task": 11}, "scenario.operator_model.mixture_task", "11"),  # cobot-only task
 ]
 
 

@@ -257,4 +257,3 @@ def test_subset_sums_enumerates_every_subset() -> None:
     for m in range(8):  # entry m sums the entries at the set bits of m
         bits = [j for j in range(3) if m >> j & 1]
         np.testing.assert_allclose(out[:, m], x[:, bits].sum(-1))
-    assert solver._subset_sums is solver.subset_sums  # the former name, kept for its importers

@@ -129,7 +129,7 @@ class BimodalTimeModel(GaussianTimeModel):
         super().__init__(assembly, sigma, sigma_mode, truncate_frac, device)
         idx = assembly.index_of(mixture_task)
         if not assembly.tasks[idx].operator_ok:
-            raise ConfigError(f"operator_model.mixture_task: task {mixture_task} cannot be done by "
+            raise ConfigError(f"scenario.operator_model.mixture_task: task {mixture_task} cannot be done by "
                               "the operator; expected an operator-feasible task")
         self.mixture_pos = int((self.op_idx == idx).nonzero()[0, 0])
         self.mixture_prob, self.mixture_shift = mixture_prob, mixture_shift
@@ -420,34 +420,34 @@ def make_operator_model(assembly: Assembly, cfg: Mapping[str, Any],
                           f"{short_repr(cfg)}")
     kind = cfg.get("kind")
     if not isinstance(kind, str) or kind not in MODEL_KINDS:
-        raise ConfigError(f"operator_model.kind: expected one of {list(MODEL_KINDS)}, got "
+        raise ConfigError(f"scenario.operator_model.kind: expected one of {list(MODEL_KINDS)}, got "
                           f"{short_repr(kind)}")
     if kind == "lognormal":
         return LognormalTimeModel(assembly, device=device)
     if kind == "population":
         return PopulationTimeModel.from_cfg(assembly, cfg, device=device)
-    sigma = check_number("operator_model.sigma", cfg.get("sigma"), nonneg=True,
+    sigma = check_number("scenario.operator_model.sigma", cfg.get("sigma"), nonneg=True,
                          maximum=MAX_MINUTES)
     mode = cfg.get("sigma_mode", "absolute")
     if not isinstance(mode, str) or mode not in ("absolute", "relative"):
-        raise ConfigError(f"operator_model.sigma_mode: expected 'absolute' or 'relative', got "
+        raise ConfigError(f"scenario.operator_model.sigma_mode: expected 'absolute' or 'relative', got "
                           f"{short_repr(mode)}")
-    trunc = check_number("operator_model.truncate_frac", cfg.get("truncate_frac", 0.1), unit=True)
+    trunc = check_number("scenario.operator_model.truncate_frac", cfg.get("truncate_frac", 0.1), unit=True)
     if kind == "gaussian":
         return GaussianTimeModel(assembly, sigma, mode, trunc, device=device)
     task = cfg.get("mixture_task")
     if not isinstance(task, int) or isinstance(task, bool):
-        raise ConfigError(f"operator_model.mixture_task: expected a task id, got "
+        raise ConfigError(f"scenario.operator_model.mixture_task: expected a task id, got "
                           f"{short_repr(task)}")
     if task not in assembly.task_ids:
-        raise ConfigError(f"operator_model.mixture_task: unknown task id {short_repr(task)}; "
+        raise ConfigError(f"scenario.operator_model.mixture_task: unknown task id {short_repr(task)}; "
                           f"known ids: {list(assembly.task_ids)}")
     return BimodalTimeModel(
         assembly, sigma,
         mixture_task=task,
-        mixture_prob=check_number("operator_model.mixture_prob", cfg.get("mixture_prob"), unit=True),
-        mixture_shift=check_number("operator_model.mixture_shift", cfg.get("mixture_shift"),
+        mixture_prob=check_number("scenario.operator_model.mixture_prob", cfg.get("mixture_prob"), unit=True),
+        mixture_shift=check_number("scenario.operator_model.mixture_shift", cfg.get("mixture_shift"),
                                    nonneg=True, maximum=MAX_MINUTES),
-        mixture_sigma=check_number("operator_model.mixture_sigma", cfg.get("mixture_sigma"),
+        mixture_sigma=check_number("scenario.operator_model.mixture_sigma", cfg.get("mixture_sigma"),
                                    nonneg=True, maximum=MAX_MINUTES),
         sigma_mode=mode, truncate_frac=trunc, device=device)

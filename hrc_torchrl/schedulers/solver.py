@@ -333,7 +333,6 @@ def subset_sums(x: np.ndarray) -> np.ndarray:
     return out
 
 
-_subset_sums = subset_sums  # the former private name, still imported by schedulers.static
 
 
 def _enumerate_makespans(assembly: Assembly, operator_times: np.ndarray) -> np.ndarray:

@@ -17,10 +17,10 @@ from hrc_torchrl.schedulers.base import Scheduler
 from hrc_torchrl.schedulers.solver import (
     MAX_ENUM_COMMON,
     Schedule,
-    _subset_sums,
     execute_orders_batch,
     nominal_schedule,
     solve_fixed_allocation,
+    subset_sums,
 )
 
 
@@ -140,11 +140,11 @@ def _saa_enumerate(assembly: Assembly, times: np.ndarray) -> tuple[int, np.ndarr
     max(cobot load, operator load) whatever the order."""
     common, cob, cobot_only, op_only = _common_loads(assembly, times)
     k = len(common)
-    cobot_load = cobot_only + _subset_sums(cob[common])[::-1]
+    cobot_load = cobot_only + subset_sums(cob[common])[::-1]
     total = np.zeros(1 << k, dtype=np.float64)
     rows = max(1, (1 << 22) >> k)
     for lo in range(0, times.shape[0], rows):
-        op_load = op_only[lo:lo + rows, None] + _subset_sums(times[lo:lo + rows][:, common])
+        op_load = op_only[lo:lo + rows, None] + subset_sums(times[lo:lo + rows][:, common])
         total += np.maximum(cobot_load, op_load).sum(axis=0)
     return k, total / times.shape[0]
 
