@@ -5,7 +5,7 @@ from __future__ import annotations
 import dataclasses
 import functools
 import numbers
-from collections.abc import Mapping
+from collections.abc import Mapping, Sequence
 from pathlib import Path
 from typing import Any
 
@@ -353,3 +353,21 @@ def register_envs() -> None:
 
     if ENV_ID not in gym.registry:
         gym.register(ENV_ID, entry_point="hrc_torchrl.config:make_folder_env")
+
+
+def split_cli_args(argv: Sequence[str], keys: Mapping[str, str | None]
+                   ) -> tuple[dict[str, str | None], list[str]]:
+    """Split ``key=value`` command-line arguments into the command's own ``keys`` (their
+    defaults filled in) and the rest, which are Hydra overrides (``scenario=...``). An argument
+    without ``=`` is a :class:`ConfigError` naming it."""
+    opts, overrides = dict(keys), []
+    for arg in argv:
+        key, eq, value = arg.partition("=")
+        if not eq:
+            raise ConfigError(f"argument {arg!r}: expected key=value (keys: {list(keys)} or a "
+                              "Hydra override such as scenario=high_variance)")
+        if key in keys:
+            opts[key] = value
+        else:
+            overrides.append(arg)
+    return opts, overrides

@@ -87,24 +87,15 @@ def main(argv: Sequence[str] | None = None) -> int:
     import torch
     from hydra.errors import HydraException
 
-    from hrc_torchrl.config import compose_config
+    from hrc_torchrl.config import compose_config, split_cli_args
     from hrc_torchrl.errors import AssemblyError, ConfigError, check_choice, check_int, check_number
     from hrc_torchrl.live.cell import HttpTransport
     from hrc_torchrl.live.session import LiveService
 
     torch.set_num_threads(1)
     argv = list(sys.argv[1:] if argv is None else argv)
-    opts, overrides = dict(KEYS), []
     try:
-        for arg in argv:
-            key, eq, value = arg.partition("=")
-            if not eq:
-                raise ConfigError(f"argument {arg!r}: expected key=value (keys: {list(KEYS)} or "
-                                  "a Hydra override)")
-            if key in KEYS:
-                opts[key] = value
-            else:
-                overrides.append(arg)
+        opts, overrides = split_cli_args(argv, KEYS)
 
         def integer(key):
             v = opts[key]

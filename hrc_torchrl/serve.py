@@ -24,19 +24,9 @@ KEYS = {"checkpoint": None, "scheduler": None, "port": "8000", "host": "127.0.0.
 
 def parse(argv: Sequence[str]) -> tuple[dict[str, str | None], list[str]]:
     """Split ``argv`` into the service keys (:data:`KEYS`) and the Hydra overrides."""
-    from hrc_torchrl.errors import ConfigError
+    from hrc_torchrl.config import split_cli_args
 
-    opts, overrides = dict(KEYS), []
-    for arg in argv:
-        key, eq, value = arg.partition("=")
-        if not eq:
-            raise ConfigError(f"argument {arg!r}: expected key=value (keys: {list(KEYS)} or a "
-                              "Hydra override such as scenario=high_variance)")
-        if key in KEYS:
-            opts[key] = value
-        else:
-            overrides.append(arg)
-    return opts, overrides
+    return split_cli_args(argv, KEYS)
 
 
 def build(argv: Sequence[str], env: Mapping[str, str] | None = None):
