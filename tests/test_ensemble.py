@@ -7,6 +7,7 @@ from pathlib import Path
 
 import pytest
 import torch
+from tiny_runs import SIX_TASKS
 from torch import nn
 
 from hrc_torchrl.compare import _checkpoint_seed, _records_from_results
@@ -142,16 +143,7 @@ def test_checkpoint_list_errors(runs, tmp_path) -> None:
 
 # ---- a checkpoint carries what it was trained on ------------------------------------------------
 REPO = Path(__file__).resolve().parents[1]
-SIX_TASKS = """
-name: six
-tasks:
-  - {id: 1, agents: [operator], operator_mean: 0.5, operator_sd: 0.08}
-  - {id: 2, agents: [cobot], cobot_time: 0.4}
-  - {id: 3, agents: [cobot, operator], cobot_time: 0.6, operator_mean: 0.5, operator_sd: 0.1}
-  - {id: 4, agents: [cobot, operator], cobot_time: 0.3, operator_mean: 0.35, operator_sd: 0.05}
-  - {id: 5, agents: [operator], operator_mean: 0.4, operator_sd: 0.06}
-  - {id: 6, agents: [cobot], cobot_time: 0.7}
-"""
+
 
 
 def _cli(run_dir: Path, *overrides: str):

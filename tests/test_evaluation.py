@@ -16,6 +16,7 @@ import pytest
 import torch
 from matplotlib import cbook
 from omegaconf import OmegaConf
+from tiny_runs import SIX_TASKS
 
 from hrc_torchrl import files as eio
 from hrc_torchrl.config import compose_config
@@ -295,17 +296,6 @@ def test_dispatch_greedy_is_the_greedy_rule_beside_replanning(tmp_path: Path) ->
     assert stats["dispatch_greedy"]["rule"] == "greedy" and stats["dispatch"]["rule"] == "replan"
     assert stats["dispatch"]["total_time"]["mean"] != stats["dispatch_greedy"]["total_time"]["mean"]
 
-
-SIX_TASKS = """
-name: six
-tasks:
-  - {id: 1, agents: [operator], operator_mean: 0.5, operator_sd: 0.08}
-  - {id: 2, agents: [cobot], cobot_time: 0.4}
-  - {id: 3, agents: [cobot, operator], cobot_time: 0.6, operator_mean: 0.5, operator_sd: 0.1}
-  - {id: 4, agents: [cobot, operator], cobot_time: 0.3, operator_mean: 0.35, operator_sd: 0.05}
-  - {id: 5, agents: [operator], operator_mean: 0.4, operator_sd: 0.06}
-  - {id: 6, agents: [cobot], cobot_time: 0.7}
-"""
 
 
 def test_results_and_table_name_the_assembly_actually_used(tmp_path: Path) -> None:

@@ -6,7 +6,6 @@ from __future__ import annotations
 
 import hashlib
 import json
-import os
 import subprocess
 import sys
 import warnings
@@ -16,6 +15,7 @@ import numpy as np
 import pytest
 import torch
 from tensordict import TensorDict
+from tiny_runs import SUBPROCESS_ENV, TINY_TRAIN
 
 from hrc_torchrl.config import assembly_from_cfg, compose_config, make_env, make_env_from_cfg
 from hrc_torchrl.learn.checkpoint import load_policy
@@ -25,15 +25,7 @@ from hrc_torchrl.problem.settings import OBS_MODES
 
 REPO = Path(__file__).resolve().parents[1]
 LOWEST = float(torch.finfo(torch.float32).min)
-# the cheapest training run that writes best.pt (about 5 s)
-TRAIN = [
-    "train.episodes=40", "env.num_envs=8", "collector.frames_per_batch=64",
-    "collector.init_random_frames=64", "buffer.batch_size=32", "optim.updates_per_frame=0.25",
-    "train.eval_every_frames=256", "train.eval_episodes=8", "train.final_eval_episodes=8",
-    "train.progress_bar=false", "checkpointing.every_frames=256", "logger=none",
-    "train.num_threads=1",
-]
-ENV = {**os.environ, "OMP_NUM_THREADS": "1", "WANDB_MODE": "disabled", "HYDRA_FULL_ERROR": "0"}
+ENV = SUBPROCESS_ENV
 
 
 def _cli(module: str, *args: str, timeout: int = 240) -> subprocess.CompletedProcess:
@@ -44,7 +36,7 @@ def _cli(module: str, *args: str, timeout: int = 240) -> subprocess.CompletedPro
 @pytest.fixture(scope="module")
 def run_dir(tmp_path_factory) -> Path:
     run = tmp_path_factory.mktemp("export") / "run"
-    proc = _cli("hrc_torchrl.train", *TRAIN, f"hydra.run.dir={run}")
+    proc = _cli("hrc_torchrl.train", *TINY_TRAIN, f"hydra.run.dir={run}")
     assert proc.returncode == 0, proc.stderr[-3000:]
     assert (run / "checkpoints" / "best.pt").is_file()
     return run

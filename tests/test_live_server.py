@@ -19,6 +19,7 @@ from pathlib import Path
 
 import httpx
 import pytest
+from tiny_runs import SUBPROCESS_ENV, TINY_TRAIN
 
 from hrc_torchrl.config import compose_config
 from hrc_torchrl.evaluation.runner import sample_folders
@@ -27,14 +28,7 @@ from hrc_torchrl.live.session import LiveService
 from hrc_torchrl.live_sim import run as run_cell
 
 REPO = Path(__file__).resolve().parents[1]
-TRAIN = [  # the cheapest training run that writes best.pt (a few seconds)
-    "train.episodes=40", "env.num_envs=8", "collector.frames_per_batch=64",
-    "collector.init_random_frames=64", "buffer.batch_size=32", "optim.updates_per_frame=0.25",
-    "train.eval_every_frames=256", "train.eval_episodes=8", "train.final_eval_episodes=8",
-    "train.progress_bar=false", "checkpointing.every_frames=256", "logger=none",
-    "train.num_threads=1",
-]
-ENV = {**os.environ, "OMP_NUM_THREADS": "1", "WANDB_MODE": "disabled", "HYDRA_FULL_ERROR": "0"}
+ENV = SUBPROCESS_ENV
 CHROMIUM = shutil.which("chromium") or ("/usr/bin/chromium" if Path("/usr/bin/chromium").is_file()
                                         else None)
 
@@ -42,7 +36,7 @@ CHROMIUM = shutil.which("chromium") or ("/usr/bin/chromium" if Path("/usr/bin/ch
 @pytest.fixture(scope="module")
 def run_dir(tmp_path_factory) -> Path:
     run = tmp_path_factory.mktemp("live") / "run"
-    proc = subprocess.run([sys.executable, "-m", "hrc_torchrl.train", *TRAIN,
+    proc = subprocess.run([sys.executable, "-m", "hrc_torchrl.train", *TINY_TRAIN,
                            f"hydra.run.dir={run}"], capture_output=True, text=True, cwd=REPO,
                           env=ENV, timeout=300)
     assert proc.returncode == 0, proc.stderr[-3000:]
