@@ -39,6 +39,16 @@ def _mapping(where: str, cfg: Any) -> dict:
     return cfg
 
 
+def _settings_block(where: str, cfg: Any, cls) -> dict:
+    """``cfg`` as a dict of the dataclass ``cls``'s fields; unknown keys are a ConfigError."""
+    cfg = _mapping(where, cfg)
+    unknown = set(cfg) - set(cls.__dataclass_fields__)
+    if unknown:
+        raise ConfigError(f"{where}: unknown key(s) {sorted(unknown)}; expected "
+                          f"{sorted(cls.__dataclass_fields__)}")
+    return cfg
+
+
 @dataclass(frozen=True)
 class StressConfig:
     """Stress Λ ∈ [0, 1] (docs/model.md §4). ``rate`` λ per minute of assigned work; rest lasts
@@ -56,11 +66,7 @@ class StressConfig:
 
     @classmethod
     def from_cfg(cls, cfg: Mapping[str, Any] | None) -> StressConfig:
-        cfg = _mapping("scenario.stress", cfg)
-        unknown = set(cfg) - set(cls.__dataclass_fields__)
-        if unknown:
-            raise ConfigError(f"scenario.stress: unknown key(s) {sorted(unknown)}; expected "
-                              f"{sorted(cls.__dataclass_fields__)}")
+        cfg = _settings_block("scenario.stress", cfg, cls)
         enabled = cfg.get("enabled", False)
         if not isinstance(enabled, bool):
             raise ConfigError(f"scenario.stress.enabled: expected true/false, got "
@@ -113,11 +119,7 @@ class RewardConfig:
 
     @classmethod
     def from_cfg(cls, cfg: Mapping[str, Any] | None) -> RewardConfig:
-        cfg = _mapping("reward", cfg)
-        unknown = set(cfg) - set(cls.__dataclass_fields__)
-        if unknown:
-            raise ConfigError(f"reward: unknown key(s) {sorted(unknown)}; expected "
-                              f"{sorted(cls.__dataclass_fields__)}")
+        cfg = _settings_block("reward", cfg, cls)
         return cls(
             kind=_choice("reward.kind", cfg.get("kind", "elapsed"), REWARD_KINDS),
             base=_choice("reward.base", cfg.get("base", "elapsed"), ("elapsed", "task_duration")),

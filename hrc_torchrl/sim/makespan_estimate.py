@@ -101,8 +101,12 @@ class MakespanPotential:
         bc, bo = busy[:, COBOT], busy[:, OPERATOR]
         fc = torch.where(bc >= 0, start[:, COBOT].double() + self.cob[bc.clamp(min=0)], t)
         fo = torch.where(bo >= 0, torch.maximum(start[:, OPERATOR].double()
-                                                + self.mu[bo.clamp(min=0)], t), t)
+                                                + self._operator_mean(bo.clamp(min=0)), t), t)
         return fc, fo
+
+    def _operator_mean(self, task: torch.Tensor) -> torch.Tensor:
+        """The operator's expected duration ``[N]`` (minutes) of task index ``task [N]``."""
+        return self.mu[task]
 
     def __call__(self) -> torch.Tensor:
         env, state = self.env, self.env.state
@@ -194,15 +198,8 @@ class PerEnvMakespanPotential(MakespanPotential):
         best = torch.maximum(cob_load, op_load).argmin(-1, keepdim=True)
         return op_load.gather(1, best).squeeze(-1)
 
-    def free_times(self) -> tuple[torch.Tensor, torch.Tensor]:
-        state = self.env.state
-        t = state["clock"].double()
-        busy, start = state["busy"], state["busy_start"]
-        bc, bo = busy[:, COBOT], busy[:, OPERATOR]
-        fc = torch.where(bc >= 0, start[:, COBOT].double() + self.cob[bc.clamp(min=0)], t)
-        mu_bo = self.mu_n.gather(1, bo.clamp(min=0).unsqueeze(-1)).squeeze(-1)
-        fo = torch.where(bo >= 0, torch.maximum(start[:, OPERATOR].double() + mu_bo, t), t)
-        return fc, fo
+    def _operator_mean(self, task: torch.Tensor) -> torch.Tensor:
+        return self.mu_n.gather(1, task.unsqueeze(-1)).squeeze(-1)  # each env's own estimate
 
     def _left_from(self, load_c, load_o) -> torch.Tensor:
         env, state = self.env, self.env.state
