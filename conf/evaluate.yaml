@@ -45,11 +45,14 @@ logger:
 # `rollout` (dispatch + a one-step Monte Carlo look-ahead, setup 1) is not in the default list:
 # 40-50 min per 1000 folders on 2 CPU cores; add it by name, e.g. "schedulers=[dispatch,rollout]".
 # Also registered, add them by name (docs/populations.md §4): dispatch_adaptive (dispatch on an
-# online estimate of this operator's pace), dispatch_rest_ahead (stress setup: dispatch with a rest
-# rule that anticipates the next folder's stress), e.g. "schedulers=[dispatch,dispatch_adaptive]".
+# online estimate of this operator's pace), dispatch_hedged (dispatch_adaptive ranking by the
+# expected makespan under the estimate's uncertainty), dispatch_rest_ahead (stress setup: dispatch
+# with a rest rule that anticipates the next folder's stress), e.g.
+# "schedulers=[dispatch,dispatch_adaptive,dispatch_hedged]".
 schedulers: [static, static_rest, static_saa, dispatch, dispatch_greedy, random, rl, clairvoyant]
-# Paired differences (this scheduler - ref, mean total time, bootstrap CI): one `vs_<ref>` entry in
-# results.json and one table column per ref that was run, e.g. paired_with=[static,dispatch].
+# Paired differences (this scheduler - ref, on the same folders, bootstrap CIs): one `vs_<ref>` entry
+# in results.json (mean, and under "p95" the difference of the 95th percentiles) and two table
+# columns per ref that was run (Δ mean, Δ p95), e.g. paired_with=[static,dispatch].
 paired_with: [static]
 
 bootstrap:

@@ -13,8 +13,13 @@ from hrc_torchrl.config import compose_config, problem_from_cfg
 from hrc_torchrl.evaluation.runner import make_eval_env, run_bound, run_scheduler, sample_folders
 from hrc_torchrl.problem.pace import PaceEstimate, PacePrior
 from hrc_torchrl.schedulers import registry
-from hrc_torchrl.schedulers.adaptive import AdaptiveDispatchScheduler, FolderClairvoyant
+from hrc_torchrl.schedulers.adaptive import (
+    AdaptiveDispatchScheduler,
+    FolderClairvoyant,
+    PaceOracleDispatchScheduler,
+)
 from hrc_torchrl.schedulers.bounds import Clairvoyant
+from hrc_torchrl.schedulers.dispatch import DispatchScheduler
 from hrc_torchrl.schedulers.solver import nominal_schedule
 
 
@@ -114,6 +119,50 @@ def test_adaptive_beats_dispatch_when_operators_differ(folder_assembly) -> None:
            for n in ("dispatch", "dispatch_adaptive")}
     diff = res["dispatch_adaptive"].total_time - res["dispatch"].total_time
     assert diff.mean() < -4 * diff.std() / math.sqrt(len(diff))  # a clear paired improvement
+
+
+def test_sample_with_levels_is_sample_plus_the_true_levels(folder_assembly) -> None:
+    problem, _ = _problem("shift")
+    model = problem.operator_model
+    gen = torch.Generator().manual_seed(5)
+    times, level = model.sample_with_levels((400, 10), gen)
+    same = sample_folders(problem, 400, 5)
+    assert torch.equal(times.nan_to_num(-1), same.nan_to_num(-1)) and level.shape == (400, 10)
+    op = torch.as_tensor(folder_assembly.operator_tasks)
+    z = (times[..., op].double().log() - model._mu - level.unsqueeze(-1)) / model.task_log_sd
+    assert abs(float(z.mean())) < 0.01 and float(z.std()) == pytest.approx(1.0, abs=0.01)
+    # the level is the operator's (shared by its folders) plus the day's plus learning
+    u = level - level.mean(0)
+    assert float(u.std()) == pytest.approx(math.hypot(model.sd_operator, model.sd_folder), rel=0.1)
+
+
+def test_pace_oracle_is_dispatch_on_the_true_level(folder_assembly) -> None:
+    problem, inputs = _problem("population")
+    times = sample_folders(problem, 64, 4)
+    prior = registry.pace_prior(inputs)
+    means = registry.dispatch_means(inputs)
+    level = torch.full((64, 1), 0.15, dtype=torch.float64)  # every operator 16 % slow
+    oracle = PaceOracleDispatchScheduler(prior, level, operator_means=means)
+    slow = prior.expected(level[:, 0], torch.zeros(64, dtype=torch.float64))[0]
+    told = DispatchScheduler(operator_means=slow.tolist(), name="told")
+    a = run_scheduler(problem, oracle, times, check_actions=True).total_time
+    b = run_scheduler(problem, told, times, check_actions=True).total_time
+    assert np.allclose(a, b, atol=1e-6)
+    untold = run_scheduler(problem, registry.build("dispatch", inputs)[0], times).total_time
+    assert not np.allclose(a, untold)  # the level changes decisions
+    with pytest.raises(ValueError, match=r"level is \(3, 1\), the env runs 64 episodes"):
+        run_scheduler(problem, PaceOracleDispatchScheduler(prior, level[:3]), times)
+
+
+def test_hedged_beats_adaptive_on_a_shift(folder_assembly) -> None:
+    """Ranking splits by the expected makespan under the pace estimate's uncertainty, rather
+    than by the makespan of the expected times, shortens shifts (docs/populations.md §7)."""
+    problem, inputs = _problem("shift")
+    times = sample_folders(problem, 300, 12)
+    res = {n: run_scheduler(problem, registry.build(n, inputs)[0], times, check_actions=True)
+           for n in ("dispatch_adaptive", "dispatch_hedged")}
+    diff = res["dispatch_hedged"].total_time - res["dispatch_adaptive"].total_time
+    assert diff.mean() < -3 * diff.std() / math.sqrt(len(diff))
 
 
 @pytest.mark.parametrize("scenario", ["population", "shift", "stress_fatigue"])
@@ -311,5 +360,26 @@ def test_population_recipe_builds_an_adaptive_env(folder_assembly) -> None:
     for scenario in ("population", "shift"):
         cfg = compose_config(["+experiment=population", f"scenario={scenario}"])
         env = make_env_from_cfg(cfg, num_envs=2, seed=0)
-        assert env.obs_mode == "adaptive" and env.shaping and env.pace is not None
+        assert env.obs_mode == "hedged" and env.shaping and env.pace is not None
         assert env.reset()["observation"].shape == (2, env.obs_dim)
+        assert cfg.network.prior == "makespan"  # the residual on dispatch_hedged
+
+
+def test_pace_headroom_benchmark_rows(folder_assembly) -> None:
+    import importlib.util
+    from pathlib import Path
+
+    path = Path(__file__).resolve().parents[1] / "benchmarks" / "pace_headroom.py"
+    spec = importlib.util.spec_from_file_location("pace_headroom", path)
+    bench = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(bench)
+    rows = {r["name"]: r for r in bench.headroom("population", 40, 7, resamples=100)}
+    assert list(rows) == ["dispatch", "dispatch_adaptive", "dispatch_hedged",
+                          "dispatch_pace_oracle", "dispatch_pace_oracle_hedged", "bound"]
+    assert "vs_dispatch" not in rows["dispatch"] and "closes" in rows["dispatch_pace_oracle"]
+    assert all(rows["bound"]["mean"] <= r["mean"] + 1e-6 for r in rows.values())
+    gap = rows["dispatch"]["mean"] - rows["bound"]["mean"]
+    oracle = rows["dispatch_pace_oracle"]
+    assert oracle["closes"] == pytest.approx(-oracle["vs_dispatch"]["mean"] / gap)
+    with pytest.raises(SystemExit, match="population operator model"):
+        bench.headroom("high_variance", 5, 7, resamples=10)

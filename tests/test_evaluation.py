@@ -82,6 +82,28 @@ def test_paired_difference_and_bootstrap() -> None:
         metrics.paired_difference([1.0, 2.0], [1.0])
 
 
+def test_paired_quantile_difference() -> None:
+    rng = np.random.default_rng(3)
+    base = rng.normal(6.0, 0.5, size=1000)
+    shifted = metrics.paired_quantile_difference(base + 0.2, base, resamples=500, seed=1)
+    assert shifted["diff"] == pytest.approx(0.2)  # a constant shift moves every tail by it
+    assert shifted["ci_low"] == pytest.approx(0.2) and shifted["ci_high"] == pytest.approx(0.2)
+    # only the slowest 10 % of folders get 1 min faster: the p95 drops, the median does not
+    slow = base >= np.percentile(base, 90)
+    x = np.where(slow, base - 1.0, base)
+    d = metrics.paired_quantile_difference(x, base, resamples=2000, seed=1)
+    assert d["diff"] == pytest.approx(np.percentile(x, 95) - np.percentile(base, 95))
+    assert d["ci_high"] < 0 and d["ci_low"] <= d["diff"] <= d["ci_high"]
+    assert metrics.paired_quantile_difference(x, base, q=50, resamples=2000, seed=1)["ci_high"] <= 0
+    assert d == metrics.paired_quantile_difference(x, base, resamples=2000, seed=1)  # seeded
+    same = metrics.paired_quantile_difference(base, base, resamples=200)
+    assert same["diff"] == same["ci_low"] == same["ci_high"] == 0.0
+    with pytest.raises(ValueError, match="same folders"):
+        metrics.paired_quantile_difference([1.0, 2.0], [1.0])
+    with pytest.raises(ValueError, match="percentile"):
+        metrics.paired_quantile_difference([1.0], [1.0], q=101)
+
+
 def test_clairvoyant_gap_and_profile() -> None:
     g = metrics.clairvoyant_gap([6.0, 7.0], [5.0, 7.0])
     assert g["mean"] == pytest.approx(0.5) and g["pct"] == pytest.approx(10.0)
@@ -225,6 +247,11 @@ def test_evaluate_cli_end_to_end(tmp_path: Path) -> None:
     assert d["ci_low"] <= d["mean"] <= d["ci_high"] and "vs_dispatch" not in st["dispatch"]
     assert st["dispatch_greedy"]["rule"] == "greedy" and st["dispatch"]["rule"] == "replan"
     assert "Δ vs static [95% CI] | Δ vs dispatch [95% CI]" in proc.stdout
+    tail = d["p95"]  # the tails compared on the same folders, in results.json and the table
+    assert tail["diff"] == pytest.approx(np.percentile(by["random"], 95)
+                                         - np.percentile(by["dispatch"], 95), abs=1e-5)
+    assert tail["ci_low"] <= tail["diff"] <= tail["ci_high"]
+    assert "Δ p95 vs static [95% CI] | Δ p95 vs dispatch [95% CI]" in proc.stdout
     assert OmegaConf.load(tmp_path / "config.yaml").episodes == 60
     with open(tmp_path / "boxplot_total_time.png", "rb") as f:
         assert f.read(8) == b"\x89PNG\r\n\x1a\n"

@@ -128,3 +128,66 @@ def test_planning_observation_width_and_estimate_from_the_true_expectation():
     # bimodal task 14: the expectation is 0.1 min above the nominal mean, and the estimate uses it
     k = env.assembly.index_of(14)
     assert float(env.estimate.mu[k]) == pytest.approx(0.980 + 0.1, abs=0.01)
+
+
+# ---- the hedged estimate (PerEnvMakespanPotential with the predictive uncertainty) -----------
+def test_expected_max_is_the_normal_closed_form():
+    from hrc_torchrl.sim.makespan_estimate import expected_max
+
+    g = torch.Generator().manual_seed(0)
+    x = 5.0 + 0.3 * torch.randn(400_000, generator=g, dtype=torch.float64)
+    for c in (4.5, 5.0, 5.2, 6.5):
+        mc = float(torch.clamp(x, min=c).mean())
+        exact = float(expected_max(torch.tensor(c, dtype=torch.float64),
+                                   torch.tensor(5.0, dtype=torch.float64),
+                                   torch.tensor(0.09, dtype=torch.float64)))
+        assert exact == pytest.approx(mc, abs=2e-3) and exact >= max(c, 5.0)
+    zero = expected_max(torch.tensor([4.0, 6.0], dtype=torch.float64),
+                        torch.tensor([5.0, 5.0], dtype=torch.float64), torch.zeros(2))
+    assert zero.tolist() == [5.0, 6.0]  # no variance: the plain max
+
+
+def _pace_env(obs_mode: str, num_envs: int = 64):
+    env = make_env("shift", num_envs=num_envs, seed=2, obs_mode=obs_mode)
+    td = env.reset()
+    g = torch.Generator().manual_seed(1)
+    for _ in range(37):  # into a folder, with some of the operator's pace observed
+        mask = td["action_mask"]
+        a = torch.multinomial(mask.float(), 1, generator=g).squeeze(-1)
+        td = env.step(td.set("action", a))["next"]
+    return env, td
+
+
+def test_hedged_estimate_without_variance_is_the_certainty_equivalent_one():
+    env, td = _pace_env("adaptive")
+    est = env.estimate
+    mu = env.pace.expected()
+    est.set_means(mu)
+    ce = (est(), est.candidate_left(env.state["agent"]), est.wait_left(env.state["agent"]))
+    est.set_means(mu, torch.zeros_like(mu), torch.zeros(env.num_envs, dtype=torch.float64))
+    hedged = (est(), est.candidate_left(env.state["agent"]), est.wait_left(env.state["agent"]))
+    for a, b in zip(ce, hedged, strict=True):
+        torch.testing.assert_close(a, b)
+    # with the real predictive uncertainty every estimate is at least the certainty-equivalent
+    est.set_means(*env.pace.predictive())
+    assert bool((est.candidate_left(env.state["agent"]) >= ce[1] - 1e-9).all())
+    assert bool((est() >= ce[0] - 1e-9).all()) and bool((est() > ce[0] + 1e-6).any())
+    with pytest.raises(ValueError, match="both or neither"):
+        est.set_means(mu, torch.zeros_like(mu))
+
+
+def test_hedged_observation_carries_the_hedged_regret():
+    """``obs_mode=hedged`` is the adaptive layout with the planning fields on the hedged
+    estimate; the two layouts agree everywhere else."""
+    a_env, a_td = _pace_env("adaptive", num_envs=16)
+    h_env, h_td = _pace_env("hedged", num_envs=16)
+    assert a_env.obs_layout == h_env.obs_layout
+    planning = [a_env.obs_layout[k] for k in ("candidate_regret", "minutes_left")]
+    keep = torch.ones(a_env.obs_dim, dtype=torch.bool)
+    for sl in planning:
+        keep[sl] = False
+    torch.testing.assert_close(a_td["observation"][:, keep], h_td["observation"][:, keep])
+    left = h_td["observation"][:, h_env.obs_layout["minutes_left"]].squeeze(-1)
+    torch.testing.assert_close(left, h_env.estimate().float())
+    assert bool((left >= a_td["observation"][:, a_env.obs_layout["minutes_left"]].squeeze(-1)
+                 - 1e-4).all())

@@ -80,7 +80,7 @@ def test_prior_is_minus_the_regret_plus_the_tie_break():
 
 def test_residual_needs_the_planning_observation():
     env = make_env("high_variance", num_envs=1, obs_mode="extended")
-    with pytest.raises(ConfigError, match=r"env.obs_mode in \['planning', 'adaptive'\]"):
+    with pytest.raises(ConfigError, match=r"env.obs_mode in \['planning', 'adaptive', 'hedged'\]"):
         make_qvalue_actor(env.obs_dim, env.action_spec_unbatched, RESIDUAL, env=env)
     with pytest.raises(ConfigError, match="network.prior"):
         make_qvalue_actor(env.obs_dim, env.action_spec_unbatched, {"prior": "heuristic"})
@@ -178,3 +178,32 @@ def test_residual_on_the_adaptive_observation_reads_this_operators_regret():
     torch.testing.assert_close(q, actor.module[0].module.tie_break[td["agent"]] - regret)
     TrainSettings.from_cfg(compose_config(["scenario=population", "env.obs_mode=adaptive",
                                            "network.prior=makespan"]))
+
+
+@pytest.mark.parametrize(("scenario", "obs_mode"), [
+    ("population", "adaptive"), ("population", "hedged"), ("shift", "adaptive"), ("shift", "hedged")])
+def test_untrained_residual_on_the_pace_layouts_is_the_adaptive_rule(scenario, obs_mode):
+    """On ``adaptive`` / ``hedged`` the zero-initialised residual's greedy action is that of
+    ``dispatch_adaptive`` / ``dispatch_hedged``. In one folder at every decision; in a shift the
+    env observes every completion at its time, while the rule, reading the state at its
+    decisions only, knows some of them (an operator finishing with nothing to start) only to an
+    interval, so the two pace estimates drift apart slightly and a few near-ties differ."""
+    from hrc_torchrl.schedulers.adaptive import AdaptiveDispatchScheduler
+
+    env = make_env(scenario, num_envs=64, seed=3, obs_mode=obs_mode)
+    torch.manual_seed(0)
+    actor = make_qvalue_actor(env.obs_dim, env.action_spec_unbatched, RESIDUAL, env=env)
+    rule = AdaptiveDispatchScheduler(env.pace.prior, hedge=obs_mode == "hedged",
+                                     operator_means=env.estimate.mu.tolist())
+    td = env.reset()
+    rule.reset(env)
+    decisions = differ = 0
+    while not bool(td["done"].all()):
+        live = ~td["done"].squeeze(-1)
+        want = rule.act(td)
+        with torch.no_grad():
+            differ += int((actor(td.clone())["action"] != want)[live].sum())
+        decisions += int(live.sum())
+        td = env.step(td.set("action", want))["next"]
+    assert decisions >= 64 * env.T * env.iterations // 2
+    assert differ == 0 if env.iterations == 1 else differ <= 1e-3 * decisions

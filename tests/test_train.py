@@ -537,7 +537,7 @@ def test_resumed_run_appends_under_its_files_header(tmp_path):
     ("train.eval_seed=0", "disjoint"),
     ("scenario=stress scenario.stress.eta=1.5", "eta"),
     ("scenario=stress scenario.stress.rate=0", "rate"),
-    ("network.prior=makespan", r"env.obs_mode in \['planning', 'adaptive'\]"),
+    ("network.prior=makespan", r"env.obs_mode in \['planning', 'adaptive', 'hedged'\]"),
     ("network.prior=learned", "network.prior"),
     ("network.dueling=maybe", "network.dueling"),
     ("env.obs_mode=planning network.prior=makespan network.tie_break=-1", "network.tie_break"),

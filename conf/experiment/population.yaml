@@ -1,12 +1,19 @@
 # @package _global_
 # Beyond the paper: the recipe for the operator-population scenarios (docs/populations.md §6):
 #   python -m hrc_torchrl.train +experiment=population scenario=population   (or scenario=shift)
-# - observation `adaptive`: the planning features on this operator's expected times (an online
-#   estimate of its pace from its completed tasks, carried across a shift's folders) plus the
-#   estimate itself; every episode is a new operator of the population (domain randomisation);
-# - potential-based reward shaping (reward.shaping=makespan; leaves the optimal policy unchanged).
+# - observation `hedged`: the planning features on this operator's expected times (an online
+#   estimate of its pace from its completed tasks, carried across a shift's folders), each
+#   candidate's expected makespan under that estimate's uncertainty, plus the estimate itself;
+#   every episode is a new operator of the population (domain randomisation);
+# - potential-based reward shaping (reward.shaping=makespan; leaves the optimal policy unchanged);
+# - the residual Q-network on the rule the planning features encode (network.prior=makespan): the
+#   untrained greedy policy is dispatch_hedged, and best.pt is the validated best network, so
+#   the recipe never ends below that rule on the validation folders. A plain MLP on the same
+#   observation trails dispatch (docs/populations.md §7): network.prior=none to try it.
 # The scenario's own budget is kept (6000 folders: about 2 min on a busy 2-core CPU).
 env:
-  obs_mode: adaptive
+  obs_mode: hedged
 reward:
   shaping: makespan
+network:
+  prior: makespan

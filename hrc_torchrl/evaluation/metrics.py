@@ -1,6 +1,7 @@
 """Statistics of docs/model.md §6 on per-folder results (numpy in, plain floats / lists out).
 
 - :func:`summary`: mean, sd, median, p90, p95, p99, max, CVaR90, box-plot outlier count;
+- :func:`paired_quantile_difference`: the difference of two tails (p95) on the same folders;
 - :func:`cvar`: mean of the worst ``1 - alpha`` share (exact, with a fractional boundary atom);
 - :func:`boxplot_outliers`: points beyond 1.5·IQR of the quartiles (matplotlib's fliers);
 - :func:`paired_difference`: scheduler minus baseline on the *same* folders, with a seeded
@@ -98,6 +99,33 @@ def paired_difference(x, baseline, *, resamples: int = 10_000, confidence: float
     return {"mean": float(d.mean()), "median": float(np.median(d)), "ci_low": lo, "ci_high": hi,
             "confidence": confidence, "better_share": float((d < -1e-6).mean()),
             "worse_share": float((d > 1e-6).mean())}
+
+
+def paired_quantile_difference(x, baseline, *, q: float = 95.0, resamples: int = 10_000,
+                               confidence: float = 0.95, seed: int = 0, chunk: int = 500
+                               ) -> dict[str, float]:
+    """The difference of the ``q``-th percentiles, ``P_q(x) - P_q(baseline)`` (negative = the
+    tail of ``x`` is shorter), with a paired percentile-bootstrap CI: every resample draws the
+    same folders for both (seeded, reproducible). Not a percentile of the per-folder
+    differences: the tails of the two are compared, each over the same folders."""
+    a, b = _as_1d(x), _as_1d(baseline, "baseline")
+    if a.shape != b.shape:
+        raise ValueError(f"paired_quantile_difference: {a.size} values vs {b.size} baseline "
+                         "values; the comparison needs the same folders")
+    if not 0.0 < confidence < 1.0:
+        raise ValueError(f"confidence: expected a level in (0, 1), got {confidence!r}")
+    if not 0.0 <= q <= 100.0:
+        raise ValueError(f"q: expected a percentile in [0, 100], got {q!r}")
+    rng = np.random.default_rng(seed)
+    diffs = np.empty(resamples, dtype=np.float64)
+    for lo in range(0, resamples, chunk):
+        n = min(chunk, resamples - lo)
+        idx = rng.integers(0, a.size, size=(n, a.size))
+        diffs[lo:lo + n] = np.percentile(a[idx], q, axis=1) - np.percentile(b[idx], q, axis=1)
+    tail = (1.0 - confidence) / 2.0 * 100.0
+    lo_q, hi_q = np.percentile(diffs, [tail, 100.0 - tail])
+    return {"q": float(q), "diff": float(np.percentile(a, q) - np.percentile(b, q)),
+            "ci_low": float(lo_q), "ci_high": float(hi_q), "confidence": confidence}
 
 
 def clairvoyant_gap(x, clairvoyant) -> dict[str, float]:

@@ -20,17 +20,19 @@ def scheduler_stats(res: EpisodeResults, all_results: Mapping[str, EpisodeResult
     """Statistics of one scheduler (docs/model.md §6); paired comparisons use the same folders.
 
     ``vs_<ref>`` for each ``ref`` of ``paired_with`` that was run (other than this scheduler):
-    the paired mean difference of total time, this scheduler minus ``ref``, with its bootstrap CI.
+    the paired mean difference of total time, this scheduler minus ``ref``, with its bootstrap CI,
+    and under ``"p95"`` the difference of the two 95th percentiles with its paired bootstrap CI.
     """
     out: dict = {"total_time": metrics.summary(res.total_time), "wall_s": res.wall_s}
     for ref in paired_with:
         base = all_results.get(ref)
         if base is not None and res.name != ref:
-            out[f"vs_{ref}"] = metrics.paired_difference(
-                res.total_time, base.total_time,
-                resamples=int(bootstrap.get("resamples", 10_000)),
-                confidence=float(bootstrap.get("confidence", 0.95)),
-                seed=int(bootstrap.get("seed", 0)))
+            boot = {"resamples": int(bootstrap.get("resamples", 10_000)),
+                    "confidence": float(bootstrap.get("confidence", 0.95)),
+                    "seed": int(bootstrap.get("seed", 0))}
+            out[f"vs_{ref}"] = metrics.paired_difference(res.total_time, base.total_time, **boot)
+            out[f"vs_{ref}"]["p95"] = metrics.paired_quantile_difference(
+                res.total_time, base.total_time, q=95.0, **boot)
     bound = all_results.get(BOUND)
     if bound is not None and res.name != BOUND:
         out["vs_clairvoyant"] = metrics.clairvoyant_gap(res.total_time, bound.total_time)
@@ -91,10 +93,11 @@ def _fmt(x, nd: int = 3) -> str:
 def markdown_table(stats: Mapping[str, Mapping], iterations: int,
                    paired_with: Sequence[str] = (BASELINE,)) -> str:
     """The summary table printed by the evaluate entry point (times in minutes): one
-    "Δ vs <ref> [95% CI]" column per ``paired_with`` reference that was run."""
+    "Δ vs <ref> [95% CI]" column (mean) per ``paired_with`` reference that was run, then one
+    "Δ p95 vs <ref> [95% CI]" column each (the difference of the 95th percentiles)."""
     refs = [r for r in paired_with if r in stats] or [BASELINE]
     cols = ["scheduler", "mean", "median", "p90", "p95", "p99", "max", "CVaR90", "outliers",
-            *(f"Δ vs {r} [95% CI]" for r in refs)]
+            *(f"Δ vs {r} [95% CI]" for r in refs), *(f"Δ p95 vs {r} [95% CI]" for r in refs)]
     has_bound = any("vs_clairvoyant" in s for s in stats.values())
     if has_bound:
         cols += ["gap to clairvoyant"]
@@ -108,6 +111,9 @@ def markdown_table(stats: Mapping[str, Mapping], iterations: int,
         for r in refs:
             d = s.get(f"vs_{r}")
             row.append(f"{d['mean']:+.3f} [{d['ci_low']:+.3f}, {d['ci_high']:+.3f}]" if d else "—")
+        for r in refs:
+            d = (s.get(f"vs_{r}") or {}).get("p95")
+            row.append(f"{d['diff']:+.3f} [{d['ci_low']:+.3f}, {d['ci_high']:+.3f}]" if d else "—")
         if has_bound:
             g = s.get("vs_clairvoyant")
             if g:

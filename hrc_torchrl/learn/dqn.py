@@ -38,8 +38,9 @@ from hrc_torchrl.sim.makespan_estimate import tie_break_rank
 ACTIVATIONS = {"relu": nn.ReLU, "tanh": nn.Tanh, "elu": nn.ELU}
 PRIORS = ("none", "makespan")
 # observation layouts that carry the rule's per-task regret (``candidate_regret``), which the
-# residual prior reads: ``planning`` (population means) and ``adaptive`` (this operator's pace)
-PRIOR_OBS_MODES = ("planning", "adaptive")
+# residual prior reads: ``planning`` (population means), ``adaptive`` (this operator's pace) and
+# ``hedged`` (its pace and the uncertainty of it)
+PRIOR_OBS_MODES = ("planning", "adaptive", "hedged")
 LOSS_FUNCTIONS = ("l2", "l1", "smooth_l1")
 LOSS_IMPLS = ("fused", "torchrl")
 

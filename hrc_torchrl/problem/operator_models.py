@@ -336,6 +336,21 @@ class PopulationTimeModel(OperatorTimeModel):
         return torch.log(f + (1.0 - f) * torch.exp(-self.rate * n.to(torch.float64)))
 
     def _sample_valid(self, shape, generator):
+        return self._draw(tuple(shape), generator)[0]
+
+    def sample_with_levels(self, shape: tuple[int, ...], generator: torch.Generator | None
+                           ) -> tuple[torch.Tensor, torch.Tensor]:
+        """:meth:`sample` (the same draws from the same generator state) together with each
+        folder's level ``u_e + v[e,i] + L(f_e + i)`` ``[E, I]`` float64 (log scale): what a
+        reference that knows this operator's pace, but not its task-level noise, is given."""
+        valid, level = self._draw(tuple(shape), generator)
+        out = torch.full((*shape, self.assembly.num_tasks), math.nan, dtype=torch.float64,
+                         device=self.device)
+        out[..., self.op_idx.to(self.device)] = valid
+        return out.to(torch.float32), level
+
+    def _draw(self, shape: tuple[int, ...], generator) -> tuple[torch.Tensor, torch.Tensor]:
+        """Operator-feasible durations ``[*shape, K]`` and folder levels ``[E, I]``."""
         if len(shape) > 2:
             raise ValueError(f"PopulationTimeModel samples shapes (), (episodes,) or (episodes, "
                              f"iterations), got {tuple(shape)}")
@@ -350,7 +365,7 @@ class PopulationTimeModel(OperatorTimeModel):
         level = u[:, None] + v + self.learning(n)  # [E, I]
         log_d = self._mu.to(dev) + level[..., None] + self.task_log_sd.to(dev) * z
         d = torch.exp(log_d).clamp(min=MIN_MINUTES, max=MAX_MINUTES)
-        return d.reshape(*shape, k)
+        return d.reshape(*shape, k), level
 
     def mean_learning_factor(self, iteration: int = 0) -> float:
         """``E[exp L(f + iteration)]`` over ``f ~ U[experience]``, in closed form."""

@@ -182,6 +182,17 @@ class PaceEstimate:
         """Expected operator durations ``[N, T]`` float64 (minutes; 0 where it cannot work)."""
         return self.prior.expected(*self.theta())
 
+    def predictive(self) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+        """What the hedged makespan estimate needs: the expected durations ``[N, T]``
+        (:meth:`expected`), each task's variance given the pace, ``mu^2 (exp(s^2) - 1)``
+        ``[N, T]`` (minutes^2; 0 where the operator cannot work), and the relative variance of
+        the pace shared by all its tasks, ``exp(var) - 1`` ``[N]`` (``var``: the posterior
+        variance of ``theta``)."""
+        mean, var = self.theta()
+        mu = self.prior.expected(mean, var)
+        task_var = mu ** 2 * torch.expm1(self.prior.log_var.nan_to_num(0.0))
+        return mu, task_var, torch.expm1(var)
+
     def interval_log_mean(self, task: torch.Tensor, low: torch.Tensor, high: torch.Tensor
                           ) -> torch.Tensor:
         """``E[log d | low < d <= high]`` ``[N]`` under the current predictive of task

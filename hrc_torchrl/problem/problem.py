@@ -14,7 +14,7 @@ from hrc_torchrl.errors import ConfigError, short_repr
 from hrc_torchrl.problem.assembly import Assembly
 from hrc_torchrl.problem.operator_models import OperatorTimeBank, OperatorTimeModel
 from hrc_torchrl.problem.pace import PacePrior
-from hrc_torchrl.problem.settings import OBS_MODES, RewardConfig, StressConfig
+from hrc_torchrl.problem.settings import ADAPTIVE_OBS_MODES, OBS_MODES, RewardConfig, StressConfig
 
 
 @dataclass(frozen=True)
@@ -71,9 +71,9 @@ class Problem:
         # resolved here so that a variant on a bank of folders (dataclasses.replace) keeps them
         if self.fatigue is None:
             object.__setattr__(self, "fatigue", float(getattr(self.operator_model, "fatigue", 0.0)))
-        if self.obs_mode == "adaptive" and self.pace_prior is None:
+        if self.obs_mode in ADAPTIVE_OBS_MODES and self.pace_prior is None:
             if isinstance(self.operator_model, OperatorTimeBank):
-                raise ConfigError("obs_mode=adaptive: the pace estimate's prior comes from the "
+                raise ConfigError(f"obs_mode={self.obs_mode}: the pace estimate's prior comes from the "
                                   "scenario's operator model; build the Problem with it first, "
                                   "then replace the model by the bank of folders")
             object.__setattr__(self, "pace_prior",
@@ -90,16 +90,17 @@ class Problem:
         ``stress`` 1, ``agent`` 2; extended: ``busy_elapsed`` 2, ``iteration_clock`` 1,
         ``iteration_index`` 1, ``at_boundary`` 1; planning: ``candidate_regret`` T,
         ``minutes_left`` 1; adaptive: the planning fields (computed on this operator's expected
-        times) and ``pace`` 2 (posterior mean and sd of the log pace), ``pace_count`` 1."""
+        times) and ``pace`` 2 (posterior mean and sd of the log pace), ``pace_count`` 1; hedged:
+        the adaptive fields, the planning ones on the hedged estimate."""
         asm = self.assembly
         tc, to = len(asm.cobot_tasks), len(asm.operator_tasks)
         widths = {"cobot_done": tc, "operator_done": to, "cobot_busy": tc + 1,
                   "operator_busy": to + 1, "cobot_times": tc, "stress": 1, "agent": 2}
-        if self.obs_mode in ("extended", "planning", "adaptive"):
+        if self.obs_mode in ("extended", "planning", *ADAPTIVE_OBS_MODES):
             widths.update(busy_elapsed=2, iteration_clock=1, iteration_index=1, at_boundary=1)
-        if self.obs_mode in ("planning", "adaptive"):
+        if self.obs_mode in ("planning", *ADAPTIVE_OBS_MODES):
             widths.update(candidate_regret=asm.num_tasks, minutes_left=1)
-        if self.obs_mode == "adaptive":
+        if self.obs_mode in ADAPTIVE_OBS_MODES:
             widths.update(pace=2, pace_count=1)
         layout, start = {}, 0
         for name, w in widths.items():

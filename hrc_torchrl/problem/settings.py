@@ -14,7 +14,10 @@ from hrc_torchrl.errors import ConfigError, check_minutes, check_number, short_r
 
 REWARD_KINDS = ("elapsed", "task_duration", "stress")
 SHAPING_KINDS = ("none", "makespan")
-OBS_MODES = ("paper", "extended", "planning", "adaptive")
+OBS_MODES = ("paper", "extended", "planning", "adaptive", "hedged")
+#: the layouts with the online pace estimate (``hedged``: its planning fields on the hedged
+#: makespan estimate, docs/populations.md §6)
+ADAPTIVE_OBS_MODES = ("adaptive", "hedged")
 # Upper bounds that keep every float32 quantity of the simulator finite (see assembly.MAX_MINUTES).
 MAX_STRESS_RATE = 1e3  # per minute; Λ saturates at 1 within a millisecond of work at this rate
 MAX_CONSECUTIVE_RESTS = 10_000

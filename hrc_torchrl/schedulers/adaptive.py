@@ -1,7 +1,8 @@
 """Adaptive dispatching (docs/populations.md §4): ``dispatch`` re-planning on an online estimate
 of *this* operator's pace (``dispatch_adaptive``), ``dispatch`` with a rest rule that
-anticipates the next folder's stress (``dispatch_rest_ahead``), and the per-folder clairvoyant
-bound summed over an episode of several folders (:class:`FolderClairvoyant`)."""
+anticipates the next folder's stress (``dispatch_rest_ahead``), the per-folder clairvoyant
+bound summed over an episode of several folders (:class:`FolderClairvoyant`), and a reference
+that is told the operator's true pace (:class:`PaceOracleDispatchScheduler`)."""
 
 from __future__ import annotations
 
@@ -78,17 +79,25 @@ class AdaptiveDispatchScheduler(DispatchScheduler):
     start times, the clock; never ``state["hidden"]``), carried across the folders of an
     episode. A completion whose time is only known to an interval enters as the predictive's
     mean log-duration on that interval. The rest rule is ``dispatch``'s (``rest_ahead``: the
-    anticipating one of :class:`RestAheadDispatchScheduler`)."""
+    anticipating one of :class:`RestAheadDispatchScheduler`).
+
+    ``hedge=True`` (``dispatch_hedged``): candidates are ranked by the *expected* makespan under
+    the estimate's predictive uncertainty (each remaining operator task's task-level variance
+    and the pace's posterior variance) instead of the makespan of the expected times
+    (:class:`~hrc_torchrl.sim.makespan_estimate.PerEnvMakespanPotential`, hedged): a split that
+    lets the uncertain operator's end approach the cobot's is charged for the chance that it
+    overruns. The ``obs_mode="hedged"`` planning fields are this estimate."""
 
     adapt = True
 
-    def __init__(self, prior: PacePrior, *, rest_ahead: bool = False,
+    def __init__(self, prior: PacePrior, *, rest_ahead: bool = False, hedge: bool = False,
                  operator_means: Sequence[float] | None = None, name: str = "dispatch_adaptive",
                  max_enum_common: int = 12):
         super().__init__("replan", rest_at_threshold=not rest_ahead, max_enum_common=max_enum_common,
                          operator_means=operator_means, name=name)
         self.prior = prior
         self.rest_ahead = rest_ahead
+        self.hedge = bool(hedge)
 
     def reset(self, env) -> None:
         super().reset(env)
@@ -109,7 +118,8 @@ class AdaptiveDispatchScheduler(DispatchScheduler):
     def act(self, td: TensorDictBase) -> torch.Tensor:
         if self.adapt:
             self._observe()
-            self.estimate.set_means(self.pace.expected())
+            self.estimate.set_means(*(self.pace.predictive() if self.hedge
+                                      else (self.pace.expected(),)))
         action = super().act(td)
         if self.rest_ahead:
             action = torch.where(self._rest_ahead(td), torch.zeros_like(action), action)
@@ -137,6 +147,43 @@ class AdaptiveDispatchScheduler(DispatchScheduler):
         gain = self._stress_gain()
         cross = torch.where(gain < thr, stress + gain >= thr, stress >= thr)
         return env.at_boundary & td["action_mask"][:, 0] & cross
+
+
+class PaceOracleDispatchScheduler(AdaptiveDispatchScheduler):
+    """A reference, not an online scheduler: ``dispatch`` re-planning on the expected times of
+    the operator's *true* pace, the level ``u + v + L`` of each folder (``level [E, I]``, log
+    scale, from :meth:`~hrc_torchrl.problem.operator_models.PopulationTimeModel.sample_with_levels`;
+    env row ``e`` works the folders of level row ``e``). It knows who it works with (operator,
+    day, learning) but not the task-level noise, so its margin over ``dispatch`` is what any
+    estimate of the operator's pace can win at most under the certainty-equivalent rule
+    (``hedge=True``: under the hedged one, with the task-level variance only)
+    (``benchmarks/pace_headroom.py``). Not in the registry: it reads what a controller cannot."""
+
+    def __init__(self, prior: PacePrior, level: torch.Tensor, *, hedge: bool = False,
+                 operator_means: Sequence[float] | None = None, name: str = "dispatch_pace_oracle"):
+        super().__init__(prior, hedge=hedge, operator_means=operator_means, name=name)
+        if level.dim() != 2:
+            raise ValueError(f"{name}: level must be [episodes, iterations], got "
+                             f"{tuple(level.shape)}")
+        self.level = level.to(torch.float64)
+
+    def reset(self, env) -> None:
+        if tuple(self.level.shape) != (env.num_envs, env.iterations):
+            raise ValueError(f"{self.name}: level is {tuple(self.level.shape)}, the env runs "
+                             f"{env.num_envs} episodes of {env.iterations} folders")
+        super().reset(env)
+        self.level = self.level.to(env.device)
+
+    def act(self, td: TensorDictBase) -> torch.Tensor:
+        it = self.env.state["iter_index"].clamp(max=self.env.iterations - 1)
+        level = self.level.gather(1, it.unsqueeze(-1)).squeeze(-1)  # [N] this folder's level
+        mu = self.prior.expected(level, torch.zeros_like(level))
+        if self.hedge:  # the task-level noise only: the pace is known
+            task_var = mu ** 2 * torch.expm1(self.prior.log_var.nan_to_num(0.0))
+            self.estimate.set_means(mu, task_var, torch.zeros_like(level))
+        else:
+            self.estimate.set_means(mu)
+        return DispatchScheduler.act(self, td)
 
 
 class FolderClairvoyant(Clairvoyant):

@@ -160,6 +160,15 @@ def _dispatch_adaptive(inputs: BuildInputs) -> Built:
                    "prior": {"sd_operator": prior.sd_operator, "sd_folder": prior.sd_folder}}
 
 
+def _dispatch_hedged(inputs: BuildInputs) -> Built:
+    prior = pace_prior(inputs)
+    sched = AdaptiveDispatchScheduler(prior, hedge=True, operator_means=dispatch_means(inputs),
+                                      name="dispatch_hedged")
+    return sched, {"rule": "replan", "expected_times": "online pace estimate",
+                   "estimate": "expected makespan under the predictive uncertainty",
+                   "prior": {"sd_operator": prior.sd_operator, "sd_folder": prior.sd_folder}}
+
+
 def _dispatch_rest_ahead(inputs: BuildInputs) -> Built:
     sched = RestAheadDispatchScheduler(pace_prior(inputs), operator_means=dispatch_means(inputs))
     return sched, {"rule": "replan", "rest": "anticipating",
@@ -203,6 +212,7 @@ _SPECS = (
     SchedulerSpec("dispatch", _dispatch(False), _always, settings=("dispatch",)),
     SchedulerSpec("dispatch_greedy", _dispatch(True), _always, settings=("dispatch",)),
     SchedulerSpec("dispatch_adaptive", _dispatch_adaptive, _always, settings=("dispatch",)),
+    SchedulerSpec("dispatch_hedged", _dispatch_hedged, _always, settings=("dispatch",)),
     SchedulerSpec("dispatch_rest_ahead", _dispatch_rest_ahead,
                   _needs_rest_named("dispatch_rest_ahead"), settings=("dispatch",)),
     SchedulerSpec("rollout", _rollout,

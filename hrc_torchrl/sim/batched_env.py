@@ -20,6 +20,7 @@ from hrc_torchrl.errors import ConfigError
 from hrc_torchrl.problem.assembly import AGENT_NAMES, COBOT, OPERATOR
 from hrc_torchrl.problem.pace import PaceEstimate
 from hrc_torchrl.problem.problem import Problem
+from hrc_torchrl.problem.settings import ADAPTIVE_OBS_MODES
 from hrc_torchrl.sim import rules
 from hrc_torchrl.sim.makespan_estimate import MakespanPotential, PerEnvMakespanPotential
 
@@ -92,7 +93,9 @@ class HRCSchedulingEnv(EnvBase):
     every operator completion with the clock minus the task's start, carried across the folders
     of an episode), and appends ``pace`` (2: posterior mean and sd of the log pace of the
     current folder; 0 = the population's average operator) and ``pace_count`` (1: completions
-    observed / To); the folder index is ``iteration_index``.
+    observed / To); the folder index is ``iteration_index``. ``obs_mode="hedged"``: the same
+    layout, its planning fields on the *hedged* estimate (the expected makespan under the pace
+    estimate's predictive uncertainty, :class:`~hrc_torchrl.sim.makespan_estimate.PerEnvMakespanPotential`).
     The operator's sampled durations are not part of the observation. Note that with stress
     enabled Λ jumps by λΔ when an operator task is assigned (docs/model.md §4, eq. 1), so Δ can be read
     off the stress field, and ``reward=task_duration`` reveals Δ in the reward.
@@ -163,7 +166,7 @@ class HRCSchedulingEnv(EnvBase):
     mask               [N, T+1]     bool  the valid actions (as ``"action_mask"``)
     ================== ============ ===== ===================================================
 
-    With ``obs_mode="adaptive"``, ``state["pace"]``: the pace estimate's ``u_mean``, ``u_var``,
+    With ``obs_mode="adaptive"`` or ``"hedged"``, ``state["pace"]``: the pace estimate's ``u_mean``, ``u_var``,
     ``w``, ``wy`` ``[N]`` f64 and ``count``, ``folder`` ``[N]`` i64 (built from completions only).
     With ``problem.fatigue`` > 0 an operator task assigned at stress Λ takes its sampled
     duration × ``exp(fatigue Λ)`` (:func:`~hrc_torchrl.sim.rules.fatigued_duration`).
@@ -210,8 +213,9 @@ class HRCSchedulingEnv(EnvBase):
         self.shaping = self.reward_cfg.shaping == "makespan"
         self.fatigue = float(problem.fatigue or 0.0)  # durations x exp(fatigue * Λ) at assignment
         self.estimate = None  # certainty-equivalent makespan estimate, when something needs it
-        self.pace = None  # the online pace estimate (obs_mode="adaptive")
-        if self.obs_mode == "adaptive":
+        self.pace = None  # the online pace estimate (obs_mode="adaptive" / "hedged")
+        self.hedged = self.obs_mode == "hedged"  # the estimate under the pace's uncertainty
+        if self.obs_mode in ADAPTIVE_OBS_MODES:
             pace_state = {k: self.state["pace", k] for k in PaceEstimate.FIELDS}
             self.pace = PaceEstimate(problem.pace_prior, num_envs, device, state=pace_state)
             self.estimate = PerEnvMakespanPotential(self, self.pace.expected()[0].tolist())
@@ -310,7 +314,7 @@ class HRCSchedulingEnv(EnvBase):
             "iteration_stress": zeros(n_iter), "mask": zeros(self.A, dtype=b),
             "hidden": TensorDict(hidden, batch_size=[N], device=dev),
         }
-        if self.obs_mode == "adaptive":
+        if self.obs_mode in ADAPTIVE_OBS_MODES:
             state["pace"] = TensorDict(PaceEstimate.new_state(N, dev), batch_size=[N], device=dev)
         if self.log_schedule:
             cap = n_iter * (T + max(self.stress_cfg.max_consecutive_rests, 0)) + 1
@@ -487,7 +491,8 @@ class HRCSchedulingEnv(EnvBase):
         torch.cat([(rest_ok | self.terminated).unsqueeze(-1), avail_mask & live.unsqueeze(-1)],
                   dim=-1, out=self.mask)
         if self.pace is not None:  # this operator's expected times, from what it has done
-            self.estimate.set_means(self.pace.expected())
+            self.estimate.set_means(*(self.pace.predictive() if self.hedged
+                                      else (self.pace.expected(),)))
         if self.estimate is not None:
             self._left = self.estimate()  # [N] minutes left (float64), for shaping / observation
 
@@ -559,17 +564,17 @@ class HRCSchedulingEnv(EnvBase):
         busy_c = torch.index_select(self._busy_onehot[COBOT], 0, self.busy[:, COBOT] + 1)
         busy_o = torch.index_select(self._busy_onehot[OPERATOR], 0, self.busy[:, OPERATOR] + 1)
         parts = [done, busy_c, busy_o, torch.index_select(self._agent_rows, 0, self.agent)]
-        if self.obs_mode in ("extended", "planning", "adaptive"):
+        if self.obs_mode in ("extended", "planning", *ADAPTIVE_OBS_MODES):
             elapsed = torch.where(self.busy >= 0, self.clock.unsqueeze(-1) - self.busy_start,
                                   torch.zeros_like(self.busy_start))
             parts += [elapsed, (self.clock - self.iter_start).unsqueeze(-1),
                       (self.iter_index.to(f32) / self.iterations).unsqueeze(-1),
                       _as_f32(self.at_boundary).unsqueeze(-1)]
-        if self.obs_mode in ("planning", "adaptive"):
+        if self.obs_mode in ("planning", *ADAPTIVE_OBS_MODES):
             regret = self.estimate.candidate_left(self.agent) - self._left.unsqueeze(-1)
             regret = torch.where(self.mask[:, 1:], regret, torch.zeros_like(regret))
             parts += [regret.to(f32), self._left.to(f32).unsqueeze(-1)]
-        if self.obs_mode == "adaptive":
+        if self.pace is not None:
             mean, var = self.pace.theta()
             parts += [torch.stack([mean, var.sqrt(), self.pace.count.double() / self.To], -1)
                       .to(f32)]

@@ -16,7 +16,9 @@ an action is already its effect on the estimated makespan).
 :meth:`MakespanPotential.candidate_left` is the same estimate after each candidate assignment:
 the ``dispatch`` baseline's rule (take the least), and the ``obs_mode="planning"`` features;
 :meth:`MakespanPotential.wait_left` the estimate after a wait (docs/waiting.md).
-:class:`PerEnvMakespanPotential` is the same with the operator's expected times per env.
+:class:`PerEnvMakespanPotential` is the same with the operator's expected times per env and,
+*hedged*, the expected makespan under the operator's predictive uncertainty
+(:func:`expected_max`) instead of the makespan of the expected times.
 """
 
 from __future__ import annotations
@@ -158,40 +160,86 @@ class MakespanPotential:
         return end - state["clock"].double() + to_start * self.fresh_iteration
 
 
+def expected_max(c: torch.Tensor, mean: torch.Tensor, var: torch.Tensor) -> torch.Tensor:
+    """``E[max(c, X)]`` for ``X ~ N(mean, var)`` and a constant ``c`` (broadcast, float64;
+    ``var >= 0``): ``c + (mean - c) Phi(f) + sd phi(f)`` with ``f = (mean - c) / sd``. At
+    ``var = 0`` (``sd`` floored at 1e-12, so ``f`` is +-inf or 0) this is ``max(c, mean)``; it is
+    never below it (Jensen)."""
+    sd = var.sqrt().clamp(min=1e-12)
+    gap = mean - c
+    f = gap / sd
+    return c + gap * torch.special.ndtr(f) + sd * torch.exp(-0.5 * f * f) * _INV_SQRT_2PI
+
+
+_INV_SQRT_2PI = 0.3989422804014327
+
+
 class PerEnvMakespanPotential(MakespanPotential):
     """:class:`MakespanPotential` with the operator's expected times per env, ``mu [N, T]``
     (minutes, 0 where the operator cannot work), set by :meth:`set_means` whenever they change
     (an online estimate of this operator's pace: ``obs_mode="adaptive"``, ``dispatch_adaptive``).
     ``operator_means [T]`` are the initial values of every env (and :attr:`mu`, used for
-    tie-breaks); the cobot's times are the env's."""
+    tie-breaks); the cobot's times are the env's.
+
+    **Hedged** (``set_means`` given ``task_var`` and ``shared``): the estimate of a split is the
+    *expected* end ``E[max(C, O)]`` instead of ``max(C, E[O])``, with the cobot's end ``C``
+    exact and the operator's end ``O`` normal, of mean its committed end plus its share and of
+    variance ``sum_k task_var_k`` over the unstarted operator tasks of the split (independent
+    task-level noise) plus ``shared * (O - now)^2`` (the pace, shared by all its tasks, known to
+    a relative variance ``shared``). A split that loads the uncertain operator up to the cobot's
+    end is then charged for the chance that it overruns, which the certainty-equivalent estimate
+    ignores; the best split is still chosen by enumeration. The task in progress adds no
+    variance (its end is ``max(start + mu, now)`` as before)."""
 
     def __init__(self, env, operator_means: Sequence[float], max_common: int = 12):
         super().__init__(env, operator_means, max_common=max_common)
         self._op_excl = (env.feasible[OPERATOR] & ~env.feasible[COBOT]).double()  # [T]
         self.set_means(self.mu.expand(env.num_envs, -1))
 
-    def set_means(self, mu: torch.Tensor) -> None:
-        """Per-env operator expected times ``mu [N, T]`` (minutes)."""
+    def set_means(self, mu: torch.Tensor, task_var: torch.Tensor | None = None,
+                  shared: torch.Tensor | None = None) -> None:
+        """Per-env operator expected times ``mu [N, T]`` (minutes); hedged (see the class
+        docstring) with ``task_var [N, T]`` (minutes^2, each task's variance given the pace) and
+        ``shared [N]`` (the pace's relative variance), certainty-equivalent without them."""
+        if (task_var is None) != (shared is None):
+            raise ValueError("set_means: task_var and shared go together (both or neither)")
         self.mu_n = mu.to(torch.float64)
         self.excl_o_n = self._op_excl * self.mu_n  # [N, T]
         self.mu_common = self.mu_n[:, self.common_idx]  # [N, k]
         n = self.mu_n.shape[0]
+        self.hedged = task_var is not None
+        if self.hedged:
+            self.var_n = task_var.to(torch.float64)  # [N, T]
+            self.excl_var_n = self._op_excl * self.var_n
+            self.var_common = self.var_n[:, self.common_idx]  # [N, k]
+            self.shared = shared.to(torch.float64)  # [N]
         every = torch.ones(n, self.common_idx.numel(), dtype=torch.float64, device=mu.device)
+        hedge = (self.excl_var_n.sum(-1), self.var_common,
+                 torch.zeros(n, dtype=torch.float64, device=mu.device), self.shared
+                 ) if self.hedged else ()
         self.fresh_n = self._split(self.excl_c.sum().expand(n), self.excl_o_n.sum(-1), every,
-                                   self.mu_common)  # [N] minutes of a fresh iteration
+                                   self.mu_common, *hedge)  # [N] minutes of a fresh iteration
 
-    def _split(self, load_c, load_o, common_left, mu_common) -> torch.Tensor:
+    def _split(self, load_c, load_o, common_left, mu_common, var_o=None, var_common=None,
+               now=None, shared=None) -> torch.Tensor:
         """:meth:`MakespanPotential._best_split` with the operator's times ``mu_common``
-        broadcast against ``common_left [*B, k]``."""
+        broadcast against ``common_left [*B, k]``; hedged where ``var_o`` (the variance of the
+        operator's committed work, ``[*B]``), ``var_common`` (its common tasks', like
+        ``mu_common``), ``now`` and ``shared`` (``[*B]``) are given."""
         c_w = common_left * self.cob[self.common_idx]
         o_w = common_left * mu_common
         cob_sum = c_w.sum(-1, keepdim=True) - c_w @ self.bits.T
         op_sum = o_w @ self.bits.T
-        return torch.maximum(load_c.unsqueeze(-1) + cob_sum,
-                             load_o.unsqueeze(-1) + op_sum).min(-1).values
+        end_c, end_o = load_c.unsqueeze(-1) + cob_sum, load_o.unsqueeze(-1) + op_sum
+        if var_o is None:
+            return torch.maximum(end_c, end_o).min(-1).values
+        var = var_o.unsqueeze(-1) + (common_left * var_common) @ self.bits.T \
+            + shared.unsqueeze(-1) * (end_o - now.unsqueeze(-1)).clamp(min=0.0) ** 2
+        return expected_max(end_c, end_o, var).min(-1).values
 
     def operator_share(self) -> torch.Tensor:
-        """The operator's load ``[N]`` (minutes) in the best split of a fresh iteration."""
+        """The operator's load ``[N]`` (minutes) in the best split of a fresh iteration
+        (certainty-equivalent)."""
         c = self.cob[self.common_idx]
         cob_load = self.excl_c.sum() + c.sum() - c @ self.bits.T  # [2^k]
         op_load = self.excl_o_n.sum(-1, keepdim=True) + self.mu_common @ self.bits.T  # [N, 2^k]
@@ -204,10 +252,13 @@ class PerEnvMakespanPotential(MakespanPotential):
     def _left_from(self, load_c, load_o) -> torch.Tensor:
         env, state = self.env, self.env.state
         rem = (~state["done"] & ~state["in_progress"]).double()
+        now = state["clock"].double()
+        hedge = ((rem * self.excl_var_n).sum(-1), self.var_common, now,
+                 self.shared) if self.hedged else ()
         end = self._split(load_c + rem @ self.excl_c, load_o + (rem * self.excl_o_n).sum(-1),
-                          rem[:, self.common_idx], self.mu_common)
+                          rem[:, self.common_idx], self.mu_common, *hedge)
         to_start = (env.iterations - 1 - state["iter_index"]).double()
-        return end - state["clock"].double() + to_start * self.fresh_n
+        return end - now + to_start * self.fresh_n
 
     def __call__(self) -> torch.Tensor:
         fc, fo = self.free_times()
@@ -231,6 +282,12 @@ class PerEnvMakespanPotential(MakespanPotential):
         commit_c = torch.where(is_cobot, t + self.cob - self.excl_c + lc, fc.view(N, 1) + lc)
         commit_o = torch.where(is_cobot, fo.view(N, 1) + lo, t + self.mu_n - self.excl_o_n + lo)
         rc = rem[:, self.common_idx].unsqueeze(1) * self._not_self  # [N, T, k]
-        end = self._split(commit_c, commit_o, rc, self.mu_common.unsqueeze(1))
+        hedge = ()
+        if self.hedged:  # the operator's committed variance after assigning j, [N, T]
+            vo = (rem * self.excl_var_n).sum(-1).view(N, 1)
+            commit_v = torch.where(is_cobot, vo.expand(N, env.T), vo + self.var_n - self.excl_var_n)
+            hedge = (commit_v, self.var_common.unsqueeze(1), t.expand(N, env.T),
+                     self.shared.view(N, 1).expand(N, env.T))
+        end = self._split(commit_c, commit_o, rc, self.mu_common.unsqueeze(1), *hedge)
         to_start = (env.iterations - 1 - state["iter_index"]).double().view(N, 1)
         return end - t + to_start * self.fresh_n.view(N, 1)

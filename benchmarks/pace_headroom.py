@@ -1,0 +1,109 @@
+"""How much of ``dispatch``'s gap to the clairvoyant bound is knowing the operator's pace?
+
+    python benchmarks/pace_headroom.py                              # population and shift, 1000 episodes
+    python benchmarks/pace_headroom.py --scenario shift --episodes 200
+
+On the evaluation's folders (the same ``eval_seed`` and sampler as ``python -m
+hrc_torchrl.evaluate``) it runs ``dispatch`` (the population's expected times),
+``dispatch_adaptive`` (an online estimate of this operator's pace), ``dispatch_hedged`` (the same,
+ranking by the expected makespan under the estimate's uncertainty) and ``dispatch_pace_oracle`` (told each folder's true level ``u + v + L``: operator, day and
+learning, but not the task-level noise), and the clairvoyant bound (the sum of per-folder optima
+for a shift). For each it prints the mean, the paired difference to ``dispatch`` (mean and p95,
+95 % bootstrap CIs) and the share of ``dispatch``'s gap to the bound it closes. The oracle's share
+is an upper limit for any scheduler that re-plans on expected times, however well it learns who
+it works with; what is left is the task-level noise and the certainty-equivalent plan (which
+``dispatch_hedged`` addresses in part; ``dispatch_pace_oracle_hedged`` is the oracle ranking by
+the expected makespan under the task-level noise alone).
+Scenarios with a population operator model only (``kind: population``).
+"""
+
+from __future__ import annotations
+
+import argparse
+import time
+
+import numpy as np
+import torch
+
+from hrc_torchrl.config import compose_config, problem_from_cfg
+from hrc_torchrl.evaluation.metrics import paired_difference, paired_quantile_difference
+from hrc_torchrl.evaluation.runner import run_bound, run_scheduler, sample_folders
+from hrc_torchrl.problem.operator_models import PopulationTimeModel, expected_durations
+from hrc_torchrl.problem.pace import PacePrior
+from hrc_torchrl.schedulers.adaptive import (
+    AdaptiveDispatchScheduler,
+    FolderClairvoyant,
+    PaceOracleDispatchScheduler,
+)
+from hrc_torchrl.schedulers.bounds import Clairvoyant
+from hrc_torchrl.schedulers.dispatch import DispatchScheduler
+
+
+def headroom(scenario: str, episodes: int, eval_seed: int, resamples: int) -> list[dict]:
+    """One row per scheduler: ``name``, ``mean``, ``vs_dispatch`` / ``p95_vs_dispatch``
+    (paired, with CIs), ``closes`` (share of ``dispatch``'s gap to the bound closed)."""
+    cfg = compose_config([f"scenario={scenario}"], config_name="evaluate")
+    problem = problem_from_cfg(cfg)
+    model = problem.operator_model
+    if not isinstance(model, PopulationTimeModel):
+        raise SystemExit(f"error: scenario={scenario} has a {type(model).__name__}; the pace "
+                         "oracle needs a population operator model (kind: population)")
+    gen = torch.Generator(device=model.device).manual_seed(eval_seed)
+    times, level = model.sample_with_levels((episodes, problem.iterations), gen)
+    assert torch.equal(times.cpu().nan_to_num(-1),
+                       sample_folders(problem, episodes, eval_seed).nan_to_num(-1))
+    d = cfg.scheduler.dispatch  # the evaluation's Monte Carlo settings of the expected times
+    means = expected_durations(model, samples=int(d["samples"]), seed=int(d["seed"]))
+    prior = PacePrior.from_model(model, problem.iterations, samples=int(d["samples"]),
+                                 seed=int(d["seed"]))
+    schedulers = [DispatchScheduler(operator_means=means, name="dispatch"),
+                  AdaptiveDispatchScheduler(prior, operator_means=means),
+                  AdaptiveDispatchScheduler(prior, hedge=True, operator_means=means,
+                                            name="dispatch_hedged"),
+                  PaceOracleDispatchScheduler(prior, level.cpu(), operator_means=means),
+                  PaceOracleDispatchScheduler(prior, level.cpu(), hedge=True, operator_means=means,
+                                              name="dispatch_pace_oracle_hedged")]
+    totals = {}
+    for s in schedulers:
+        t0 = time.perf_counter()
+        totals[s.name] = run_scheduler(problem, s, times).total_time
+        print(f"  {s.name}: {time.perf_counter() - t0:.1f} s", flush=True)
+    bound = FolderClairvoyant() if problem.iterations > 1 else Clairvoyant()
+    totals["bound"] = np.asarray(run_bound(problem, bound, times).total_time)
+    gap = totals["dispatch"].mean() - totals["bound"].mean()
+    rows = []
+    for name, x in totals.items():
+        row = {"name": name, "mean": float(x.mean()), "p95": float(np.percentile(x, 95))}
+        if name not in ("dispatch", "bound"):
+            row["vs_dispatch"] = paired_difference(x, totals["dispatch"], resamples=resamples)
+            row["p95_vs_dispatch"] = paired_quantile_difference(x, totals["dispatch"],
+                                                                resamples=resamples)
+            row["closes"] = float(-row["vs_dispatch"]["mean"] / gap)
+        rows.append(row)
+    return rows
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    ap.add_argument("--scenario", nargs="+", default=["population", "shift"])
+    ap.add_argument("--episodes", type=int, default=1000)
+    ap.add_argument("--eval-seed", type=int, default=10_000)
+    ap.add_argument("--resamples", type=int, default=4000)
+    ap.add_argument("--threads", type=int, default=1)
+    args = ap.parse_args()
+    torch.set_num_threads(args.threads)
+    print("| scenario | scheduler | mean | p95 | Δ mean vs dispatch [95% CI] "
+          "| Δ p95 vs dispatch [95% CI] | share of dispatch's gap closed |")
+    print("|---|---|---|---|---|---|---|")
+    for scenario in args.scenario:
+        for r in headroom(scenario, args.episodes, args.eval_seed, args.resamples):
+            d, q = r.get("vs_dispatch"), r.get("p95_vs_dispatch")
+            cells = [scenario, r["name"], f"{r['mean']:.3f}", f"{r['p95']:.3f}",
+                     f"{d['mean']:+.3f} [{d['ci_low']:+.3f}, {d['ci_high']:+.3f}]" if d else "—",
+                     f"{q['diff']:+.3f} [{q['ci_low']:+.3f}, {q['ci_high']:+.3f}]" if q else "—",
+                     f"{100 * r['closes']:.0f} %" if "closes" in r else "—"]
+            print("| " + " | ".join(cells) + " |", flush=True)
+
+
+if __name__ == "__main__":
+    main()
