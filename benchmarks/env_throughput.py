@@ -9,6 +9,7 @@ of training. One *env step* is one decision in one of the ``N`` parallel episode
     python benchmarks/env_throughput.py --threads 1 --scenario stress --steps 100
     python benchmarks/env_throughput.py --device cuda --num-envs 4096 16384 65536
     python benchmarks/env_throughput.py --threads 1 --num-envs 4096 --waiting   # with the wait action
+    python benchmarks/env_throughput.py --threads 1 --scenario shift --obs-mode hedged --num-envs 32
 """
 
 from __future__ import annotations
@@ -20,7 +21,9 @@ import time
 
 import torch
 
-from hrc_torchrl.config import SCENARIOS, make_env
+from hrc_torchrl.config import make_env
+from hrc_torchrl.problem.assembly import default_conf_dir
+from hrc_torchrl.problem.settings import OBS_MODES
 
 DEFAULT_NUM_ENVS = (1, 256, 4096, 16384)
 
@@ -31,11 +34,14 @@ def _sync(device: torch.device) -> None:
 
 
 def measure(scenario: str, num_envs: int, steps: int, warmup: int, device: str, seed: int,
-            reward: str | None = None, waiting: bool = False) -> dict[str, float]:
+            reward: str | None = None, waiting: bool = False, obs_mode: str = "paper"
+            ) -> dict[str, float]:
     """Time ``steps`` batched steps after ``warmup`` untimed ones; returns the rates.
-    ``waiting``: ``env.waiting=true`` (the random actions then include waits)."""
+    ``waiting``: ``env.waiting=true`` (the random actions then include waits); ``obs_mode``: the
+    observation layout (``planning``, ``adaptive``, ``hedged`` compute the makespan estimate)."""
     kw = {"waiting": True} if waiting else {}
-    env = make_env(scenario, num_envs=num_envs, seed=seed, device=device, reward=reward, **kw)
+    env = make_env(scenario, num_envs=num_envs, seed=seed, device=device, reward=reward,
+                   obs_mode=obs_mode, **kw)
     td = env.reset()
     for _ in range(warmup):
         td = env.rand_action(td)
@@ -53,7 +59,8 @@ def measure(scenario: str, num_envs: int, steps: int, warmup: int, device: str, 
 
 def main(argv: list[str] | None = None) -> None:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    p.add_argument("--scenario", default="high_variance", choices=SCENARIOS)
+    p.add_argument("--scenario", default="high_variance",
+                   choices=sorted(f.stem for f in (default_conf_dir() / "scenario").glob("*.yaml")))
     p.add_argument("--reward", default=None, help="reward group (default: the scenario's)")
     p.add_argument("--device", default="cpu", help="cpu | cuda | cuda:1 ...")
     p.add_argument("--threads", type=int, default=os.cpu_count() or 1,
@@ -64,6 +71,8 @@ def main(argv: list[str] | None = None) -> None:
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--waiting", action="store_true",
                    help="env.waiting=true: action 0 inside a folder waits (docs/waiting.md)")
+    p.add_argument("--obs-mode", default="paper", choices=OBS_MODES,
+                   help="env.obs_mode (docs/model.md §3)")
     args = p.parse_args(argv)
     if args.steps < 1 or args.warmup < 0 or args.threads < 1 or min(args.num_envs) < 1:
         p.error("--steps, --threads and --num-envs must be positive, --warmup non-negative")
@@ -74,7 +83,7 @@ def main(argv: list[str] | None = None) -> None:
     dev_name = (torch.cuda.get_device_name(torch.device(args.device))
                 if args.device.startswith("cuda") else platform.processor() or platform.machine())
     print(f"hrc_torchrl env throughput | scenario={args.scenario} reward={args.reward or 'default'}"
-          f" waiting={args.waiting} device={args.device} ({dev_name}) threads={torch.get_num_threads()}/"
+          f" waiting={args.waiting} obs_mode={args.obs_mode} device={args.device} ({dev_name}) threads={torch.get_num_threads()}/"
           f"{os.cpu_count()} cores | torch {torch.__version__}")
     print(f"rand_action + step_and_maybe_reset, {args.warmup} warm-up + {args.steps} timed "
           "batched steps per row")
@@ -83,7 +92,7 @@ def main(argv: list[str] | None = None) -> None:
     print("-" * len(header))
     for n in args.num_envs:
         r = measure(args.scenario, n, args.steps, args.warmup, args.device, args.seed,
-                    args.reward, args.waiting)
+                    args.reward, args.waiting, args.obs_mode)
         print(f"{n:>8} | {r['env_steps_per_s']:>13,.0f} | {r['batched_steps_per_s']:>15,.1f} | "
               f"{r['ms_per_batched_step']:>17.3f}", flush=True)
 

@@ -352,3 +352,22 @@ def test_an_event_that_cannot_be_journalled_is_undone(tmp_path, monkeypatch):
     monkeypatch.undo()
     svc.post(sid, {"type": "task_finished", "t": 0.878, "agent": "cobot", "task": 18})
     assert svc.get(sid).schedule[0]["end"] == pytest.approx(0.878)
+
+
+def test_pace_aware_policy_decides_as_the_batched_env():
+    """The recipe's residual on the ``hedged`` observation (its untrained greedy policy,
+    dispatch_hedged) runs live on the population scenarios as it does in the batched env: the
+    live env's pace estimate learns from the reported completions (without them it would stay
+    at the prior and decisions would differ)."""
+    env = make_env_from_cfg(compose_config(["scenario=population", "+experiment=population"]),
+                            num_envs=1, seed=0)
+    torch.manual_seed(0)
+    actor = make_qvalue_actor(env.obs_dim, env.action_spec_unbatched,
+                              {"num_cells": [16, 16], "prior": "makespan"}, env=env).eval()
+    svc = LiveService(_cfg("scenario=population"), scheduler="rl", policy=(actor, "hedged"))
+    _same_as_batched(svc, "rl", 12)
+    s = svc.create()
+    assert s.env.obs_mode == "hedged" and s.env.pace is not None
+    # a shift: what was learnt of the operator carries to its next folders, live as batched
+    svc = LiveService(_cfg("scenario=shift"), scheduler="rl", policy=(actor, "hedged"))
+    _same_as_batched(svc, "rl", 2)

@@ -312,6 +312,9 @@ class Session:
         s, cfg = self.env.state, self.env.stress_cfg
         start = s["busy_start"][0, a].clone()
         s["clock"][0] = t
+        one = torch.ones(1, dtype=torch.bool, device=self.env.device)
+        if self.env.pace is not None and a == OPERATOR:  # the pace estimate learns its duration
+            self.env._observe_operator(one)
         s["done_by"][0, a, k] = True
         s["done"][0, k] = True
         s["in_progress"][0, k] = False
@@ -322,7 +325,9 @@ class Session:
             s["stress"][0] = rules.stress_after_work(s["stress"][0], dur, cfg)
         self.schedule[self._open.pop(a)]["end"] = t
         if bool(s["done"][0].all()):
-            self.env._end_iteration(torch.ones(1, dtype=torch.bool))
+            self.env._end_iteration(one)
+            if self.env.pace is not None:
+                self.env.pace.end_folder(one)
 
     def _rest_started(self, desc: str, t: float, event) -> None:
         s, cfg = self.env.state, self.env.stress_cfg
