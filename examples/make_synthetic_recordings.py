@@ -18,11 +18,13 @@ ones their prior describes (docs/populations.md §7): ``--operators`` / ``--fold
 from __future__ import annotations
 
 import argparse
+import sys
 from pathlib import Path
 
 import torch
 import yaml
 
+from hrc_torchrl.errors import ConfigError
 from hrc_torchrl.problem.assembly import load_assembly
 from hrc_torchrl.problem.operator_models import make_operator_model
 from hrc_torchrl.problem.recordings import recordings_from_times, write_recordings
@@ -48,7 +50,7 @@ def _model_overrides(items: list[str]) -> dict:
     for item in items:
         key, sep, value = item.partition("=")
         if not sep or not key:
-            raise SystemExit(f"error: expected key=value for the population block, got {item!r}")
+            raise ConfigError(f"expected key=value for the population block, got {item!r}")
         out[key.strip()] = yaml.safe_load(value)
     return out
 
@@ -91,5 +93,12 @@ if __name__ == "__main__":
     args = ap.parse_intermixed_args()
     if args.out is not None and "=" in args.out:  # no file named: the first word is a key=value
         args.model, args.out = [args.out, *args.model], None
-    main(args.out, operators=args.operators, folders=args.folders, seed=args.seed,
-         model=_model_overrides(args.model) or None)
+    if args.operators < 1 or args.folders < 1:
+        raise SystemExit(f"error: --operators and --folders must be positive, got "
+                         f"{args.operators} and {args.folders}")
+    try:
+        main(args.out, operators=args.operators, folders=args.folders, seed=args.seed,
+             model=_model_overrides(args.model) or None)
+    except ConfigError as exc:  # a bad key or value of the population block: one line, exit 2
+        print(f"error: {exc}", file=sys.stderr)
+        raise SystemExit(2) from None

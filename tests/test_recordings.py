@@ -157,3 +157,9 @@ def test_synthetic_example_is_valid_and_regenerable(folder_assembly: Assembly,
     script = runpy.run_path(str(ROOT / "examples" / "make_synthetic_recordings.py"))
     out = script["main"](str(tmp_path / "again.csv"))
     assert out.read_bytes() == shipped.read_bytes()
+    # another population (to check schedulers on operators unlike their prior)
+    other = script["main"](str(tmp_path / "other.csv"), operators=4, folders=3, seed=5,
+                           model={"sd_operator": 0.3})
+    rec = load_recordings(other, folder_assembly)
+    assert rec.num_operators == 4 and {len(rec.folders(e)) for e in range(4)} == {3}
+    assert "defaults but sd_operator=0.3" in other.read_text().splitlines()[1]

@@ -24,10 +24,10 @@ def _planning_env(scenario: str, shaping: str, num_envs: int = 1, seed: int = 0)
                     overrides=[f"reward.shaping={shaping}"])
 
 
-def _decisions_unlike_dispatch(env, actor) -> tuple[int, int]:
-    """Step ``env`` with the dispatch rule to the end; (decisions, those where ``actor``'s greedy
-    action differs from the rule's)."""
-    rule = DispatchScheduler(operator_means=env.estimate.mu.tolist())
+def _decisions_unlike_dispatch(env, actor, rule=None) -> tuple[int, int]:
+    """Step ``env`` with ``rule`` (default: the dispatch rule) to the end; (decisions, those
+    where ``actor``'s greedy action differs from the rule's)."""
+    rule = rule or DispatchScheduler(operator_means=env.estimate.mu.tolist())
     td = env.reset()
     rule.reset(env)
     decisions = differ = 0
@@ -195,15 +195,6 @@ def test_untrained_residual_on_the_pace_layouts_is_the_adaptive_rule(scenario, o
     actor = make_qvalue_actor(env.obs_dim, env.action_spec_unbatched, RESIDUAL, env=env)
     rule = AdaptiveDispatchScheduler(env.pace.prior, hedge=obs_mode == "hedged",
                                      operator_means=env.estimate.mu.tolist())
-    td = env.reset()
-    rule.reset(env)
-    decisions = differ = 0
-    while not bool(td["done"].all()):
-        live = ~td["done"].squeeze(-1)
-        want = rule.act(td)
-        with torch.no_grad():
-            differ += int((actor(td.clone())["action"] != want)[live].sum())
-        decisions += int(live.sum())
-        td = env.step(td.set("action", want))["next"]
+    decisions, differ = _decisions_unlike_dispatch(env, actor, rule)
     assert decisions >= 64 * env.T * env.iterations // 2
     assert differ == 0 if env.iterations == 1 else differ <= 1e-3 * decisions

@@ -69,21 +69,28 @@ def summary(x, alpha: float = 0.9) -> dict[str, float]:
     return out
 
 
+def _percentile_bootstrap(size: int, statistic, *, resamples: int, confidence: float, seed: int,
+                          chunk: int) -> tuple[float, float]:
+    """Percentile CI of ``statistic(idx)`` over ``resamples`` draws of ``size`` folder indices
+    with replacement (``idx [n, size]`` -> ``[n]``, in chunks of ``chunk`` resamples)."""
+    if not 0.0 < confidence < 1.0:
+        raise ValueError(f"confidence: expected a level in (0, 1), got {confidence!r}")
+    rng = np.random.default_rng(seed)
+    values = np.empty(resamples, dtype=np.float64)
+    for lo in range(0, resamples, chunk):
+        n = min(chunk, resamples - lo)
+        values[lo:lo + n] = statistic(rng.integers(0, size, size=(n, size)))
+    tail = (1.0 - confidence) / 2.0 * 100.0
+    lo_q, hi_q = np.percentile(values, [tail, 100.0 - tail])
+    return float(lo_q), float(hi_q)
+
+
 def bootstrap_mean_ci(d, *, resamples: int = 10_000, confidence: float = 0.95, seed: int = 0,
                       chunk: int = 1000) -> tuple[float, float]:
     """Percentile bootstrap CI of the mean of ``d`` (seeded, reproducible)."""
     a = _as_1d(d, "d")
-    if not 0.0 < confidence < 1.0:
-        raise ValueError(f"confidence: expected a level in (0, 1), got {confidence!r}")
-    rng = np.random.default_rng(seed)
-    means = np.empty(resamples, dtype=np.float64)
-    for lo in range(0, resamples, chunk):
-        n = min(chunk, resamples - lo)
-        idx = rng.integers(0, a.size, size=(n, a.size))
-        means[lo:lo + n] = a[idx].mean(axis=1)
-    tail = (1.0 - confidence) / 2.0 * 100.0
-    lo_q, hi_q = np.percentile(means, [tail, 100.0 - tail])
-    return float(lo_q), float(hi_q)
+    return _percentile_bootstrap(a.size, lambda idx: a[idx].mean(axis=1), resamples=resamples,
+                                 confidence=confidence, seed=seed, chunk=chunk)
 
 
 def paired_difference(x, baseline, *, resamples: int = 10_000, confidence: float = 0.95,
@@ -112,18 +119,14 @@ def paired_quantile_difference(x, baseline, *, q: float = 95.0, resamples: int =
     if a.shape != b.shape:
         raise ValueError(f"paired_quantile_difference: {a.size} values vs {b.size} baseline "
                          "values; the comparison needs the same folders")
-    if not 0.0 < confidence < 1.0:
-        raise ValueError(f"confidence: expected a level in (0, 1), got {confidence!r}")
     if not 0.0 <= q <= 100.0:
         raise ValueError(f"q: expected a percentile in [0, 100], got {q!r}")
-    rng = np.random.default_rng(seed)
-    diffs = np.empty(resamples, dtype=np.float64)
-    for lo in range(0, resamples, chunk):
-        n = min(chunk, resamples - lo)
-        idx = rng.integers(0, a.size, size=(n, a.size))
-        diffs[lo:lo + n] = np.percentile(a[idx], q, axis=1) - np.percentile(b[idx], q, axis=1)
-    tail = (1.0 - confidence) / 2.0 * 100.0
-    lo_q, hi_q = np.percentile(diffs, [tail, 100.0 - tail])
+
+    def tails(idx):
+        return np.percentile(a[idx], q, axis=1) - np.percentile(b[idx], q, axis=1)
+
+    lo_q, hi_q = _percentile_bootstrap(a.size, tails, resamples=resamples, confidence=confidence,
+                                       seed=seed, chunk=chunk)
     return {"q": float(q), "diff": float(np.percentile(a, q) - np.percentile(b, q)),
             "ci_low": float(lo_q), "ci_high": float(hi_q), "confidence": confidence}
 
