@@ -76,6 +76,12 @@ class PacePrior:
         log_var[op] = s2
         return cls(base, log_var, su, sv, torch.zeros(iterations, dtype=torch.float64))
 
+    def task_variance(self, expected: torch.Tensor) -> torch.Tensor:
+        """Each task's variance given the pace, ``E_k^2 (exp(s_k^2) - 1)`` ``[N, T]``
+        (minutes^2), for expected durations ``expected [N, T]`` (0 where the operator cannot
+        work, and so the variance)."""
+        return expected ** 2 * torch.expm1(self.log_var.nan_to_num(0.0))
+
     def expected(self, mu: torch.Tensor, var: torch.Tensor) -> torch.Tensor:
         """Expected durations ``[N, T]`` float64 (minutes, 0 where the operator cannot work)
         under ``theta ~ N(mu [N], var [N])``."""
@@ -184,14 +190,13 @@ class PaceEstimate:
 
     def predictive(self) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
         """What the hedged makespan estimate needs: the expected durations ``[N, T]``
-        (:meth:`expected`), each task's variance given the pace, ``mu^2 (exp(s^2) - 1)``
-        ``[N, T]`` (minutes^2; 0 where the operator cannot work), and the relative variance of
+        (:meth:`expected`), each task's variance given the pace
+        (:meth:`PacePrior.task_variance`, ``[N, T]``), and the relative variance of
         the pace shared by all its tasks, ``exp(var) - 1`` ``[N]`` (``var``: the posterior
         variance of ``theta``)."""
         mean, var = self.theta()
         mu = self.prior.expected(mean, var)
-        task_var = mu ** 2 * torch.expm1(self.prior.log_var.nan_to_num(0.0))
-        return mu, task_var, torch.expm1(var)
+        return mu, self.prior.task_variance(mu), torch.expm1(var)
 
     def interval_log_mean(self, task: torch.Tensor, low: torch.Tensor, high: torch.Tensor
                           ) -> torch.Tensor:

@@ -179,8 +179,7 @@ class PaceOracleDispatchScheduler(AdaptiveDispatchScheduler):
         level = self.level.gather(1, it.unsqueeze(-1)).squeeze(-1)  # [N] this folder's level
         mu = self.prior.expected(level, torch.zeros_like(level))
         if self.hedge:  # the task-level noise only: the pace is known
-            task_var = mu ** 2 * torch.expm1(self.prior.log_var.nan_to_num(0.0))
-            self.estimate.set_means(mu, task_var, torch.zeros_like(level))
+            self.estimate.set_means(mu, self.prior.task_variance(mu), torch.zeros_like(level))
         else:
             self.estimate.set_means(mu)
         return DispatchScheduler.act(self, td)
