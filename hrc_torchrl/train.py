@@ -49,7 +49,7 @@ from hrc_torchrl.files import write_json, write_text
 from hrc_torchrl.learn import validator as validation
 from hrc_torchrl.learn.checkpoint import FORMAT, CheckpointError, check_compatible, load_policy
 from hrc_torchrl.learn.checkpointer import Checkpointer, open_resume, seed_everything
-from hrc_torchrl.learn.dqn import EpsilonSchedule
+from hrc_torchrl.learn.dqn import PRIOR_RULES, EpsilonSchedule
 from hrc_torchrl.learn.learner import Learner
 from hrc_torchrl.learn.settings import TrainSettings
 from hrc_torchrl.learn.state import RecentEpisodes, TrainState
@@ -321,7 +321,8 @@ def final_summary(cfg: DictConfig, s: TrainSettings, state: TrainState, run_dir:
     stats = validation.greedy_eval(actor, env, validation.folder_bank(env, n, s.eval_seed))
     return {"scenario": cfg.scenario.name, "assembly": env.assembly.identity, "seed": s.seed,
             "run_dir": str(run_dir), "checkpoint": str(path), "final_checkpoint": str(final_path),
-            "episodes_evaluated": n, "eval_seed": s.eval_seed,
+            "episodes_evaluated": n, "eval_seed": s.eval_seed, "obs_mode": env.obs_mode,
+            "network_prior": str(OmegaConf.select(cfg, "network.prior", default="none")),
             "frames": state.frames, "train_episodes": state.episodes,
             "updates": state.updates, "wall_s": round(state.wall_s, 2),
             "best_checkpoint_frames": state.best_frames,
@@ -339,6 +340,11 @@ def format_summary(summary: dict[str, Any]) -> str:
     which = (f"best greedy validation return, frame {summary['best_checkpoint_frames']}"
              + (", weight average" if summary["best_is_weight_average"] else "")
              if ckpt.name == "best.pt" else "the last policy")
+    if (ckpt.name == "best.pt" and summary["best_checkpoint_frames"] == 0
+            and summary.get("network_prior") == "makespan"):
+        rule = PRIOR_RULES.get(summary.get("obs_mode"), "its rule")
+        which += (f": the untrained residual, i.e. {rule}; no trained network beat it on the "
+                  "validation folders")
     return "\n".join([
         f"run directory: {run_dir}",
         f"trained:       {summary['train_episodes']} episodes, {summary['frames']} frames, "

@@ -198,3 +198,18 @@ def test_untrained_residual_on_the_pace_layouts_is_the_adaptive_rule(scenario, o
     decisions, differ = _decisions_unlike_dispatch(env, actor, rule)
     assert decisions >= 64 * env.T * env.iterations // 2
     assert differ == 0 if env.iterations == 1 else differ <= 1e-3 * decisions
+
+
+def test_summary_says_when_the_kept_policy_is_the_untrained_residual():
+    from hrc_torchrl.train import format_summary
+
+    base = {"run_dir": "/r", "checkpoint": "/r/checkpoints/best.pt", "best_is_weight_average": False,
+            "assembly": {"name": "folder", "num_tasks": 20, "hash": "x"}, "train_episodes": 1,
+            "frames": 1, "updates": 1, "wall_s": 1.0, "scenario": "shift", "episodes_evaluated": 1,
+            "eval_seed": 1, "eval_total_time_mean": 1.0, "eval_total_time_p95": 1.0}
+    text = format_summary({**base, "best_checkpoint_frames": 0, "network_prior": "makespan",
+                           "obs_mode": "hedged"})
+    assert "frame 0: the untrained residual, i.e. dispatch_hedged; no trained network" in text
+    for other in ({"best_checkpoint_frames": 5120, "network_prior": "makespan"},
+                  {"best_checkpoint_frames": 0, "network_prior": "none"}):
+        assert "untrained residual" not in format_summary({**base, "obs_mode": "hedged", **other})

@@ -41,6 +41,8 @@ PRIORS = ("none", "makespan")
 # residual prior reads: ``planning`` (population means), ``adaptive`` (this operator's pace) and
 # ``hedged`` (its pace and the uncertainty of it)
 PRIOR_OBS_MODES = ("planning", "adaptive", "hedged")
+#: the rule the untrained residual's greedy policy is, per layout
+PRIOR_RULES = {"planning": "dispatch", "adaptive": "dispatch_adaptive", "hedged": "dispatch_hedged"}
 LOSS_FUNCTIONS = ("l2", "l1", "smooth_l1")
 LOSS_IMPLS = ("fused", "torchrl")
 
