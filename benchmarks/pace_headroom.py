@@ -1,13 +1,14 @@
 """How much of ``dispatch``'s gap to the clairvoyant bound is knowing the operator's pace?
 
-    python benchmarks/pace_headroom.py                              # population and shift, 1000 episodes
+    python benchmarks/pace_headroom.py              # population and shift, 1000 episodes
     python benchmarks/pace_headroom.py --scenario shift --episodes 200
 
 On the evaluation's folders (the same ``eval_seed`` and sampler as ``python -m
 hrc_torchrl.evaluate``) it runs ``dispatch`` (the population's expected times),
 ``dispatch_adaptive`` (an online estimate of this operator's pace), ``dispatch_hedged`` (the same,
-ranking by the expected makespan under the estimate's uncertainty) and ``dispatch_pace_oracle`` (told each folder's true level ``u + v + L``: operator, day and
-learning, but not the task-level noise), and the clairvoyant bound (the sum of per-folder optima
+ranking by the expected makespan under the estimate's uncertainty) and ``dispatch_pace_oracle``
+(told each folder's true level ``u + v + L``: operator, day and learning, but not the task-level
+noise), and the clairvoyant bound (the sum of per-folder optima
 for a shift). For each it prints the mean, the paired difference to ``dispatch`` (mean and p95,
 95 % bootstrap CIs) and the share of ``dispatch``'s gap to the bound it closes. The oracle's share
 is an upper limit for any scheduler that re-plans on expected times, however well it learns who

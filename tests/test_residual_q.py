@@ -181,7 +181,8 @@ def test_residual_on_the_adaptive_observation_reads_this_operators_regret():
 
 
 @pytest.mark.parametrize(("scenario", "obs_mode"), [
-    ("population", "adaptive"), ("population", "hedged"), ("shift", "adaptive"), ("shift", "hedged")])
+    ("population", "adaptive"), ("population", "hedged"), ("shift", "adaptive"),
+    ("shift", "hedged")])
 def test_untrained_residual_on_the_pace_layouts_is_the_adaptive_rule(scenario, obs_mode):
     """On ``adaptive`` / ``hedged`` the zero-initialised residual's greedy action is that of
     ``dispatch_adaptive`` / ``dispatch_hedged``. In one folder at every decision; in a shift the
@@ -203,7 +204,8 @@ def test_untrained_residual_on_the_pace_layouts_is_the_adaptive_rule(scenario, o
 def test_summary_says_when_the_kept_policy_is_the_untrained_residual():
     from hrc_torchrl.train import format_summary
 
-    base = {"run_dir": "/r", "checkpoint": "/r/checkpoints/best.pt", "best_is_weight_average": False,
+    base = {"run_dir": "/r", "checkpoint": "/r/checkpoints/best.pt",
+            "best_is_weight_average": False,
             "assembly": {"name": "folder", "num_tasks": 20, "hash": "x"}, "train_episodes": 1,
             "frames": 1, "updates": 1, "wall_s": 1.0, "scenario": "shift", "episodes_evaluated": 1,
             "eval_seed": 1, "eval_total_time_mean": 1.0, "eval_total_time_p95": 1.0}

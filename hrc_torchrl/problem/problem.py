@@ -73,8 +73,8 @@ class Problem:
             object.__setattr__(self, "fatigue", float(getattr(self.operator_model, "fatigue", 0.0)))
         if self.obs_mode in ADAPTIVE_OBS_MODES and self.pace_prior is None:
             if isinstance(self.operator_model, OperatorTimeBank):
-                raise ConfigError(f"obs_mode={self.obs_mode}: the pace estimate's prior comes from the "
-                                  "scenario's operator model; build the Problem with it first, "
+                raise ConfigError(f"obs_mode={self.obs_mode}: the pace estimate's prior comes from "
+                                  "the scenario's operator model; build the Problem with it first, "
                                   "then replace the model by the bank of folders")
             object.__setattr__(self, "pace_prior",
                                PacePrior.from_model(self.operator_model, self.iterations))

@@ -95,7 +95,8 @@ class HRCSchedulingEnv(EnvBase):
     current folder; 0 = the population's average operator) and ``pace_count`` (1: completions
     observed / To); the folder index is ``iteration_index``. ``obs_mode="hedged"``: the same
     layout, its planning fields on the *hedged* estimate (the expected makespan under the pace
-    estimate's predictive uncertainty, :class:`~hrc_torchrl.sim.makespan_estimate.PerEnvMakespanPotential`).
+    estimate's predictive uncertainty,
+    :class:`~hrc_torchrl.sim.makespan_estimate.PerEnvMakespanPotential`).
     The operator's sampled durations are not part of the observation. Note that with stress
     enabled Λ jumps by λΔ when an operator task is assigned (docs/model.md §4, eq. 1), so Δ can be read
     off the stress field, and ``reward=task_duration`` reveals Δ in the reward.
@@ -166,8 +167,9 @@ class HRCSchedulingEnv(EnvBase):
     mask               [N, T+1]     bool  the valid actions (as ``"action_mask"``)
     ================== ============ ===== ===================================================
 
-    With ``obs_mode="adaptive"`` or ``"hedged"``, ``state["pace"]``: the pace estimate's ``u_mean``, ``u_var``,
-    ``w``, ``wy`` ``[N]`` f64 and ``count``, ``folder`` ``[N]`` i64 (built from completions only).
+    With ``obs_mode="adaptive"`` or ``"hedged"``, ``state["pace"]``: the pace estimate's
+    ``u_mean``, ``u_var``, ``w``, ``wy`` ``[N]`` f64 and ``count``, ``folder`` ``[N]`` i64
+    (built from completions only).
     With ``problem.fatigue`` > 0 an operator task assigned at stress Λ takes its sampled
     duration × ``exp(fatigue Λ)`` (:func:`~hrc_torchrl.sim.rules.fatigued_duration`).
 
