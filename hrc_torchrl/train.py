@@ -332,9 +332,23 @@ def final_summary(cfg: DictConfig, s: TrainSettings, state: TrainState, run_dir:
             if math.isfinite(state.best_return) else None, **stats}
 
 
-def format_summary(summary: dict[str, Any]) -> str:
+def problem_overrides(overrides: list[str]) -> list[str]:
+    """The command-line overrides that define the problem (the assembly, the scenario's keys,
+    an operator population from the ``population`` group), which the evaluation must be given
+    too: the other ones (learner, budget, logging) do not concern it. ``scenario=`` itself is
+    excluded (the summary names it)."""
+    keep = []
+    for o in overrides:
+        key = o.split("=", 1)[0].lstrip("+~")
+        if key == "assembly" or key.startswith(("scenario.", "population@")):
+            keep.append(o if " " not in o else f'"{o}"')
+    return keep
+
+
+def format_summary(summary: dict[str, Any], overrides: list[str] | None = None) -> str:
     """The few lines the CLI ends with: where the run is, which policy was evaluated, how it
-    did, and the command that compares it with the baselines."""
+    did, and the command that compares it with the baselines (with ``overrides``, the
+    problem-defining overrides of the run: :func:`problem_overrides`)."""
     run_dir, ckpt = Path(summary["run_dir"]), Path(summary["checkpoint"])
     asm = summary["assembly"]
     which = (f"best greedy validation return, frame {summary['best_checkpoint_frames']}"
@@ -357,7 +371,7 @@ def format_summary(summary: dict[str, Any]) -> str:
         f"{summary['eval_seed']}): total time mean {summary['eval_total_time_mean']:.3f} min, "
         f"p95 {summary['eval_total_time_p95']:.3f} min",
         f"vs the baselines: python -m hrc_torchrl.evaluate scenario={summary['scenario']} "
-        f"checkpoint={run_dir}"])
+        + "".join(f"{o} " for o in overrides or []) + f"checkpoint={run_dir}"])
 
 
 def _discard_stub(hydra_dir: Path) -> None:
@@ -392,7 +406,7 @@ def main(cfg: DictConfig) -> float:
         sys.exit(2)
     finally:
         _discard_stub(hydra_dir)
-    print(format_summary(summary))
+    print(format_summary(summary, problem_overrides(list(hydra_cfg.overrides.task))))
     return summary["eval_total_time_mean"]  # the objective of Hydra sweepers (Optuna)
 
 

@@ -215,3 +215,24 @@ def test_summary_says_when_the_kept_policy_is_the_untrained_residual():
     for other in ({"best_checkpoint_frames": 5120, "network_prior": "makespan"},
                   {"best_checkpoint_frames": 0, "network_prior": "none"}):
         assert "untrained residual" not in format_summary({**base, "obs_mode": "hedged", **other})
+
+
+def test_the_suggested_evaluation_carries_the_problem_overrides():
+    """A run on a fitted population (or another assembly) is compared with the baselines on
+    that problem: the printed evaluate command repeats those overrides, not the learner's."""
+    from hrc_torchrl.train import format_summary, problem_overrides
+
+    keep = problem_overrides(["scenario=shift", "population@scenario.operator_model=site",
+                              "+experiment=population", "train.episodes=60", "seed=3",
+                              "scenario.operator_model.sd_operator=0.2", "assembly=a.yaml",
+                              "logger=none"])
+    assert keep == ["population@scenario.operator_model=site",
+                    "scenario.operator_model.sd_operator=0.2", "assembly=a.yaml"]
+    base = {"run_dir": "/r", "checkpoint": "/r/checkpoints/final.pt",
+            "best_is_weight_average": False, "best_checkpoint_frames": None,
+            "assembly": {"name": "folder", "num_tasks": 20, "hash": "x"}, "train_episodes": 1,
+            "frames": 1, "updates": 1, "wall_s": 1.0, "scenario": "shift", "episodes_evaluated": 1,
+            "eval_seed": 1, "eval_total_time_mean": 1.0, "eval_total_time_p95": 1.0}
+    assert format_summary(base, keep).endswith(
+        "python -m hrc_torchrl.evaluate scenario=shift population@scenario.operator_model=site "
+        "scenario.operator_model.sd_operator=0.2 assembly=a.yaml checkpoint=/r")
