@@ -25,19 +25,16 @@ import time
 
 import numpy as np
 import torch
+from omegaconf import OmegaConf
 
 from hrc_torchrl.config import compose_config, problem_from_cfg
 from hrc_torchrl.evaluation.metrics import paired_difference, paired_quantile_difference
 from hrc_torchrl.evaluation.runner import run_bound, run_scheduler, sample_folders
-from hrc_torchrl.problem.operator_models import PopulationTimeModel, expected_durations
-from hrc_torchrl.problem.pace import PacePrior
-from hrc_torchrl.schedulers.adaptive import (
-    AdaptiveDispatchScheduler,
-    FolderClairvoyant,
-    PaceOracleDispatchScheduler,
-)
+from hrc_torchrl.problem.operator_models import PopulationTimeModel
+from hrc_torchrl.schedulers import registry
+from hrc_torchrl.schedulers.adaptive import FolderClairvoyant, PaceOracleDispatchScheduler
 from hrc_torchrl.schedulers.bounds import Clairvoyant
-from hrc_torchrl.schedulers.dispatch import DispatchScheduler
+from hrc_torchrl.schedulers.solver import nominal_schedule
 
 
 def headroom(scenario: str, episodes: int, eval_seed: int, resamples: int) -> list[dict]:
@@ -53,15 +50,14 @@ def headroom(scenario: str, episodes: int, eval_seed: int, resamples: int) -> li
     times, level = model.sample_with_levels((episodes, problem.iterations), gen)
     assert torch.equal(times.cpu().nan_to_num(-1),
                        sample_folders(problem, episodes, eval_seed).nan_to_num(-1))
-    d = cfg.scheduler.dispatch  # the evaluation's Monte Carlo settings of the expected times
-    means = expected_durations(model, samples=int(d["samples"]), seed=int(d["seed"]))
-    prior = PacePrior.from_model(model, problem.iterations, samples=int(d["samples"]),
-                                 seed=int(d["seed"]))
-    schedulers = [DispatchScheduler(operator_means=means, name="dispatch"),
-                  AdaptiveDispatchScheduler(prior, operator_means=means),
-                  AdaptiveDispatchScheduler(prior, hedge=True, operator_means=means,
-                                            name="dispatch_hedged"),
-                  PaceOracleDispatchScheduler(prior, level.cpu(), operator_means=means),
+    # the rules as the evaluation builds them (its scheduler settings), the oracles on the same
+    # prior and expected times
+    inputs = registry.BuildInputs(problem, nominal_schedule(problem.assembly),
+                                  registry.check_settings(OmegaConf.to_container(cfg.scheduler)))
+    prior, means = registry.pace_prior(inputs), registry.dispatch_means(inputs)
+    schedulers = [registry.build(name, inputs)[0]
+                  for name in ("dispatch", "dispatch_adaptive", "dispatch_hedged")]
+    schedulers += [PaceOracleDispatchScheduler(prior, level.cpu(), operator_means=means),
                   PaceOracleDispatchScheduler(prior, level.cpu(), hedge=True, operator_means=means,
                                               name="dispatch_pace_oracle_hedged")]
     totals = {}

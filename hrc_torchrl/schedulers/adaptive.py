@@ -118,8 +118,7 @@ class AdaptiveDispatchScheduler(DispatchScheduler):
     def act(self, td: TensorDictBase) -> torch.Tensor:
         if self.adapt:
             self._observe()
-            self.estimate.set_means(*(self.pace.predictive() if self.hedge
-                                      else (self.pace.expected(),)))
+            self.estimate.follow(self.pace, self.hedge)
         action = super().act(td)
         if self.rest_ahead:
             action = torch.where(self._rest_ahead(td), torch.zeros_like(action), action)

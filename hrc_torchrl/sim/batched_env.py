@@ -493,8 +493,7 @@ class HRCSchedulingEnv(EnvBase):
         torch.cat([(rest_ok | self.terminated).unsqueeze(-1), avail_mask & live.unsqueeze(-1)],
                   dim=-1, out=self.mask)
         if self.pace is not None:  # this operator's expected times, from what it has done
-            self.estimate.set_means(*(self.pace.predictive() if self.hedged
-                                      else (self.pace.expected(),)))
+            self.estimate.follow(self.pace, self.hedged)
         if self.estimate is not None:
             self._left = self.estimate()  # [N] minutes left (float64), for shaping / observation
 

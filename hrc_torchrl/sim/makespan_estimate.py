@@ -220,6 +220,11 @@ class PerEnvMakespanPotential(MakespanPotential):
         self.fresh_n = self._split(self.excl_c.sum().expand(n), self.excl_o_n.sum(-1), every,
                                    self.mu_common, *hedge)  # [N] minutes of a fresh iteration
 
+    def follow(self, pace, hedged: bool) -> None:
+        """:meth:`set_means` from a :class:`~hrc_torchrl.problem.pace.PaceEstimate` ``pace``:
+        its expected durations, and with ``hedged`` its predictive uncertainty too."""
+        self.set_means(*(pace.predictive() if hedged else (pace.expected(),)))
+
     def _split(self, load_c, load_o, common_left, mu_common, var_o=None, var_common=None,
                now=None, shared=None) -> torch.Tensor:
         """:meth:`MakespanPotential._best_split` with the operator's times ``mu_common``
