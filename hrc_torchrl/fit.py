@@ -11,10 +11,14 @@ exit status 2, nothing written.
 
 Estimator (sequential method of moments on the log-durations ``y = log d``; docs/populations.md):
 
-1. Two-way fixed effects ``y = a_k + c[e, f] + eps`` (task ``k``, folder cell ``(e, f)`` of
-   operator ``e``) by alternating projections (exact least squares, incomplete folders allowed).
+1. Fixed effects ``y = g[e, k] + c[e, f] + eps`` (operator x task cell ``(e, k)``, folder
+   cell ``(e, f)`` of operator ``e``) by alternating projections (exact least squares,
+   incomplete folders allowed); then ``g[e, k] = a_k + h_e + w[e, k]`` by an additive fit on the
+   cells present, with the operator's constant ``h_e`` moved to its folder cells.
 2. Task-level log-sd ``s_k^2``: the mean squared within-folder residual of task ``k``, scaled
-   by ``N / (N - C - K + 1)`` (the degrees of freedom the fixed effects used).
+   by ``N / (N - C - G + E)`` (the degrees of freedom the fixed effects used; ``G`` operator x
+   task cells, ``E`` operators). Operator x task log-sd: ``sum w^2 / (G - E - K + 1)`` minus
+   the mean sampling variance of a cell effect, ``s_k^2 / n[e, k]``.
 3. Learning: within-operator least squares of the cell effects on ``L(f; slope, floor)`` with
    the floor held fixed (a slope is identified from a few tens of folders, a floor hardly):
    ``slope`` minimises ``sum (c - L(f) - b_e)^2`` with ``b_e`` the operator's mean (a grid on
@@ -69,7 +73,7 @@ class PopulationFit:
 
     ``task_ids`` are the operator tasks with recorded executions (``K`` of them); arrays over
     tasks have shape ``[K]``. ``intervals`` maps a parameter name (``sd_operator``, ``sd_folder``,
-    ``learning_slope``, ``linear_slope``) to its 95 % interval; ``task_mean_ci`` /
+    ``sd_operator_task``, ``learning_slope``, ``linear_slope``) to its 95 % interval; ``task_mean_ci`` /
     ``task_log_sd_ci`` are ``[K, 2]``. ``residual`` ``[N]`` (within-folder residuals of step 1)
     and ``residual_task`` ``[N]`` (position in ``task_ids``) feed the QQ plot.
     """
@@ -99,6 +103,7 @@ class PopulationFit:
     operator_pace: np.ndarray | None = None
     operator_folders: np.ndarray | None = None
     operator_slope: np.ndarray | None = None
+    sd_operator_task: float = 0.0
 
     def to_cfg(self) -> dict[str, Any]:
         """The ``operator_model`` block (``kind: population``); tasks without recordings are left
@@ -111,6 +116,7 @@ class PopulationFit:
                                                          strict=True)},
             "sd_operator": _round(self.sd_operator),
             "sd_folder": _round(self.sd_folder),
+            "sd_operator_task": _round(self.sd_operator_task),
             "learning_slope": _round(self.learning_slope),
             "learning_floor": _round(self.learning_floor),
             "experience": [float(self.experience[0]), float(self.experience[1])],
@@ -120,8 +126,8 @@ class PopulationFit:
     def within_folder_correlation(self) -> tuple[float, float]:
         """(across the population, for one operator) at the mean task-level variance."""
         s2 = float(np.mean(self.task_log_sd ** 2))
-        so2, sf2 = self.sd_operator ** 2, self.sd_folder ** 2
-        return (_ratio(so2 + sf2, so2 + sf2 + s2), _ratio(sf2, sf2 + s2))
+        so2, sf2, sw2 = self.sd_operator ** 2, self.sd_folder ** 2, self.sd_operator_task ** 2
+        return (_ratio(so2 + sf2, so2 + sf2 + sw2 + s2), _ratio(sf2, sf2 + s2))
 
 
 def _ratio(a: float, b: float) -> float:
@@ -170,27 +176,56 @@ def _estimate(y: np.ndarray, k: np.ndarray, cell: np.ndarray, cell_op: np.ndarra
     """Steps 1-6 of the module docstring on rows ``y`` (log minutes) with task ``k``, cell
     ``cell``; cells have operator ``cell_op`` and folder index ``cell_f``."""
     n, n_cells = y.shape[0], cell_op.shape[0]
+    dfc = n_cells - n_ops - 1
+    if dfc <= 0:
+        raise FitError(f"too few folders: {n_cells} folders of {n_ops} operators leave no "
+                       "degrees of freedom for the folder variance (need more than one folder "
+                       "per operator)")
     nk_raw = np.bincount(k, minlength=n_tasks).astype(np.float64)
-    nk = np.maximum(nk_raw, 1.0)  # a task absent from a bootstrap sample: no rows use it
     nc = np.bincount(cell, minlength=n_cells).astype(np.float64)
-    a = np.bincount(k, y, n_tasks) / nk if start is None else start.copy()
+    # operator x task cells (e, k): their effects g carry the task's mean, the operator's own
+    # profile and (with the folder cells') the operator's constant
+    ek_key, ek = np.unique(cell_op[cell] * n_tasks + k, return_inverse=True)
+    n_ek = ek_key.shape[0]
+    ek_op, ek_task = ek_key // n_tasks, ek_key % n_tasks
+    nek = np.bincount(ek, minlength=n_ek).astype(np.float64)
+    g = (np.bincount(ek, y, n_ek) / nek if start is None else start[ek_task].astype(np.float64))
     c = np.zeros(n_cells)
-    for _ in range(1000):
-        c = np.bincount(cell, y - a[k], n_cells) / nc
-        a_new = np.bincount(k, y - c[cell], n_tasks) / nk
+    for _ in range(2000):
+        c = np.bincount(cell, y - g[ek], n_cells) / nc
+        g_new = np.bincount(ek, y - c[cell], n_ek) / nek
+        done = np.abs(g_new - g).max() < 1e-12
+        g = g_new
+        if done:
+            break
+    c = np.bincount(cell, y - g[ek], n_cells) / nc
+    eps = y - g[ek] - c[cell]
+    df = n - n_cells - n_ek + n_ops  # one constant per operator is shared by c and g
+    if df <= 0:
+        raise FitError(f"too few rows: {n} executions in {n_cells} folders of {n_tasks} tasks "
+                       "leave no within-folder degrees of freedom")
+    nk = np.maximum(nk_raw, 1.0)  # a task absent from a bootstrap sample: no rows use it
+    s2_task = np.bincount(k, eps * eps, n_tasks) / nk * (n / df)
+    pooled = float((eps * eps).sum() / df)
+    s2 = np.where(nk_raw >= MIN_TASK_ROWS, s2_task, pooled)
+    # g = a_k + h_e + w_ek (additive fit on the cells present); h_e moves to the folder cells
+    n_task_cells = np.maximum(np.bincount(ek_task, minlength=n_tasks), 1).astype(np.float64)
+    n_op_cells = np.maximum(np.bincount(ek_op, minlength=n_ops), 1).astype(np.float64)
+    a = np.bincount(ek_task, g, n_tasks) / n_task_cells
+    h = np.zeros(n_ops)
+    for _ in range(2000):
+        h = np.bincount(ek_op, g - a[ek_task], n_ops) / n_op_cells
+        a_new = np.bincount(ek_task, g - h[ek_op], n_tasks) / n_task_cells
         done = np.abs(a_new - a).max() < 1e-12
         a = a_new
         if done:
             break
-    c = np.bincount(cell, y - a[k], n_cells) / nc
-    eps = y - a[k] - c[cell]
-    df = n - n_cells - int((nk_raw > 0).sum()) + 1
-    if df <= 0:
-        raise FitError(f"too few rows: {n} executions in {n_cells} folders of {n_tasks} tasks "
-                       "leave no within-folder degrees of freedom")
-    s2_task = np.bincount(k, eps * eps, n_tasks) / nk * (n / df)
-    pooled = float((eps * eps).sum() / df)
-    s2 = np.where(nk_raw >= MIN_TASK_ROWS, s2_task, pooled)
+    h = np.bincount(ek_op, g - a[ek_task], n_ops) / n_op_cells
+    inter = g - a[ek_task] - h[ek_op]
+    c = c + h[cell_op]
+    df_w = n_ek - n_ops - int((nk_raw > 0).sum()) + 1
+    sw2 = (max(0.0, float(inter @ inter) / df_w - float(np.mean(s2[ek_task] / nek)))
+           if df_w > 0 else 0.0)
     w = np.bincount(cell, s2[k], n_cells) / nc ** 2  # sampling variance of each cell effect
     ne = np.bincount(cell_op, minlength=n_ops).astype(np.float64)
 
@@ -205,11 +240,6 @@ def _estimate(y: np.ndarray, k: np.ndarray, cell: np.ndarray, cell_op: np.ndarra
 
     slope = _minimise_slope(ss) if floor < 1.0 else 0.0
     r, b = within(slope)
-    dfc = n_cells - n_ops - 1
-    if dfc <= 0:
-        raise FitError(f"too few folders: {n_cells} folders of {n_ops} operators leave no "
-                       "degrees of freedom for the folder variance (need more than one folder "
-                       "per operator)")
     sf2 = max(0.0, float(r @ r) / dfc - float(w.mean()))
     w_op = np.bincount(cell_op, w, n_ops) / ne
     so2 = max(0.0, float(np.var(b, ddof=1)) - float(np.mean((sf2 + w_op) / ne)))
@@ -218,7 +248,8 @@ def _estimate(y: np.ndarray, k: np.ndarray, cell: np.ndarray, cell_op: np.ndarra
     linear = float(fc @ zc / (fc @ fc)) if fc @ fc > 0 else 0.0
     mu = a + float(b.mean())
     return {"a": a, "task_means": np.exp(mu + s2 / 2.0), "task_log_sd": np.sqrt(s2),
-            "sd_operator": math.sqrt(so2), "sd_folder": math.sqrt(sf2), "learning_slope": slope,
+            "sd_operator": math.sqrt(so2), "sd_folder": math.sqrt(sf2),
+            "sd_operator_task": math.sqrt(sw2), "learning_slope": slope,
             "linear_slope": linear, "eps": eps, "b": b,
             "operator_slopes": _ratios(np.bincount(cell_op, fc * zc, n_ops),
                                        np.bincount(cell_op, fc * fc, n_ops))}
@@ -257,6 +288,7 @@ def fit_population(rec: Recordings, *, floor: float = POPULATION_DEFAULTS["learn
         assembly=rec.assembly, task_ids=ids, task_rows=np.bincount(k, minlength=n_tasks),
         task_means=est["task_means"], task_log_sd=est["task_log_sd"],
         sd_operator=est["sd_operator"], sd_folder=est["sd_folder"],
+        sd_operator_task=est["sd_operator_task"],
         learning_slope=est["learning_slope"], learning_floor=floor,
         linear_slope=est["linear_slope"], experience=(0.0, float(f_max)), rows=int(y.shape[0]),
         operators=n_ops, folders=int(cell_key.shape[0]), residual=est["eps"], residual_task=k,
@@ -276,7 +308,7 @@ def _bootstrap(fit: PopulationFit, y, k, e, fol, n_tasks, n_ops, f_max, floor, a
     order = np.argsort(e, kind="stable")
     bounds = np.searchsorted(e[order], np.arange(n_ops + 1))
     rows_of = [order[bounds[j]:bounds[j + 1]] for j in range(n_ops)]
-    names = ("sd_operator", "sd_folder", "learning_slope", "linear_slope")
+    names = ("sd_operator", "sd_folder", "sd_operator_task", "learning_slope", "linear_slope")
     scal = {n: [] for n in names}
     means, sds = [], []
     for _ in range(reps):
@@ -318,13 +350,15 @@ def format_report(fit: PopulationFit, source: str) -> str:
         f"population fit of {source} on assembly {asm.name!r} ({asm.content_hash()}): "
         f"{fit.rows} operator executions, {fit.operators} operators, {fit.folders} folders, "
         f"{len(fit.task_ids)} tasks; {fit.seconds:.2f} s",
-        "estimator: task and folder fixed effects on log-durations, learning by within-operator "
+        "estimator: operator x task and folder fixed effects on log-durations, learning by within-operator "
         f"least squares (floor {fit.learning_floor:g} fixed), variance components by method of "
         f"moments; 95 % intervals: bootstrap over operators (B = {fit.bootstrap})",
         "",
         f"{'parameter':<16}{'estimate':>10}  95 % interval",
         f"{'sd_operator':<16}{fit.sd_operator:>+10.4f}  {ci('sd_operator')}",
         f"{'sd_folder':<16}{fit.sd_folder:>+10.4f}  {ci('sd_folder')}",
+        f"{'sd_operator_task':<16}{fit.sd_operator_task:>+10.4f}  {ci('sd_operator_task')}  "
+        "(the operators' own task profiles)",
         f"{'learning_slope':<16}{fit.learning_slope:>+10.4f}  {ci('learning_slope')}  "
         "(log-time per folder at experience 0)",
         f"{'linear slope':<16}{fit.linear_slope:>+10.4f}  {ci('linear_slope')}  "
@@ -371,7 +405,7 @@ def fit_yaml(fit: PopulationFit, source: str) -> str:
         f"# learning_floor held fixed; experience = the recorded folder range [0, "
         f"{fit.experience[1]:g}]",
     ]
-    for n in ("sd_operator", "sd_folder", "learning_slope"):
+    for n in ("sd_operator", "sd_folder", "sd_operator_task", "learning_slope"):
         if n in iv:
             head.append(f"# {n}: 95 % bootstrap interval over operators [{iv[n][0]:.4g}, "
                         f"{iv[n][1]:.4g}] (B = {fit.bootstrap})")

@@ -31,7 +31,8 @@ def _problem(scenario: str, *extra: str):
 
 
 def test_conjugate_update_matches_the_closed_form(folder_assembly) -> None:
-    problem, _ = _problem("shift")
+    """Without the operator x task term the filter is the two-level conjugate update."""
+    problem, _ = _problem("shift", "scenario.operator_model.sd_operator_task=0")
     prior = PacePrior.from_model(problem.operator_model, 10)
     est = PaceEstimate(prior, num_envs=2)
     k = torch.tensor([0, 3])  # two operator tasks (indices 0 and 3 are operator tasks)
@@ -52,16 +53,103 @@ def test_conjugate_update_matches_the_closed_form(folder_assembly) -> None:
     est.end_folder(torch.tensor([True, True]))
     obs_var = prior.sd_folder ** 2 + s2
     gain = prior.sd_operator ** 2 / (prior.sd_operator ** 2 + obs_var)
-    assert float(est.u_mean[0]) == pytest.approx(gain * (y - m0), rel=1e-12)
-    assert float(est.u_var[0]) == pytest.approx((1 - gain) * prior.sd_operator ** 2, rel=1e-12)
-    assert float(est.u_mean[1]) == 0.0  # nothing seen: unchanged
+    assert float(est.mean[0, 0]) == pytest.approx(gain * (y - m0), rel=1e-12)
+    assert float(est.cov[0, 0, 0]) == pytest.approx((1 - gain) * prior.sd_operator ** 2,
+                                                    rel=1e-12)
+    assert float(est.mean[1, 0]) == 0.0  # nothing seen: unchanged
     assert est.folder.tolist() == [1, 1]
     mean, var = est.theta()
     assert float(mean[1]) == pytest.approx(float(prior.offsets[1]))
 
 
-def test_prior_expectation_is_the_population_models(folder_assembly) -> None:
-    problem, _ = _problem("shift")
+def _dense_posterior(prior: PacePrior, obs: list[tuple[int, int, float]], folders: int):
+    """Reference for the Kalman filter: the Gaussian posterior of ``z = [u, w_0..w_{T-1},
+    v_0..v_{I-1}]`` given every observation ``(folder, task, duration)`` at once, by dense
+    conditioning."""
+    T = prior.base.numel()
+    D = 1 + T + folders
+    var0 = torch.zeros(D, dtype=torch.float64)
+    var0[0] = prior.sd_operator ** 2
+    var0[1:1 + T] = prior.base.isfinite().double() * prior.sd_task ** 2
+    var0[1 + T:] = prior.sd_folder ** 2
+    H = torch.zeros(len(obs), D, dtype=torch.float64)
+    y = torch.zeros(len(obs), dtype=torch.float64)
+    R = torch.zeros(len(obs), dtype=torch.float64)
+    for j, (i, k, d) in enumerate(obs):
+        H[j, 0] = H[j, 1 + k] = H[j, 1 + T + i] = 1.0
+        y[j] = math.log(d) - float(prior.base[k]) - float(prior.offsets[i])
+        R[j] = float(prior.log_var[k])
+    P0 = torch.diag(var0)
+    S = H @ P0 @ H.T + torch.diag(R)
+    G = P0 @ H.T @ torch.linalg.inv(S)
+    return G @ y, P0 - G @ H @ P0
+
+
+def test_kalman_filter_matches_dense_conditioning(folder_assembly) -> None:
+    """With an operator x task term, the sequential filter (observations one at a time, ``v``
+    replaced at each folder's end) gives the exact joint posterior: the folder's level and each
+    task's level equal those of conditioning on everything at once."""
+    problem, _ = _problem("shift", "scenario.operator_model.sd_operator_task=0.09")
+    prior = PacePrior.from_model(problem.operator_model, 10)
+    assert prior.sd_task == pytest.approx(0.09)
+    op = list(folder_assembly.operator_tasks)
+    rng = np.random.default_rng(3)
+    obs = [(i, int(k), float(rng.uniform(0.3, 2.0))) for i in range(3)
+           for k in rng.choice(op, size=6, replace=False)]
+    est = PaceEstimate(prior, num_envs=2)
+    for i, k, d in obs:
+        while int(est.folder[0]) < i:
+            est.end_folder(torch.tensor([True, True]))
+        est.observe(torch.tensor([True, False]), torch.tensor([k, 0]),
+                    torch.tensor([d, 1.0], dtype=torch.float64))
+    T = folder_assembly.num_tasks
+    mean, cov = _dense_posterior(prior, obs, 3)
+    h = torch.zeros(1 + T + 3, dtype=torch.float64)
+    h[0], h[1 + T + 2] = 1.0, 1.0  # u + v_2: the level of the folder in progress
+    m_est, v_est = est.theta()
+    assert float(m_est[0]) == pytest.approx(float(h @ mean) + float(prior.offsets[2]), abs=1e-10)
+    assert float(v_est[0]) == pytest.approx(float(h @ cov @ h), abs=1e-10)
+    mk, vk = est.task_theta()
+    for k in op:
+        hk = h.clone()
+        hk[1 + k] = 1.0
+        assert float(mk[0, k]) == pytest.approx(float(hk @ mean) + float(prior.offsets[2]),
+                                                abs=1e-10)
+        assert float(vk[0, k]) == pytest.approx(float(hk @ cov @ hk), abs=1e-10)
+    # the untouched row is the prior; a repeated task is learned beyond the pace
+    assert float(vk[1, op[0]]) == pytest.approx(prior.sd_operator ** 2 + prior.sd_task ** 2
+                                                + prior.sd_folder ** 2)
+    assert float((vk[0, op] - v_est[0]).min()) > 0.0
+
+
+def test_operator_task_profile_is_learned_over_a_shift(folder_assembly) -> None:
+    """An operator 30 % slower than its pace at one task only: after a few folders the
+    estimate expects that task to be slow and the others not, where the estimate without the
+    operator x task term spreads the slowness over every task."""
+    problem, _ = _problem("shift", "scenario.operator_model.sd_operator_task=0.1")
+    prior = PacePrior.from_model(problem.operator_model, 10)
+    flat = PacePrior.from_model(problem.operator_model, 10, sd_task=0.0)
+    nominal = torch.exp(prior.base + 0.5 * prior.log_var).nan_to_num(0.0)
+    op = list(folder_assembly.operator_tasks)
+    slow = op[2]
+    out = {}
+    for name, p in (("profile", prior), ("flat", flat)):
+        est = PaceEstimate(p, num_envs=1)
+        for _ in range(5):
+            for k in op:
+                d = nominal[k] * (1.3 if k == slow else 1.0) * math.exp(float(p.offsets[0]))
+                est.observe(torch.tensor([True]), torch.tensor([k]), d.view(1).double())
+            est.end_folder(torch.tensor([True]))
+        est.folder.zero_()  # compare on the first folder's learning offset
+        out[name] = est.expected()[0] / nominal / math.exp(float(p.offsets[0]))
+    others = [k for k in op if k != slow]
+    assert float(out["profile"][slow]) > 1.2 and float(out["flat"][slow]) < 1.1
+    assert float((out["profile"][others] - 1.0).abs().max()) < 0.05
+
+
+@pytest.mark.parametrize("sd_task", [0.0, 0.12])
+def test_prior_expectation_is_the_population_models(folder_assembly, sd_task) -> None:
+    problem, _ = _problem("shift", f"scenario.operator_model.sd_operator_task={sd_task}")
     model = problem.operator_model
     est = PaceEstimate(PacePrior.from_model(model, 10), num_envs=1)
     for i in range(10):
@@ -122,18 +210,36 @@ def test_adaptive_beats_dispatch_when_operators_differ(folder_assembly) -> None:
 
 
 def test_sample_with_levels_is_sample_plus_the_true_levels(folder_assembly) -> None:
-    problem, _ = _problem("shift")
+    problem, _ = _problem("shift", "scenario.operator_model.sd_operator_task=0")
     model = problem.operator_model
     gen = torch.Generator().manual_seed(5)
     times, level = model.sample_with_levels((400, 10), gen)
     same = sample_folders(problem, 400, 5)
-    assert torch.equal(times.nan_to_num(-1), same.nan_to_num(-1)) and level.shape == (400, 10)
+    T = folder_assembly.num_tasks
+    assert torch.equal(times.nan_to_num(-1), same.nan_to_num(-1))
+    assert level.shape == (400, 10, T)
     op = torch.as_tensor(folder_assembly.operator_tasks)
-    z = (times[..., op].double().log() - model._mu - level.unsqueeze(-1)) / model.task_log_sd
+    assert bool(level[..., op].isfinite().all()) and int(level.isfinite().sum()) == 4000 * len(op)
+    z = (times[..., op].double().log() - model._mu - level[..., op]) / model.task_log_sd
     assert abs(float(z.mean())) < 0.01 and float(z.std()) == pytest.approx(1.0, abs=0.01)
     # the level is the operator's (shared by its folders) plus the day's plus learning
-    u = level - level.mean(0)
+    u = level[..., op[0]] - level[..., op[0]].mean(0)
     assert float(u.std()) == pytest.approx(math.hypot(model.sd_operator, model.sd_folder), rel=0.1)
+    assert torch.equal(level[..., op[0]], level[..., op[-1]])  # no operator x task term here
+
+
+def test_sample_with_levels_carries_the_operator_task_profile(folder_assembly) -> None:
+    """With ``sd_operator_task > 0`` each operator has its own profile over the tasks: the
+    levels of two tasks differ by ``w_k - w_l``, the same in every folder of the operator."""
+    problem, _ = _problem("shift", "scenario.operator_model.sd_operator_task=0.1")
+    times, level = problem.operator_model.sample_with_levels((2000, 10),
+                                                             torch.Generator().manual_seed(6))
+    op = torch.as_tensor(folder_assembly.operator_tasks)
+    diff = level[..., op[0]] - level[..., op[1]]  # [E, I] = w_0 - w_1
+    assert float((diff - diff[:, :1]).abs().max()) < 1e-12
+    assert float(diff[:, 0].std()) == pytest.approx(0.1 * math.sqrt(2), rel=0.06)
+    z = (times[..., op].double().log() - problem.operator_model._mu - level[..., op])
+    assert float((z / problem.operator_model.task_log_sd).std()) == pytest.approx(1.0, abs=0.01)
 
 
 def test_pace_oracle_is_dispatch_on_the_true_level(folder_assembly) -> None:
@@ -141,16 +247,17 @@ def test_pace_oracle_is_dispatch_on_the_true_level(folder_assembly) -> None:
     times = sample_folders(problem, 64, 4)
     prior = registry.pace_prior(inputs)
     means = registry.dispatch_means(inputs)
-    level = torch.full((64, 1), 0.15, dtype=torch.float64)  # every operator 16 % slow
+    T = folder_assembly.num_tasks
+    level = torch.full((64, 1, T), 0.15, dtype=torch.float64)  # every operator 16 % slow
     oracle = PaceOracleDispatchScheduler(prior, level, operator_means=means)
-    slow = prior.expected(level[:, 0], torch.zeros(64, dtype=torch.float64))[0]
+    slow = prior.expected(level[:, 0], torch.zeros(64, T, dtype=torch.float64))[0]
     told = DispatchScheduler(operator_means=slow.tolist(), name="told")
     a = run_scheduler(problem, oracle, times, check_actions=True).total_time
     b = run_scheduler(problem, told, times, check_actions=True).total_time
     assert np.allclose(a, b, atol=1e-6)
     untold = run_scheduler(problem, registry.build("dispatch", inputs)[0], times).total_time
     assert not np.allclose(a, untold)  # the level changes decisions
-    with pytest.raises(ValueError, match=r"level is \(3, 1\), the env runs 64 episodes"):
+    with pytest.raises(ValueError, match=r"level is \(3, 1, 20\), the env runs 64 episodes"):
         run_scheduler(problem, PaceOracleDispatchScheduler(prior, level[:3]), times)
 
 
@@ -290,10 +397,10 @@ def test_adaptive_observation_starts_at_the_prior_and_learns_from_completions(
                         torch.tensor([r["end"] - r["start"]], dtype=torch.float64))
         ref.end_folder(torch.tensor([True]))
         assert int(env.state["pace", "count"][e]) == len(rows)
-        assert float(env.state["pace", "u_mean"][e]) == pytest.approx(float(ref.u_mean[0]),
-                                                                      abs=1e-5)
-        assert float(env.state["pace", "u_var"][e]) == pytest.approx(float(ref.u_var[0]),
-                                                                     rel=1e-6)
+        assert float(env.state["pace", "mean"][e, 0]) == pytest.approx(float(ref.mean[0, 0]),
+                                                                       abs=1e-5)
+        assert float(env.state["pace", "cov"][e, 0, 0]) == pytest.approx(
+            float(ref.cov[0, 0, 0]), rel=1e-6)
 
 
 def test_adaptive_planning_fields_use_this_operators_pace(folder_assembly) -> None:

@@ -24,10 +24,11 @@ EXAMPLE = ROOT / "examples" / "recorded_synthetic.csv"
 
 def _truth(asm: Assembly) -> dict:
     """Known parameters, away from the defaults: per-task means 1.1 x nominal and log-sds
-    0.10..0.16, a larger operator and a smaller folder spread, a steeper learning slope."""
+    0.10..0.16, a larger operator and a smaller folder spread, a steeper learning slope, no
+    operator x task term."""
     ids = [asm.tasks[i].id for i in asm.operator_tasks]
     return {"kind": "population", "experience": [0, 0], "sd_operator": 0.12, "sd_folder": 0.06,
-            "learning_slope": -0.015, "learning_floor": 0.75,
+            "sd_operator_task": 0.0, "learning_slope": -0.015, "learning_floor": 0.75,
             "task_means": {t: 1.1 * asm.tasks[asm.index_of(t)].operator_mean for t in ids},
             "task_log_sd": {t: 0.10 + 0.005 * j for j, t in enumerate(ids)}}
 
@@ -58,6 +59,7 @@ def test_round_trip_recovers_known_parameters(folder_assembly: Assembly) -> None
     np.testing.assert_allclose(fit.task_log_sd, sd_true, atol=0.02)
     # the task means share the operator-level error (~ sd_operator / sqrt(24) ~ 2.5 %)
     np.testing.assert_allclose(fit.task_means, mean_true, rtol=0.08)
+    assert fit.sd_operator_task < 0.02  # none in the truth (measured: 0.005 +- 0.005)
     ratio = fit.task_means / mean_true
     assert float(ratio.std()) < 0.02  # the task-specific part is much smaller
     for name, true in (("sd_operator", 0.12), ("sd_folder", 0.06), ("learning_slope", -0.015)):
@@ -70,6 +72,21 @@ def test_round_trip_recovers_known_parameters(folder_assembly: Assembly) -> None
     assert isinstance(model, PopulationTimeModel)
     assert model.sd_folder == pytest.approx(fit.sd_folder, rel=1e-5)
     assert model.experience == (0.0, 15.0)
+
+
+def test_round_trip_recovers_the_operator_task_profiles(folder_assembly: Assembly) -> None:
+    """With operator x task effects of log-sd 0.08 the fit recovers that spread (measured over
+    12 seeds at this size: 0.078 +- 0.003) and keeps the task-level log-sd apart from it (the
+    mean log-sd 0.130 +- 0.002, as without the term), with a bootstrap interval around it."""
+    truth = {**_truth(folder_assembly), "sd_operator_task": 0.08}
+    fit = fit_population(_draw(folder_assembly, truth, 24, 15, seed=7), bootstrap=60, seed=0)
+    assert fit.sd_operator_task == pytest.approx(0.08, abs=0.012)
+    assert float(np.mean(fit.task_log_sd)) == pytest.approx(0.13, abs=0.007)
+    assert fit.sd_operator == pytest.approx(0.12, abs=0.045)
+    assert fit.sd_folder == pytest.approx(0.06, abs=0.012)
+    lo, hi = fit.intervals["sd_operator_task"]
+    assert lo < fit.sd_operator_task < hi and lo > 0.05
+    assert fit.to_cfg()["sd_operator_task"] == pytest.approx(fit.sd_operator_task, rel=1e-5)
 
 
 def test_no_learning_and_no_operator_spread_fit_to_zero(folder_assembly: Assembly) -> None:

@@ -293,17 +293,18 @@ def test_population_mean_matches_expected_times_and_nominal(folder: Assembly) ->
     the nominal mean exactly (m_k is the mean, not the median)."""
     op = list(folder.operator_tasks)
     nominal = torch.tensor(folder.operator_means(), dtype=torch.float64)[op]
-    flat = make_operator_model(folder, {**POP_NO_LEARNING, "sd_operator": 0.0, "sd_folder": 0.0})
+    flat = make_operator_model(folder, {**POP_NO_LEARNING, "sd_operator": 0.0, "sd_folder": 0.0,
+                                        "sd_operator_task": 0.0})
     x = flat.sample((N,), _gen(20))[:, op].double()
-    # se of the mean of a lognormal with log-sd 0.13: about 0.13 m / sqrt(N)
-    assert torch.allclose(x.mean(0), nominal, rtol=5 * 0.131 / math.sqrt(N), atol=0)
+    # se of the mean of a lognormal with log-sd 0.12: about 0.12 m / sqrt(N)
+    assert torch.allclose(x.mean(0), nominal, rtol=5 * 0.121 / math.sqrt(N), atol=0)
     assert torch.allclose(flat.expected_times()[op].double(), nominal, rtol=1e-6)
     model = make_operator_model(folder, POP)
     x = model.sample((N,), _gen(21))[:, op].double()
     expected = model.expected_times()[op].double()
-    factor = math.exp((0.1 ** 2 + 0.08 ** 2) / 2) * model.mean_learning_factor(0)
+    factor = math.exp((0.1 ** 2 + 0.08 ** 2 + 0.05 ** 2) / 2) * model.mean_learning_factor(0)
     assert torch.allclose(expected, nominal * factor, rtol=1e-6)
-    sd_total = math.sqrt(0.1 ** 2 + 0.08 ** 2 + 0.13 ** 2 + 0.05 ** 2)  # + learning spread
+    sd_total = math.sqrt(0.1 ** 2 + 0.08 ** 2 + 0.05 ** 2 + 0.12 ** 2 + 0.05 ** 2)  # + learning
     assert torch.allclose(x.mean(0), expected, rtol=5 * sd_total / math.sqrt(N), atol=0)
     # what the dispatch rules and the makespan estimate use agrees (20 000 draws of its own)
     mc = torch.tensor(expected_durations(model), dtype=torch.float64)[op]
@@ -315,27 +316,33 @@ def test_population_mean_matches_expected_times_and_nominal(folder: Assembly) ->
 
 
 def test_population_variance_components_and_within_folder_correlation(folder: Assembly) -> None:
-    """Log-residuals: var = sd_o^2 + sd_f^2 + s^2; cov(two tasks, same folder) = sd_o^2 + sd_f^2;
-    cov(same task, two folders of one operator) = sd_o^2. Tolerances ~5 standard errors."""
+    """Log-residuals: var = sd_o^2 + sd_f^2 + sd_ot^2 + s^2; cov(two tasks, same folder) =
+    sd_o^2 + sd_f^2; cov(same task, two folders of one operator) = sd_o^2 + sd_ot^2. Tolerances
+    ~5 standard errors."""
     model = make_operator_model(folder, POP_NO_LEARNING)
     r = _log_residual(model, model.sample((20_000, 4), _gen(22)))  # [E, I, K]
-    so2, sf2, s2 = 0.1 ** 2, 0.08 ** 2, 0.13 ** 2
-    assert float(r.var()) == pytest.approx(so2 + sf2 + s2, rel=0.02)
+    so2, sf2, sw2, s2 = 0.1 ** 2, 0.08 ** 2, 0.05 ** 2, 0.12 ** 2
+    assert float(r.var()) == pytest.approx(so2 + sf2 + sw2 + s2, rel=0.02)
     a, b = r[:, :, 0].flatten(), r[:, :, 3].flatten()  # tasks 1 and 4, same folder
     assert float(torch.cov(torch.stack([a, b]))[0, 1]) == pytest.approx(so2 + sf2, abs=0.0012)
     corr = float(torch.corrcoef(torch.stack([a, b]))[0, 1])
     assert corr == pytest.approx(model.within_folder_correlation(), abs=0.02)
     assert model.within_folder_correlation() == pytest.approx(0.4925, abs=1e-4)
-    assert model.within_folder_correlation(same_operator=True) == pytest.approx(0.2747, abs=1e-4)
+    assert model.within_folder_correlation(same_operator=True) == pytest.approx(0.3077, abs=1e-4)
     c0, c1 = r[:, 0, 0], r[:, 1, 0]  # task 1 in folders 0 and 1 of the same operator
-    assert float(torch.cov(torch.stack([c0, c1]))[0, 1]) == pytest.approx(so2, abs=0.0015)
+    assert float(torch.cov(torch.stack([c0, c1]))[0, 1]) == pytest.approx(so2 + sw2, abs=0.0015)
     # the components one by one: operator means, folder means within an operator, task noise
     folder_mean = r.mean(-1)  # [E, I]: u + v + mean z s
     within = r - folder_mean[..., None]
     k = r.shape[-1]
-    assert float(within.var()) == pytest.approx(s2 * (k - 1) / k, rel=0.02)
-    op_mean = folder_mean.mean(1)  # u + mean v + ...
-    assert float(op_mean.var()) == pytest.approx(so2 + sf2 / 4 + s2 / (4 * k), rel=0.05)
+    assert float(within.var()) == pytest.approx((sw2 + s2) * (k - 1) / k, rel=0.02)
+    op_mean = folder_mean.mean(1)  # u + mean w + mean v + ...
+    assert float(op_mean.var()) == pytest.approx(so2 + sw2 / k + sf2 / 4 + s2 / (4 * k),
+                                                 rel=0.05)
+    # the operator's profile: the same task in two of its folders, net of the folder levels
+    p0, p1 = within[:, 0, 0], within[:, 1, 0]
+    assert float(torch.cov(torch.stack([p0, p1]))[0, 1]) == pytest.approx(sw2 * (k - 1) / k,
+                                                                          abs=0.0008)
 
 
 def test_population_learning_curve_and_slope(folder: Assembly) -> None:
@@ -361,7 +368,8 @@ def test_population_experience_drawn_per_episode(folder: Assembly) -> None:
     """With no noise at all, d[e, i] = m exp(L(f_e + i)): one f_e per row, uniform on the range,
     shared by the row's folders."""
     model = make_operator_model(folder, {**POP, "sd_operator": 0.0, "sd_folder": 0.0,
-                                         "task_log_sd": 0.0, "experience": [5, 15]})
+                                         "sd_operator_task": 0.0, "task_log_sd": 0.0,
+                                         "experience": [5, 15]})
     r = _log_residual(model, model.sample((4000, 3), _gen(24)))
     assert torch.allclose(r, r[..., :1].expand_as(r), atol=1e-6)  # one level per folder
     # invert L: f + i = -log((exp(r) - floor) / (1 - floor)) / rate
@@ -375,22 +383,23 @@ def test_population_experience_drawn_per_episode(folder: Assembly) -> None:
 
 def test_population_operator_effect_shared_by_an_episode_row(folder: Assembly) -> None:
     """Only the operator effect: every folder and task of a row shares u_e; rows differ."""
-    model = make_operator_model(folder, {**POP_NO_LEARNING, "sd_folder": 0.0, "task_log_sd": 0.0})
+    model = make_operator_model(folder, {**POP_NO_LEARNING, "sd_folder": 0.0, "task_log_sd": 0.0,
+                                         "sd_operator_task": 0.0})
     r = _log_residual(model, model.sample((2000, 5), _gen(25)))
     assert torch.allclose(r, r[:, :1, :1].expand_as(r), atol=1e-6)
     assert float(r[:, 0, 0].std()) == pytest.approx(0.1, rel=0.05)
 
 
 def test_population_per_task_parameters(folder: Assembly) -> None:
-    cfg = {**POP_NO_LEARNING, "sd_operator": 0.0, "sd_folder": 0.0,
+    cfg = {**POP_NO_LEARNING, "sd_operator": 0.0, "sd_folder": 0.0, "sd_operator_task": 0.0,
            "task_means": {4: 2.0, "8": 0.5}, "task_log_sd": {4: 0.3}}
     model = make_operator_model(folder, cfg)
     x = model.sample((N,), _gen(26)).double()
     i4, i8, i1 = folder.index_of(4), folder.index_of(8), folder.index_of(1)
     assert float(x[:, i4].mean()) == pytest.approx(2.0, rel=5 * 0.31 / math.sqrt(N))
     assert float(x[:, i4].log().std()) == pytest.approx(0.3, rel=0.01)
-    assert float(x[:, i8].mean()) == pytest.approx(0.5, rel=5 * 0.13 / math.sqrt(N))
-    assert float(x[:, i1].log().std()) == pytest.approx(0.13, rel=0.01)
+    assert float(x[:, i8].mean()) == pytest.approx(0.5, rel=5 * 0.12 / math.sqrt(N))
+    assert float(x[:, i1].log().std()) == pytest.approx(0.12, rel=0.01)
     again = make_operator_model(folder, model.to_cfg())
     assert torch.equal(again.sample((50, 2), _gen(1)).nan_to_num(),
                        model.sample((50, 2), _gen(1)).nan_to_num())
@@ -413,6 +422,7 @@ def test_population_refuses_more_than_two_batch_dims(folder: Assembly) -> None:
 
 @pytest.mark.parametrize("cfg,key,value", [
     ({"sd_operator": -0.1}, "scenario.operator_model.sd_operator", "-0.1"),
+    ({"sd_operator_task": -0.05}, "scenario.operator_model.sd_operator_task", "-0.05"),
     ({"sd_operator": "0.1"}, "scenario.operator_model.sd_operator", "'0.1'"),
     ({"sd_folder": math.inf}, "scenario.operator_model.sd_folder", "inf"),
     ({"sd_folder": 5.0}, "scenario.operator_model.sd_folder", "5.0"),
@@ -472,6 +482,6 @@ def test_population_defaults_and_fatigue_carried(folder: Assembly) -> None:
     assert isinstance(model, PopulationTimeModel)
     assert model.fatigue == 0.5 and model.rate == 0.0
     d = make_operator_model(folder, POP)
-    assert (d.sd_operator, d.sd_folder, d.learning_slope, d.learning_floor, d.experience,
-            d.fatigue) == (0.1, 0.08, -0.01, 0.75, (0.0, 20.0), 0.0)
-    assert torch.allclose(d.task_log_sd, torch.full_like(d.task_log_sd, 0.13))
+    assert (d.sd_operator, d.sd_folder, d.sd_operator_task, d.learning_slope, d.learning_floor,
+            d.experience, d.fatigue) == (0.1, 0.08, 0.05, -0.01, 0.75, (0.0, 20.0), 0.0)
+    assert torch.allclose(d.task_log_sd, torch.full_like(d.task_log_sd, 0.12))

@@ -98,10 +98,10 @@ def test_cli_replay_runs_every_scheduler_on_the_recorded_folders(tmp_path: Path)
     assert p.returncode == 0, p.stderr
     res = json.loads((tmp_path / "run" / "results.json").read_text())
     rep = res["meta"]["replay"]
-    assert rep["episodes"] == 120 and rep["imputed"] == 172 and rep["entries"] == 120 * 13
+    assert rep["episodes"] == 120 and rep["imputed"] == 173 and rep["entries"] == 120 * 13
     assert res["stats"]["dispatch"]["total_time"]["n"] == 120
     assert "vs_dispatch_adaptive" in res["stats"]["dispatch"]
-    assert "172 of 1560 operator entries imputed" in p.stdout
+    assert "173 of 1560 operator entries imputed" in p.stdout
     episodes = (tmp_path / "run" / "episodes.csv").read_text().splitlines()
     assert len(episodes) == 1 + 4 * 120
 

@@ -188,7 +188,9 @@ def test_untrained_residual_on_the_pace_layouts_is_the_adaptive_rule(scenario, o
     ``dispatch_adaptive`` / ``dispatch_hedged``. In one folder at every decision; in a shift the
     env observes every completion at its time, while the rule, reading the state at its
     decisions only, knows some of them (an operator finishing with nothing to start) only to an
-    interval, so the two pace estimates drift apart slightly and a few near-ties differ."""
+    interval, so the two pace estimates drift apart slightly and a few near-ties differ (the
+    more so as the operator x task term lets one task's time move that task's estimate: 1 of
+    12 800 decisions without it, 36 with the default ``sd_operator_task`` 0.05, 51 with 0.1)."""
     from hrc_torchrl.schedulers.adaptive import AdaptiveDispatchScheduler
 
     env = make_env(scenario, num_envs=64, seed=3, obs_mode=obs_mode)
@@ -198,7 +200,7 @@ def test_untrained_residual_on_the_pace_layouts_is_the_adaptive_rule(scenario, o
                                      operator_means=env.estimate.mu.tolist())
     decisions, differ = _decisions_unlike_dispatch(env, actor, rule)
     assert decisions >= 64 * env.T * env.iterations // 2
-    assert differ == 0 if env.iterations == 1 else differ <= 1e-3 * decisions
+    assert differ == 0 if env.iterations == 1 else differ <= 5e-3 * decisions
 
 
 def test_summary_says_when_the_kept_policy_is_the_untrained_residual():

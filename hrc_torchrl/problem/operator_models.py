@@ -202,9 +202,10 @@ class OperatorTimeBank(OperatorTimeModel):
 # ---- population -----------------------------------------------------------------------------------
 POPULATION_DEFAULTS: dict[str, Any] = {
     "task_means": None,       # {task id: minutes}; unlisted tasks: the assembly's operator_mean
-    "task_log_sd": 0.13,      # common task-level log-sd, or {task id: log-sd} (unlisted: 0.13)
+    "task_log_sd": 0.12,      # common task-level log-sd, or {task id: log-sd} (unlisted: 0.12)
     "sd_operator": 0.10,      # log-sd of the operator effect u (one operator per episode)
     "sd_folder": 0.08,        # log-sd of the folder (day) effect v (one per iteration)
+    "sd_operator_task": 0.05,  # log-sd of the operator x task effect w (one per operator, task)
     "learning_slope": -0.01,  # d log(time) / d folder at experience 0 (about 1 % faster per folder)
     "learning_floor": 0.75,   # time after unlimited practice, as a fraction of the time at 0
     "experience": [0.0, 20.0],  # starting experience f (folders), uniform on this range
@@ -221,22 +222,26 @@ class PopulationTimeModel(OperatorTimeModel):
     For episode row ``e`` (``shape[0]``: one operator per episode), iteration ``i`` (``shape[1]``:
     the folders of the episode, in order) and operator task ``k``::
 
-        log d[e, i, k] = log m_k - s_k^2 / 2 + u_e + v[e, i] + L(f_e + i) + s_k z[e, i, k]
-        u_e ~ N(0, sd_operator^2)     v[e, i] ~ N(0, sd_folder^2)     z ~ N(0, 1)
+        log d[e, i, k] = log m_k - s_k^2 / 2 + u_e + w[e, k] + v[e, i] + L(f_e + i) + s_k z[e, i, k]
+        u_e ~ N(0, sd_operator^2)   w[e, k] ~ N(0, sd_operator_task^2)   v[e, i] ~ N(0, sd_folder^2)
+        z ~ N(0, 1)
         f_e ~ U[experience[0], experience[1]]
         L(n) = log(floor + (1 - floor) exp(-rate n)),   rate = -learning_slope / (1 - floor)
 
-    ``m_k`` (``task_means``, minutes) is the **mean** duration of an average operator (``u = 0``)
-    on an average day (``v = 0``) at experience 0 (``L = 0``); its median is
-    ``m_k exp(-s_k^2 / 2)``. ``L`` starts at 0 with slope ``learning_slope`` per folder and tends
-    to ``log(floor)``. Within one folder the log-durations of two tasks have correlation
-    ``(sd_operator^2 + sd_folder^2) / (sd_operator^2 + sd_folder^2 + s_k s_l)`` across the
-    population (0.49 with the defaults) and ``sd_folder^2 / (sd_folder^2 + s_k s_l)`` for one
-    operator (0.27).
+    ``m_k`` (``task_means``, minutes) is the **mean** duration of an average operator (``u = 0``,
+    ``w = 0``) on an average day (``v = 0``) at experience 0 (``L = 0``); its median is
+    ``m_k exp(-s_k^2 / 2)``. ``w`` is the operator's own profile over the tasks (one is quicker
+    than its pace at task 3, slower at task 7), fixed for the episode like ``u``. ``L`` starts at
+    0 with slope ``learning_slope`` per folder and tends to ``log(floor)``. Within one folder the
+    log-durations of two tasks have correlation ``(sd_operator^2 + sd_folder^2) / (sd_operator^2
+    + sd_folder^2 + sd_operator_task^2 + s_k s_l)`` across the population (0.49 with the
+    defaults) and ``sd_folder^2 / (sd_folder^2 + s_k s_l)`` for one operator (0.27).
 
     The generator is consumed in a fixed order whatever the parameter values (``u`` ``[E]``, ``f``
-    ``[E]``, ``v`` ``[E, I]``, ``z`` ``[E, I, K]``), so models that differ only in their parameters
-    see common random numbers. Samples are clamped to ``[MIN_MINUTES, MAX_MINUTES]`` (never active
+    ``[E]``, ``v`` ``[E, I]``, ``z`` ``[E, I, K]``, then ``w`` ``[E, K]`` only where
+    ``sd_operator_task > 0``), so models that differ only in their parameters see common random
+    numbers (and a model without the operator x task term draws exactly what it drew before the
+    term existed). Samples are clamped to ``[MIN_MINUTES, MAX_MINUTES]`` (never active
     at realistic parameters). ``fatigue`` is carried, not applied: the environments multiply an
     operator duration by ``exp(fatigue * stress)`` at assignment time (``Problem.fatigue``).
 
@@ -248,7 +253,7 @@ class PopulationTimeModel(OperatorTimeModel):
     def __init__(self, assembly: Assembly, *, task_means: torch.Tensor, task_log_sd: torch.Tensor,
                  sd_operator: float, sd_folder: float, learning_slope: float,
                  learning_floor: float, experience: tuple[float, float], fatigue: float = 0.0,
-                 device="cpu"):
+                 sd_operator_task: float = 0.0, device="cpu"):
         super().__init__(assembly, device)
         k = len(assembly.operator_tasks)
         if task_means.shape != (k,) or task_log_sd.shape != (k,):
@@ -258,6 +263,7 @@ class PopulationTimeModel(OperatorTimeModel):
         self.task_means = task_means.to(torch.float64)
         self.task_log_sd = task_log_sd.to(torch.float64)
         self.sd_operator, self.sd_folder = float(sd_operator), float(sd_folder)
+        self.sd_operator_task = float(sd_operator_task)
         self.learning_slope, self.learning_floor = float(learning_slope), float(learning_floor)
         self.experience = (float(experience[0]), float(experience[1]))
         self.fatigue = float(fatigue)
@@ -291,6 +297,8 @@ class PopulationTimeModel(OperatorTimeModel):
                         lambda where, v: check_number(where, v, nonneg=True, maximum=MAX_LOG_SD))
         sd_op = check_number(f"{w}.sd_operator", c["sd_operator"], nonneg=True, maximum=MAX_LOG_SD)
         sd_f = check_number(f"{w}.sd_folder", c["sd_folder"], nonneg=True, maximum=MAX_LOG_SD)
+        sd_ot = check_number(f"{w}.sd_operator_task", c["sd_operator_task"], nonneg=True,
+                             maximum=MAX_LOG_SD)
         slope = check_number(f"{w}.learning_slope", c["learning_slope"], maximum=0.0)
         if slope < -0.5:
             raise ConfigError(f"{w}.learning_slope: expected a log-slope per folder in [-0.5, 0], "
@@ -313,7 +321,7 @@ class PopulationTimeModel(OperatorTimeModel):
         return cls(assembly, task_means=torch.tensor(means, dtype=torch.float64),
                    task_log_sd=torch.tensor(sds, dtype=torch.float64), sd_operator=sd_op,
                    sd_folder=sd_f, learning_slope=slope, learning_floor=floor,
-                   experience=(lo, hi), fatigue=fatigue, device=device)
+                   experience=(lo, hi), fatigue=fatigue, sd_operator_task=sd_ot, device=device)
 
     def to_cfg(self) -> dict[str, Any]:
         """The plain ``operator_model`` block that :meth:`from_cfg` reads back to this model."""
@@ -324,7 +332,7 @@ class PopulationTimeModel(OperatorTimeModel):
                 "task_log_sd": {t: float(s) for t, s in zip(ids, self.task_log_sd.tolist(),
                                                             strict=True)},
                 "sd_operator": self.sd_operator, "sd_folder": self.sd_folder,
-                "learning_slope": self.learning_slope, "learning_floor": self.learning_floor,
+                "sd_operator_task": self.sd_operator_task, "learning_slope": self.learning_slope, "learning_floor": self.learning_floor,
                 "experience": list(self.experience), "fatigue": self.fatigue}
 
     # ---- the model -------------------------------------------------------------------------
@@ -341,16 +349,22 @@ class PopulationTimeModel(OperatorTimeModel):
     def sample_with_levels(self, shape: tuple[int, ...], generator: torch.Generator | None
                            ) -> tuple[torch.Tensor, torch.Tensor]:
         """:meth:`sample` (the same draws from the same generator state) together with each
-        folder's level ``u_e + v[e,i] + L(f_e + i)`` ``[E, I]`` float64 (log scale): what a
-        reference that knows this operator's pace, but not its task-level noise, is given."""
+        folder's level per task ``u_e + w[e, k] + v[e,i] + L(f_e + i)`` ``[E, I, T]`` float64
+        (log scale, NaN where the operator cannot work): what a reference that knows this
+        operator's pace and task profile, but not its task-level noise, is given."""
         valid, level = self._draw(tuple(shape), generator)
+        op = self.op_idx.to(self.device)
         out = torch.full((*shape, self.assembly.num_tasks), math.nan, dtype=torch.float64,
                          device=self.device)
-        out[..., self.op_idx.to(self.device)] = valid
-        return out.to(torch.float32), level
+        out[..., op] = valid
+        lv = torch.full((*level.shape[:2], self.assembly.num_tasks), math.nan,
+                        dtype=torch.float64, device=self.device)
+        lv[..., op] = level
+        return out.to(torch.float32), lv
 
     def _draw(self, shape: tuple[int, ...], generator) -> tuple[torch.Tensor, torch.Tensor]:
-        """Operator-feasible durations ``[*shape, K]`` and folder levels ``[E, I]``."""
+        """Operator-feasible durations ``[*shape, K]`` and the levels ``[E, I, K]`` (log scale,
+        everything but the task-level noise)."""
         if len(shape) > 2:
             raise ValueError(f"PopulationTimeModel samples shapes (), (episodes,) or (episodes, "
                              f"iterations), got {tuple(shape)}")
@@ -362,8 +376,11 @@ class PopulationTimeModel(OperatorTimeModel):
         v = torch.randn((e, i), generator=generator, device=dev, dtype=f64) * self.sd_folder
         z = torch.randn((e, i, k), generator=generator, device=dev, dtype=f64)
         n = f[:, None] + torch.arange(i, device=dev, dtype=f64)
-        level = u[:, None] + v + self.learning(n)  # [E, I]
-        log_d = self._mu.to(dev) + level[..., None] + self.task_log_sd.to(dev) * z
+        level = (u[:, None] + v + self.learning(n))[..., None].expand(e, i, k)  # [E, I, K]
+        if self.sd_operator_task > 0:
+            w = torch.randn((e, k), generator=generator, device=dev, dtype=f64)
+            level = level + self.sd_operator_task * w[:, None, :]
+        log_d = self._mu.to(dev) + level + self.task_log_sd.to(dev) * z
         d = torch.exp(log_d).clamp(min=MIN_MINUTES, max=MAX_MINUTES)
         return d.reshape(*shape, k), level
 
@@ -381,8 +398,9 @@ class PopulationTimeModel(OperatorTimeModel):
     def expected_times(self, iteration: int = 0) -> torch.Tensor:
         """The true expectation ``[T]`` float32 (minutes, NaN where the operator cannot work) of
         the durations of iteration ``iteration`` of an episode:
-        ``m_k exp((sd_operator^2 + sd_folder^2) / 2) E[exp L(f + iteration)]``."""
-        scale = math.exp(0.5 * (self.sd_operator ** 2 + self.sd_folder ** 2)) \
+        ``m_k exp((sd_operator^2 + sd_operator_task^2 + sd_folder^2) / 2) E[exp L(f + iteration)]``."""
+        scale = math.exp(0.5 * (self.sd_operator ** 2 + self.sd_operator_task ** 2
+                                + self.sd_folder ** 2)) \
             * self.mean_learning_factor(iteration)
         out = torch.full((self.assembly.num_tasks,), math.nan, dtype=torch.float64)
         out[self.op_idx] = self.task_means * scale
@@ -390,8 +408,11 @@ class PopulationTimeModel(OperatorTimeModel):
 
     def within_folder_correlation(self, *, same_operator: bool = False) -> float:
         """Correlation of two tasks' log-durations in one folder, at the mean task-level variance
-        (learning spread excluded): across the population, or for one operator (``u`` fixed)."""
+        (learning spread excluded): across the population, or for one operator (``u`` and ``w``
+        fixed)."""
         s2 = float((self.task_log_sd ** 2).mean())
+        if not same_operator:
+            s2 += self.sd_operator_task ** 2
         shared = self.sd_folder ** 2 + (0.0 if same_operator else self.sd_operator ** 2)
         return shared / (shared + s2) if shared + s2 > 0 else 0.0
 

@@ -150,10 +150,11 @@ class AdaptiveDispatchScheduler(DispatchScheduler):
 
 class PaceOracleDispatchScheduler(AdaptiveDispatchScheduler):
     """A reference, not an online scheduler: ``dispatch`` re-planning on the expected times of
-    the operator's *true* pace, the level ``u + v + L`` of each folder (``level [E, I]``, log
-    scale, from :meth:`~hrc_torchrl.problem.operator_models.PopulationTimeModel.sample_with_levels`;
-    env row ``e`` works the folders of level row ``e``). It knows who it works with (operator,
-    day, learning) but not the task-level noise, so its margin over ``dispatch`` is what any
+    the operator's *true* levels, ``u + w_k + v + L`` of each folder and task (``level [E, I,
+    T]``, log scale, from
+    :meth:`~hrc_torchrl.problem.operator_models.PopulationTimeModel.sample_with_levels`; env row
+    ``e`` works the folders of level row ``e``). It knows who it works with (operator, its task
+    profile, day, learning) but not the task-level noise, so its margin over ``dispatch`` is what any
     estimate of the operator's pace can win at most under the certainty-equivalent rule
     (``hedge=True``: under the hedged one, with the task-level variance only)
     (``benchmarks/pace_headroom.py``). Not in the registry: it reads what a controller cannot."""
@@ -161,13 +162,13 @@ class PaceOracleDispatchScheduler(AdaptiveDispatchScheduler):
     def __init__(self, prior: PacePrior, level: torch.Tensor, *, hedge: bool = False,
                  operator_means: Sequence[float] | None = None, name: str = "dispatch_pace_oracle"):
         super().__init__(prior, hedge=hedge, operator_means=operator_means, name=name)
-        if level.dim() != 2:
-            raise ValueError(f"{name}: level must be [episodes, iterations], got "
+        if level.dim() != 3:
+            raise ValueError(f"{name}: level must be [episodes, iterations, tasks], got "
                              f"{tuple(level.shape)}")
         self.level = level.to(torch.float64)
 
     def reset(self, env) -> None:
-        if tuple(self.level.shape) != (env.num_envs, env.iterations):
+        if tuple(self.level.shape) != (env.num_envs, env.iterations, env.T):
             raise ValueError(f"{self.name}: level is {tuple(self.level.shape)}, the env runs "
                              f"{env.num_envs} episodes of {env.iterations} folders")
         super().reset(env)
@@ -175,10 +176,13 @@ class PaceOracleDispatchScheduler(AdaptiveDispatchScheduler):
 
     def act(self, td: TensorDictBase) -> torch.Tensor:
         it = self.env.state["iter_index"].clamp(max=self.env.iterations - 1)
-        level = self.level.gather(1, it.unsqueeze(-1)).squeeze(-1)  # [N] this folder's level
+        n = it.shape[0]
+        level = self.level[torch.arange(n, device=it.device), it]  # [N, T] this folder's levels
+        level = level.nan_to_num(0.0)
         mu = self.prior.expected(level, torch.zeros_like(level))
         if self.hedge:  # the task-level noise only: the pace is known
-            self.estimate.set_means(mu, self.prior.task_variance(mu), torch.zeros_like(level))
+            self.estimate.set_means(mu, self.prior.task_variance(mu), torch.zeros_like(it,
+                                    dtype=torch.float64))
         else:
             self.estimate.set_means(mu)
         return DispatchScheduler.act(self, td)

@@ -167,9 +167,9 @@ class HRCSchedulingEnv(EnvBase):
     mask               [N, T+1]     bool  the valid actions (as ``"action_mask"``)
     ================== ============ ===== ===================================================
 
-    With ``obs_mode="adaptive"`` or ``"hedged"``, ``state["pace"]``: the pace estimate's
-    ``u_mean``, ``u_var``, ``w``, ``wy`` ``[N]`` f64 and ``count``, ``folder`` ``[N]`` i64
-    (built from completions only).
+    With ``obs_mode="adaptive"`` or ``"hedged"``, ``state["pace"]``: the pace estimate's Kalman
+    state, ``mean [N, T + 2]`` and ``cov [N, T + 2, T + 2]`` f64, and ``count``, ``folder``
+    ``[N]`` i64 (built from completions only).
     With ``problem.fatigue`` > 0 an operator task assigned at stress Λ takes its sampled
     duration × ``exp(fatigue Λ)`` (:func:`~hrc_torchrl.sim.rules.fatigued_duration`).
 
@@ -317,7 +317,8 @@ class HRCSchedulingEnv(EnvBase):
             "hidden": TensorDict(hidden, batch_size=[N], device=dev),
         }
         if self.obs_mode in ADAPTIVE_OBS_MODES:
-            state["pace"] = TensorDict(PaceEstimate.new_state(N, dev), batch_size=[N], device=dev)
+            state["pace"] = TensorDict(PaceEstimate.new_state(N, T + 2, dev), batch_size=[N],
+                                       device=dev)
         if self.log_schedule:
             cap = n_iter * (T + max(self.stress_cfg.max_consecutive_rests, 0)) + 1
             # columns: action (task index + 1, 0 = rest), agent, start, end, iteration
