@@ -2,7 +2,8 @@
 
     python benchmarks/pace_headroom.py              # population and shift, 1000 episodes
     python benchmarks/pace_headroom.py --scenario shift --episodes 200
-    python benchmarks/pace_headroom.py --scenario shift scenario.operator_model.sd_operator_task=0.07
+    python benchmarks/pace_headroom.py --scenario shift --prior-sd-task 0 0.1 \
+        scenario.operator_model.sd_operator_task=0.1 scenario.operator_model.task_log_sd=0.083
 
 On the evaluation's folders (the same ``eval_seed`` and sampler as ``python -m
 hrc_torchrl.evaluate``) it runs ``dispatch`` (the population's expected times),
@@ -16,13 +17,14 @@ is an upper limit for any scheduler that re-plans on expected times, however wel
 it works with; what is left is the task-level noise and the certainty-equivalent plan (which
 ``dispatch_hedged`` addresses in part; ``dispatch_pace_oracle_hedged`` is the oracle ranking by
 the expected makespan under the task-level noise alone).
-Scenarios with a population operator model only (``kind: population``); trailing ``key=value``
+Scenarios with a population operator model only (``kind: population``); ``key=value``
 arguments are config overrides for every scenario.
 """
 
 from __future__ import annotations
 
 import argparse
+import sys
 import time
 
 import numpy as np
@@ -33,8 +35,8 @@ from hrc_torchrl.config import compose_config, problem_from_cfg
 from hrc_torchrl.evaluation.metrics import paired_difference, paired_quantile_difference
 from hrc_torchrl.evaluation.runner import run_bound, run_scheduler, sample_folders
 from hrc_torchrl.problem.operator_models import PopulationTimeModel
-from hrc_torchrl.schedulers import registry
 from hrc_torchrl.problem.pace import PacePrior
+from hrc_torchrl.schedulers import registry
 from hrc_torchrl.schedulers.adaptive import (
     AdaptiveDispatchScheduler,
     FolderClairvoyant,
@@ -45,11 +47,11 @@ from hrc_torchrl.schedulers.solver import nominal_schedule
 
 
 def headroom(scenario: str, episodes: int, eval_seed: int, resamples: int,
-             overrides: tuple[str, ...] = (), prior_sd_task: float | None = None) -> list[dict]:
+             overrides: tuple[str, ...] = (), prior_sd_task: tuple[float, ...] = ()) -> list[dict]:
     """One row per scheduler: ``name``, ``mean``, ``vs_dispatch`` / ``p95_vs_dispatch``
     (paired, with CIs), ``closes`` (share of ``dispatch``'s gap to the bound closed).
     ``prior_sd_task``: also ``dispatch_hedged`` with its prior's operator x task spread set to
-    this value instead of the model's (a prior that is wrong about the profiles)."""
+    each of these values instead of the model's (a prior that is wrong about the profiles)."""
     cfg = compose_config([f"scenario={scenario}", *overrides], config_name="evaluate")
     problem = problem_from_cfg(cfg)
     model = problem.operator_model
@@ -67,11 +69,10 @@ def headroom(scenario: str, episodes: int, eval_seed: int, resamples: int,
     prior, means = registry.pace_prior(inputs), registry.dispatch_means(inputs)
     schedulers = [registry.build(name, inputs)[0]
                   for name in ("dispatch", "dispatch_adaptive", "dispatch_hedged")]
-    if prior_sd_task is not None:
-        other = PacePrior.from_model(model, problem.iterations, sd_task=prior_sd_task)
+    for sd in prior_sd_task:
+        other = PacePrior.from_model(model, problem.iterations, sd_task=sd)
         schedulers.append(AdaptiveDispatchScheduler(
-            other, hedge=True, operator_means=means,
-            name=f"dispatch_hedged (prior sd_task={prior_sd_task:g})"))
+            other, hedge=True, operator_means=means, name=f"dispatch_hedged (prior sd_task={sd:g})"))
     schedulers += [PaceOracleDispatchScheduler(prior, level.cpu(), operator_means=means),
                   PaceOracleDispatchScheduler(prior, level.cpu(), hedge=True, operator_means=means,
                                               name="dispatch_pace_oracle_hedged")]
@@ -102,17 +103,18 @@ def main() -> None:
     ap.add_argument("--eval-seed", type=int, default=10_000)
     ap.add_argument("--resamples", type=int, default=4000)
     ap.add_argument("--threads", type=int, default=1)
-    ap.add_argument("--prior-sd-task", type=float, default=None,
-                    help="add dispatch_hedged with this operator x task spread in its prior")
-    ap.add_argument("overrides", nargs="*", help="config overrides (key=value)")
-    args = ap.parse_args()
+    ap.add_argument("--prior-sd-task", type=float, nargs="+", default=[],
+                    help="add dispatch_hedged with these operator x task spreads in its prior")
+    argv = sys.argv[1:]  # key=value anywhere on the line: config overrides
+    overrides = [a for a in argv if "=" in a and not a.startswith("-")]
+    args = ap.parse_args([a for a in argv if a not in overrides])
     torch.set_num_threads(args.threads)
     print("| scenario | scheduler | mean | p95 | Δ mean vs dispatch [95% CI] "
           "| Δ p95 vs dispatch [95% CI] | share of dispatch's gap closed |")
     print("|---|---|---|---|---|---|---|")
     for scenario in args.scenario:
         for r in headroom(scenario, args.episodes, args.eval_seed, args.resamples,
-                          tuple(args.overrides), args.prior_sd_task):
+                          tuple(overrides), tuple(args.prior_sd_task)):
             d, q = r.get("vs_dispatch"), r.get("p95_vs_dispatch")
             cells = [scenario, r["name"], f"{r['mean']:.3f}", f"{r['p95']:.3f}",
                      f"{d['mean']:+.3f} [{d['ci_low']:+.3f}, {d['ci_high']:+.3f}]" if d else "—",

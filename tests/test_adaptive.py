@@ -272,6 +272,22 @@ def test_hedged_beats_adaptive_on_a_shift(folder_assembly) -> None:
     assert diff.mean() < -3 * diff.std() / math.sqrt(len(diff))
 
 
+def test_learning_the_task_profile_shortens_shifts(folder_assembly) -> None:
+    """Where operators have their own task profiles (``sd_operator_task`` 0.1), the rule whose
+    estimate learns them beats the same rule whose prior says there are none (the estimate of
+    a pace only), on the same shifts (docs/populations.md §7)."""
+    problem, inputs = _problem("shift", "scenario.operator_model.sd_operator_task=0.1",
+                               "scenario.operator_model.task_log_sd=0.08")
+    times = sample_folders(problem, 200, 13)
+    means = registry.dispatch_means(inputs)
+    profile = registry.build("dispatch_hedged", inputs)[0]
+    flat = AdaptiveDispatchScheduler(PacePrior.from_model(problem.operator_model, 10, sd_task=0.0),
+                                     hedge=True, operator_means=means, name="flat")
+    diff = (run_scheduler(problem, profile, times, check_actions=True).total_time
+            - run_scheduler(problem, flat, times, check_actions=True).total_time)
+    assert diff.mean() < -4 * diff.std() / math.sqrt(len(diff))
+
+
 @pytest.mark.parametrize("scenario", ["population", "shift", "stress_fatigue"])
 def test_existing_rules_and_bounds_run_on_the_new_scenarios(scenario, folder_assembly) -> None:
     problem, inputs = _problem(scenario)
@@ -490,3 +506,9 @@ def test_pace_headroom_benchmark_rows(folder_assembly) -> None:
     assert oracle["closes"] == pytest.approx(-oracle["vs_dispatch"]["mean"] / gap)
     with pytest.raises(SystemExit, match="population operator model"):
         bench.headroom("high_variance", 5, 7, resamples=10)
+    # other priors on the operator x task spread: the model's own is dispatch_hedged exactly
+    rows = {r["name"]: r for r in bench.headroom(
+        "shift", 8, 7, resamples=50, overrides=("scenario.operator_model.sd_operator_task=0.1",),
+        prior_sd_task=(0.1, 0.0))}
+    assert rows["dispatch_hedged (prior sd_task=0.1)"]["mean"] == rows["dispatch_hedged"]["mean"]
+    assert rows["dispatch_hedged (prior sd_task=0)"]["mean"] != rows["dispatch_hedged"]["mean"]

@@ -1,0 +1,78 @@
+"""How well does ``python -m hrc_torchrl.fit`` recover a population it was drawn from?
+
+    python benchmarks/fit_accuracy.py                          # defaults, 20 data sets of 40 x 20
+    python benchmarks/fit_accuracy.py --sets 12 --operators 24 --folders 15 sd_operator_task=0.08
+
+Draws ``--sets`` recordings of ``--operators`` operators x ``--folders`` folders from the
+population model (the defaults of ``conf/population/default.yaml``, changed by trailing
+``key=value`` arguments, YAML values; ``experience: [0, 0]`` as in the shipped example), with
+``--missing`` of the operator's entries left unrecorded, fits each without a bootstrap and
+prints, per parameter, the truth and the mean and sd of the estimates over the data sets (task
+log-sd and task means as their averages over tasks, the means as a ratio to the truth), and the
+seconds per point fit.
+"""
+
+from __future__ import annotations
+
+import argparse
+import math
+import time
+
+import numpy as np
+import torch
+import yaml
+
+from hrc_torchrl.fit import fit_population
+from hrc_torchrl.problem.assembly import load_assembly
+from hrc_torchrl.problem.operator_models import make_operator_model
+from hrc_torchrl.problem.recordings import recordings_from_times
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    ap.add_argument("--sets", type=int, default=20)
+    ap.add_argument("--operators", type=int, default=40)
+    ap.add_argument("--folders", type=int, default=20)
+    ap.add_argument("--missing", type=float, default=0.1)
+    ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("params", nargs="*", help="population parameters (key=value)")
+    args = ap.parse_args()
+    asm = load_assembly("folder")
+    cfg = {"kind": "population", "experience": [0, 0]}
+    for item in args.params:
+        key, sep, value = item.partition("=")
+        if not sep:
+            raise SystemExit(f"error: expected key=value, got {item!r}")
+        cfg[key] = yaml.safe_load(value)
+    model = make_operator_model(asm, cfg)
+    truth = model.to_cfg()
+    names = ("sd_operator", "sd_folder", "sd_operator_task", "learning_slope")
+    est: dict[str, list[float]] = {n: [] for n in (*names, "task_log_sd", "task_means")}
+    seconds, rows = [], []
+    true_means = np.array(list(truth["task_means"].values()))
+    for r in range(args.sets):
+        gen = torch.Generator().manual_seed(args.seed + r)
+        t = model.sample((args.operators, args.folders), gen).double()
+        t[torch.rand(t.shape, generator=gen, dtype=torch.float64) < args.missing] = math.nan
+        rec = recordings_from_times(asm, t)
+        t0 = time.perf_counter()
+        fit = fit_population(rec, bootstrap=0)
+        seconds.append(time.perf_counter() - t0)
+        rows.append(rec.num_rows)
+        for n in names:
+            est[n].append(getattr(fit, n))
+        est["task_log_sd"].append(float(np.mean(fit.task_log_sd)))
+        est["task_means"].append(float(np.mean(fit.task_means / true_means)))
+    want = {n: truth[n] for n in names}
+    want["task_log_sd"] = float(np.mean(list(truth["task_log_sd"].values())))
+    want["task_means"] = 1.0
+    print(f"{args.sets} data sets of {args.operators} operators x {args.folders} folders "
+          f"({np.mean(rows):.0f} rows on average); point fit {np.mean(seconds):.3f} s each")
+    print(f"{'parameter':<18}{'truth':>9}{'mean':>9}{'sd':>9}")
+    for n, v in est.items():
+        label = "task_means/truth" if n == "task_means" else n
+        print(f"{label:<18}{want[n]:>9.4f}{np.mean(v):>9.4f}{np.std(v, ddof=1):>9.4f}")
+
+
+if __name__ == "__main__":
+    main()
