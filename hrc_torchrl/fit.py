@@ -170,6 +170,25 @@ def _minimise_slope(fun, lo: float = -0.5) -> float:
     return x if fun(x) <= vals[j] else float(grid[j])
 
 
+def _additive_fit(x: np.ndarray, first: tuple[np.ndarray, np.ndarray],
+                  second: tuple[np.ndarray, np.ndarray], start: np.ndarray
+                  ) -> tuple[np.ndarray, np.ndarray]:
+    """Least squares ``x ~ A[i] + B[j]`` by alternating projections (exact for unbalanced
+    layouts). ``first`` / ``second``: each row's level index (``i`` / ``j``) and each level's
+    count (floored at 1); ``start``: the initial ``B``. Returns ``(A, B)``; their common constant
+    is arbitrary (``A`` is the projection given the final ``B``)."""
+    (i, ni), (j, nj) = first, second
+    b = start
+    for _ in range(2000):
+        a = np.bincount(i, x - b[j], ni.shape[0]) / ni
+        b_new = np.bincount(j, x - a[i], nj.shape[0]) / nj
+        done = np.abs(b_new - b).max() < 1e-12
+        b = b_new
+        if done:
+            break
+    return np.bincount(i, x - b[j], ni.shape[0]) / ni, b
+
+
 def _estimate(y: np.ndarray, k: np.ndarray, cell: np.ndarray, cell_op: np.ndarray,
               cell_f: np.ndarray, n_tasks: int, n_ops: int, floor: float,
               start: np.ndarray | None = None) -> dict[str, Any]:
@@ -189,16 +208,8 @@ def _estimate(y: np.ndarray, k: np.ndarray, cell: np.ndarray, cell_op: np.ndarra
     n_ek = ek_key.shape[0]
     ek_op, ek_task = ek_key // n_tasks, ek_key % n_tasks
     nek = np.bincount(ek, minlength=n_ek).astype(np.float64)
-    g = (np.bincount(ek, y, n_ek) / nek if start is None else start[ek_task].astype(np.float64))
-    c = np.zeros(n_cells)
-    for _ in range(2000):
-        c = np.bincount(cell, y - g[ek], n_cells) / nc
-        g_new = np.bincount(ek, y - c[cell], n_ek) / nek
-        done = np.abs(g_new - g).max() < 1e-12
-        g = g_new
-        if done:
-            break
-    c = np.bincount(cell, y - g[ek], n_cells) / nc
+    g0 = np.bincount(ek, y, n_ek) / nek if start is None else start[ek_task].astype(np.float64)
+    c, g = _additive_fit(y, (cell, nc), (ek, nek), g0)
     eps = y - g[ek] - c[cell]
     df = n - n_cells - n_ek + n_ops  # one constant per operator is shared by c and g
     if df <= 0:
@@ -211,16 +222,8 @@ def _estimate(y: np.ndarray, k: np.ndarray, cell: np.ndarray, cell_op: np.ndarra
     # g = a_k + h_e + w_ek (additive fit on the cells present); h_e moves to the folder cells
     n_task_cells = np.maximum(np.bincount(ek_task, minlength=n_tasks), 1).astype(np.float64)
     n_op_cells = np.maximum(np.bincount(ek_op, minlength=n_ops), 1).astype(np.float64)
-    a = np.bincount(ek_task, g, n_tasks) / n_task_cells
-    h = np.zeros(n_ops)
-    for _ in range(2000):
-        h = np.bincount(ek_op, g - a[ek_task], n_ops) / n_op_cells
-        a_new = np.bincount(ek_task, g - h[ek_op], n_tasks) / n_task_cells
-        done = np.abs(a_new - a).max() < 1e-12
-        a = a_new
-        if done:
-            break
-    h = np.bincount(ek_op, g - a[ek_task], n_ops) / n_op_cells
+    h, a = _additive_fit(g, (ek_op, n_op_cells), (ek_task, n_task_cells),
+                         np.bincount(ek_task, g, n_tasks) / n_task_cells)
     inter = g - a[ek_task] - h[ek_op]
     c = c + h[cell_op]
     df_w = n_ek - n_ops - int((nk_raw > 0).sum()) + 1

@@ -222,7 +222,7 @@ class PopulationTimeModel(OperatorTimeModel):
     For episode row ``e`` (``shape[0]``: one operator per episode), iteration ``i`` (``shape[1]``:
     the folders of the episode, in order) and operator task ``k``::
 
-        log d[e, i, k] = log m_k - s_k^2 / 2 + u_e + w[e, k] + v[e, i] + L(f_e + i) + s_k z[e, i, k]
+        log d[e, i, k] = log m_k - s_k^2/2 + u_e + w[e, k] + v[e, i] + L(f_e + i) + s_k z[e, i, k]
         u_e ~ N(0, sd_operator^2)   w[e, k] ~ N(0, sd_operator_task^2)   v[e, i] ~ N(0, sd_folder^2)
         z ~ N(0, 1)
         f_e ~ U[experience[0], experience[1]]
@@ -235,7 +235,7 @@ class PopulationTimeModel(OperatorTimeModel):
     0 with slope ``learning_slope`` per folder and tends to ``log(floor)``. Within one folder the
     log-durations of two tasks have correlation ``(sd_operator^2 + sd_folder^2) / (sd_operator^2
     + sd_folder^2 + sd_operator_task^2 + s_k s_l)`` across the population (0.49 with the
-    defaults) and ``sd_folder^2 / (sd_folder^2 + s_k s_l)`` for one operator (0.27).
+    defaults) and ``sd_folder^2 / (sd_folder^2 + s_k s_l)`` for one operator (0.31).
 
     The generator is consumed in a fixed order whatever the parameter values (``u`` ``[E]``, ``f``
     ``[E]``, ``v`` ``[E, I]``, ``z`` ``[E, I, K]``, then ``w`` ``[E, K]`` only where
@@ -332,7 +332,8 @@ class PopulationTimeModel(OperatorTimeModel):
                 "task_log_sd": {t: float(s) for t, s in zip(ids, self.task_log_sd.tolist(),
                                                             strict=True)},
                 "sd_operator": self.sd_operator, "sd_folder": self.sd_folder,
-                "sd_operator_task": self.sd_operator_task, "learning_slope": self.learning_slope, "learning_floor": self.learning_floor,
+                "sd_operator_task": self.sd_operator_task,
+                "learning_slope": self.learning_slope, "learning_floor": self.learning_floor,
                 "experience": list(self.experience), "fatigue": self.fatigue}
 
     # ---- the model -------------------------------------------------------------------------
@@ -398,7 +399,8 @@ class PopulationTimeModel(OperatorTimeModel):
     def expected_times(self, iteration: int = 0) -> torch.Tensor:
         """The true expectation ``[T]`` float32 (minutes, NaN where the operator cannot work) of
         the durations of iteration ``iteration`` of an episode:
-        ``m_k exp((sd_operator^2 + sd_operator_task^2 + sd_folder^2) / 2) E[exp L(f + iteration)]``."""
+        ``m_k exp((sd_operator^2 + sd_operator_task^2 + sd_folder^2) / 2)
+        E[exp L(f + iteration)]``."""
         scale = math.exp(0.5 * (self.sd_operator ** 2 + self.sd_operator_task ** 2
                                 + self.sd_folder ** 2)) \
             * self.mean_learning_factor(iteration)
