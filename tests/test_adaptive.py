@@ -122,6 +122,29 @@ def test_kalman_filter_matches_dense_conditioning(folder_assembly) -> None:
     assert float((vk[0, op] - v_est[0]).min()) > 0.0
 
 
+def test_kalman_covariance_stays_a_covariance_over_long_episodes(folder_assembly) -> None:
+    """300 folders of every operator task (3900 updates) in float64: the covariance stays
+    symmetric with a positive diagonal and no negative eigenvalue beyond rounding, and the
+    per-task posterior variances only shrink."""
+    problem, _ = _problem("shift", "scenario.operator_model.sd_operator_task=0.1")
+    prior = PacePrior.from_model(problem.operator_model, 10)
+    est = PaceEstimate(prior, num_envs=4)
+    op = list(folder_assembly.operator_tasks)
+    gen = torch.Generator().manual_seed(4)
+    _, first = est.task_theta()
+    for _ in range(300):
+        for k in op:
+            d = torch.exp(torch.randn(4, generator=gen, dtype=torch.float64) * 0.2)
+            est.observe(torch.ones(4, dtype=torch.bool), torch.full((4,), k), d)
+        est.end_folder(torch.ones(4, dtype=torch.bool))
+    c = est.cov
+    assert float((c - c.transpose(1, 2)).abs().max()) < 1e-12
+    assert float(torch.linalg.eigvalsh(c).min()) > -1e-12
+    _, last = est.task_theta()
+    assert bool((last[:, op] > 0).all()) and bool((last[:, op] < first[:, op]).all())
+    assert bool(torch.isfinite(est.expected()).all())
+
+
 def test_operator_task_profile_is_learned_over_a_shift(folder_assembly) -> None:
     """An operator 30 % slower than its pace at one task only: after a few folders the
     estimate expects that task to be slow and the others not, where the estimate without the
