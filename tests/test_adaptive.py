@@ -535,3 +535,15 @@ def test_pace_headroom_benchmark_rows(folder_assembly) -> None:
         prior_sd_task=(0.1, 0.0))}
     assert rows["dispatch_hedged (prior sd_task=0.1)"]["mean"] == rows["dispatch_hedged"]["mean"]
     assert rows["dispatch_hedged (prior sd_task=0)"]["mean"] != rows["dispatch_hedged"]["mean"]
+
+
+def test_adaptive_rules_report_the_prior_they_assume(folder_assembly) -> None:
+    """The evaluation's record of each adaptive rule names its prior's spreads, the operator x
+    task one included, and only ``dispatch_hedged`` says it ranks by the expected makespan."""
+    _, inputs = _problem("shift", "scenario.operator_model.sd_operator_task=0.07")
+    for name in ("dispatch_adaptive", "dispatch_hedged"):
+        sched, info = registry.build(name, inputs)
+        assert sched.name == name and sched.hedge == (name == "dispatch_hedged")
+        assert info["prior"] == {"sd_operator": pytest.approx(0.10), "sd_folder": pytest.approx(0.08),
+                                 "sd_operator_task": pytest.approx(0.07)}
+        assert ("estimate" in info) == (name == "dispatch_hedged")

@@ -204,11 +204,15 @@ class PaceEstimate:
     def task_theta(self) -> tuple[torch.Tensor, torch.Tensor]:
         """Posterior mean and variance ``[N, T]`` of each task's level ``u + v + w_k + l_i``
         (equal to :meth:`theta` on every task where ``sd_task = 0``)."""
-        c, m = self.cov, self.mean
-        mean, var = self.theta()
+        return self._task_levels(*self.theta())
+
+    def _task_levels(self, mean: torch.Tensor, var: torch.Tensor
+                     ) -> tuple[torch.Tensor, torch.Tensor]:
+        """:meth:`task_theta` from the folder level's posterior ``(mean, var)`` (:meth:`theta`)."""
+        c = self.cov
         diag = torch.diagonal(c, dim1=1, dim2=2)[:, 2:]
         cross = c[:, 0, 2:] + c[:, 1, 2:]
-        return mean.unsqueeze(-1) + m[:, 2:], var.unsqueeze(-1) + diag + 2.0 * cross
+        return mean.unsqueeze(-1) + self.mean[:, 2:], var.unsqueeze(-1) + diag + 2.0 * cross
 
     def pace(self) -> tuple[torch.Tensor, torch.Tensor]:
         """``exp(mean of theta)`` (the pace relative to the average operator) and the posterior
@@ -227,8 +231,8 @@ class PaceEstimate:
         level's, ``var_k - var``, added to its task-level variance: the ``w`` are taken as
         independent given the level); and the relative variance of the level shared by all its
         tasks, ``exp(var) - 1`` ``[N]`` (``var``: the posterior variance of ``theta``)."""
-        _, var = self.theta()
-        mean_k, var_k = self.task_theta()
+        mean, var = self.theta()
+        mean_k, var_k = self._task_levels(mean, var)
         mu = self.prior.expected(mean_k, var_k)
         extra = (var_k - var.unsqueeze(-1)).clamp(min=0.0)
         return mu, self.prior.task_variance(mu, extra), torch.expm1(var)

@@ -153,20 +153,21 @@ def pace_prior(inputs: BuildInputs) -> PacePrior:
                                 samples=int(d["samples"]), seed=int(d["seed"]))
 
 
-def _dispatch_adaptive(inputs: BuildInputs) -> Built:
-    prior = pace_prior(inputs)
-    sched = AdaptiveDispatchScheduler(prior, operator_means=dispatch_means(inputs))
-    return sched, {"rule": "replan", "expected_times": "online pace estimate",
-                   "prior": {"sd_operator": prior.sd_operator, "sd_folder": prior.sd_folder}}
-
-
-def _dispatch_hedged(inputs: BuildInputs) -> Built:
-    prior = pace_prior(inputs)
-    sched = AdaptiveDispatchScheduler(prior, hedge=True, operator_means=dispatch_means(inputs),
-                                      name="dispatch_hedged")
-    return sched, {"rule": "replan", "expected_times": "online pace estimate",
-                   "estimate": "expected makespan under the predictive uncertainty",
-                   "prior": {"sd_operator": prior.sd_operator, "sd_folder": prior.sd_folder}}
+def _adaptive(hedge: bool, name: str) -> Callable[[BuildInputs], Built]:
+    """``dispatch_adaptive`` (``hedge=False``) or ``dispatch_hedged``: the re-planning rule on
+    the online pace estimate, ranked by the makespan of the expected times or by the expected
+    makespan under the estimate's uncertainty."""
+    def build(inputs: BuildInputs) -> Built:
+        prior = pace_prior(inputs)
+        sched = AdaptiveDispatchScheduler(prior, hedge=hedge, operator_means=dispatch_means(inputs),
+                                          name=name)
+        info = {"rule": "replan", "expected_times": "online pace estimate",
+                "prior": {"sd_operator": prior.sd_operator, "sd_folder": prior.sd_folder,
+                          "sd_operator_task": prior.sd_task}}
+        if hedge:
+            info["estimate"] = "expected makespan under the predictive uncertainty"
+        return sched, info
+    return build
 
 
 def _dispatch_rest_ahead(inputs: BuildInputs) -> Built:
@@ -211,8 +212,10 @@ _SPECS = (
     SchedulerSpec("static_saa", _static_saa, _always, settings=("static_saa",)),
     SchedulerSpec("dispatch", _dispatch(False), _always, settings=("dispatch",)),
     SchedulerSpec("dispatch_greedy", _dispatch(True), _always, settings=("dispatch",)),
-    SchedulerSpec("dispatch_adaptive", _dispatch_adaptive, _always, settings=("dispatch",)),
-    SchedulerSpec("dispatch_hedged", _dispatch_hedged, _always, settings=("dispatch",)),
+    SchedulerSpec("dispatch_adaptive", _adaptive(False, "dispatch_adaptive"), _always,
+                  settings=("dispatch",)),
+    SchedulerSpec("dispatch_hedged", _adaptive(True, "dispatch_hedged"), _always,
+                  settings=("dispatch",)),
     SchedulerSpec("dispatch_rest_ahead", _dispatch_rest_ahead,
                   _needs_rest_named("dispatch_rest_ahead"), settings=("dispatch",)),
     SchedulerSpec("rollout", _rollout,
