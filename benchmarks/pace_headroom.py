@@ -4,6 +4,8 @@
     python benchmarks/pace_headroom.py --scenario shift --episodes 200
     python benchmarks/pace_headroom.py --scenario shift --prior-sd-task 0 0.1 \
         scenario.operator_model.sd_operator_task=0.1 scenario.operator_model.task_log_sd=0.083
+    python benchmarks/pace_headroom.py --prior-outlier-rate 0 \
+        scenario.operator_model.interruption_rate=0.03
 
 On the evaluation's folders (the same ``eval_seed`` and sampler as ``python -m
 hrc_torchrl.evaluate``) it runs ``dispatch`` (the population's expected times),
@@ -47,11 +49,15 @@ from hrc_torchrl.schedulers.solver import nominal_schedule
 
 
 def headroom(scenario: str, episodes: int, eval_seed: int, resamples: int,
-             overrides: tuple[str, ...] = (), prior_sd_task: tuple[float, ...] = ()) -> list[dict]:
+             overrides: tuple[str, ...] = (), prior_sd_task: tuple[float, ...] = (),
+             prior_outlier_rate: tuple[float, ...] = ()) -> list[dict]:
     """One row per scheduler: ``name``, ``mean``, ``vs_dispatch`` / ``p95_vs_dispatch``
-    (paired, with CIs), ``closes`` (share of ``dispatch``'s gap to the bound closed).
+    (paired, with CIs), ``closes`` (share of ``dispatch``'s gap to the bound closed); a row
+    with another prior also ``vs_hedged`` (paired with ``dispatch_hedged`` on the model's own).
     ``prior_sd_task``: also ``dispatch_hedged`` with its prior's operator x task spread set to
-    each of these values instead of the model's (a prior that is wrong about the profiles)."""
+    each of these values instead of the model's (a prior that is wrong about the profiles);
+    ``prior_outlier_rate``: the same with the estimate's outlier rate (0: the plain filter,
+    which believes every completion) instead of the model's interruption rate."""
     cfg = compose_config([f"scenario={scenario}", *overrides], config_name="evaluate")
     problem = problem_from_cfg(cfg)
     model = problem.operator_model
@@ -69,10 +75,12 @@ def headroom(scenario: str, episodes: int, eval_seed: int, resamples: int,
     prior, means = registry.pace_prior(inputs), registry.dispatch_means(inputs)
     schedulers = [registry.build(name, inputs)[0]
                   for name in ("dispatch", "dispatch_adaptive", "dispatch_hedged")]
-    for sd in prior_sd_task:
-        other = PacePrior.from_model(model, problem.iterations, sd_task=sd)
+    others = [(f"sd_task={sd:g}", {"sd_task": sd}) for sd in prior_sd_task] + \
+        [(f"outlier_rate={p:g}", {"outlier_rate": p}) for p in prior_outlier_rate]
+    for label, kwargs in others:
+        other = PacePrior.from_model(model, problem.iterations, **kwargs)
         schedulers.append(AdaptiveDispatchScheduler(
-            other, hedge=True, operator_means=means, name=f"dispatch_hedged (prior sd_task={sd:g})"))
+            other, hedge=True, operator_means=means, name=f"dispatch_hedged (prior {label})"))
     schedulers += [PaceOracleDispatchScheduler(prior, level.cpu(), operator_means=means),
                   PaceOracleDispatchScheduler(prior, level.cpu(), hedge=True, operator_means=means,
                                               name="dispatch_pace_oracle_hedged")]
@@ -92,6 +100,9 @@ def headroom(scenario: str, episodes: int, eval_seed: int, resamples: int,
             row["p95_vs_dispatch"] = paired_quantile_difference(x, totals["dispatch"],
                                                                 resamples=resamples)
             row["closes"] = float(-row["vs_dispatch"]["mean"] / gap)
+        if name.startswith("dispatch_hedged ("):  # another prior: paired with the model's own
+            row["vs_hedged"] = paired_difference(x, totals["dispatch_hedged"],
+                                                 resamples=resamples)
         rows.append(row)
     return rows
 
@@ -105,21 +116,26 @@ def main() -> None:
     ap.add_argument("--threads", type=int, default=1)
     ap.add_argument("--prior-sd-task", type=float, nargs="+", default=[],
                     help="add dispatch_hedged with these operator x task spreads in its prior")
+    ap.add_argument("--prior-outlier-rate", type=float, nargs="+", default=[],
+                    help="add dispatch_hedged with these outlier rates in its prior")
     argv = sys.argv[1:]  # key=value anywhere on the line: config overrides
     overrides = [a for a in argv if "=" in a and not a.startswith("-")]
     args = ap.parse_args([a for a in argv if a not in overrides])
     torch.set_num_threads(args.threads)
     print("| scenario | scheduler | mean | p95 | Δ mean vs dispatch [95% CI] "
-          "| Δ p95 vs dispatch [95% CI] | share of dispatch's gap closed |")
-    print("|---|---|---|---|---|---|---|")
+          "| Δ p95 vs dispatch [95% CI] | share of dispatch's gap closed "
+          "| Δ mean vs dispatch_hedged [95% CI] |")
+    print("|---|---|---|---|---|---|---|---|")
     for scenario in args.scenario:
         for r in headroom(scenario, args.episodes, args.eval_seed, args.resamples,
-                          tuple(overrides), tuple(args.prior_sd_task)):
-            d, q = r.get("vs_dispatch"), r.get("p95_vs_dispatch")
+                          tuple(overrides), tuple(args.prior_sd_task),
+                          tuple(args.prior_outlier_rate)):
+            d, q, h = r.get("vs_dispatch"), r.get("p95_vs_dispatch"), r.get("vs_hedged")
             cells = [scenario, r["name"], f"{r['mean']:.3f}", f"{r['p95']:.3f}",
                      f"{d['mean']:+.3f} [{d['ci_low']:+.3f}, {d['ci_high']:+.3f}]" if d else "—",
                      f"{q['diff']:+.3f} [{q['ci_low']:+.3f}, {q['ci_high']:+.3f}]" if q else "—",
-                     f"{100 * r['closes']:.0f} %" if "closes" in r else "—"]
+                     f"{100 * r['closes']:.0f} %" if "closes" in r else "—",
+                     f"{h['mean']:+.3f} [{h['ci_low']:+.3f}, {h['ci_high']:+.3f}]" if h else "—"]
             print("| " + " | ".join(cells) + " |", flush=True)
 
 

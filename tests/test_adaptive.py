@@ -181,6 +181,78 @@ def test_prior_expectation_is_the_population_models(folder_assembly, sd_task) ->
         est.end_folder(torch.tensor([True]))  # no observation: the prior of the next folder
 
 
+def test_prior_expectation_includes_interruptions(folder_assembly) -> None:
+    """With interruptions the prior's expected durations are the model's (their mean delay
+    included) and its task variances add theirs (exponential: rate 2 m^2 - (rate m)^2)."""
+    problem, _ = _problem("shift", "scenario.operator_model.interruption_rate=0.04",
+                          "scenario.operator_model.interruption_minutes=1.5")
+    model = problem.operator_model
+    prior = PacePrior.from_model(model, 10)
+    assert prior.outlier_rate == 0.04 and prior.delay == pytest.approx(0.06)
+    est = PaceEstimate(prior, num_envs=1)
+    want = model.expected_times(iteration=0).double().nan_to_num(0.0)
+    assert torch.allclose(est.expected()[0], want, rtol=1e-6)
+    mu, var, _ = est.predictive()
+    works = torch.isfinite(prior.base)
+    lognormal = (mu - 0.06)[0, works]
+    s2 = prior.log_var[works] + (est.task_theta()[1][0, works] - est.theta()[1][0])
+    want_var = lognormal ** 2 * torch.expm1(s2) + (0.04 * 2 * 1.5 ** 2 - 0.06 ** 2)
+    assert torch.allclose(var[0, works], want_var, rtol=1e-9)
+    assert bool((var[0, ~works] == 0).all())
+
+
+def test_outlier_update_is_the_exact_mixture_posterior(folder_assembly) -> None:
+    """With ``outlier_rate`` p, a completion is believed with its posterior probability: the
+    level of the observed task has, after the update, the mean and variance of the exact
+    posterior under the likelihood ``(1 - p) N(y; theta, s^2) + p N(y; pred, S + o^2)``
+    (an outlier says nothing about theta), computed here by quadrature over theta."""
+    problem, _ = _problem("population")
+    prior = PacePrior.from_model(problem.operator_model, 1, outlier_rate=0.05)
+    k = folder_assembly.operator_tasks[3]
+    nominal = float(torch.exp(prior.base[k] + 0.5 * prior.log_var[k]))
+    for factor in (1.0, 1.5, 4.0):
+        est = PaceEstimate(prior, num_envs=1)
+        m0, v0 = (float(x[0, k]) for x in est.task_theta())
+        est.observe(torch.tensor([True]), torch.tensor([k]),
+                    torch.tensor([factor * nominal], dtype=torch.float64))
+        m1, v1 = (float(x[0, k]) for x in est.task_theta())
+        y = math.log(factor * nominal) - float(prior.base[k])  # theta includes the offset
+        s2, p = float(prior.log_var[k]), prior.outlier_rate
+        theta = torch.linspace(m0 - 12 * v0 ** 0.5, m0 + 12 * v0 ** 0.5, 400_001,
+                               dtype=torch.float64)
+        dens = lambda x, var: torch.exp(-0.5 * x ** 2 / var) / math.sqrt(2 * math.pi * var)  # noqa: E731
+        like = (1 - p) * dens(y - theta, s2) + p * dens(torch.tensor(y - m0), v0 + s2
+                                                        + prior.outlier_log_sd ** 2)
+        post = dens(theta - m0, v0) * like
+        post = post / post.sum()
+        mean = float((post * theta).sum())
+        assert m1 == pytest.approx(mean, abs=1e-7)  # the grid's error
+        assert v1 == pytest.approx(float((post * (theta - mean) ** 2).sum()), rel=1e-6)
+
+
+def test_outlier_rate_guards_the_estimate_against_an_interruption(folder_assembly) -> None:
+    """One task that took four times its expected duration (an interruption) moves the plain
+    filter's pace by about half its log; with an outlier rate it moves it by a tenth of that at
+    most, while an ordinary completion moves both alike."""
+    problem, _ = _problem("population")
+    plain = PacePrior.from_model(problem.operator_model, 1)
+    robust = PacePrior.from_model(problem.operator_model, 1, outlier_rate=0.02)
+    assert plain.outlier_rate == 0.0
+    k = folder_assembly.operator_tasks[0]
+    nominal = float(torch.exp(plain.base[k] + 0.5 * plain.log_var[k]))
+    moved = {}
+    for factor in (4.0, 1.1):
+        for name, prior in (("plain", plain), ("robust", robust)):
+            est = PaceEstimate(prior, num_envs=1)
+            before = float(est.theta()[0][0])
+            est.observe(torch.tensor([True]), torch.tensor([k]),
+                        torch.tensor([factor * nominal], dtype=torch.float64))
+            moved[name, factor] = float(est.theta()[0][0]) - before
+    assert moved["plain", 4.0] > 0.4
+    assert 0 <= moved["robust", 4.0] < 0.1 * moved["plain", 4.0]
+    assert moved["robust", 1.1] == pytest.approx(moved["plain", 1.1], rel=0.02)
+
+
 def test_fast_operator_is_learned(folder_assembly) -> None:
     problem, _ = _problem("population")
     prior = PacePrior.from_model(problem.operator_model, 1)
@@ -531,19 +603,26 @@ def test_pace_headroom_benchmark_rows(folder_assembly) -> None:
         bench.headroom("high_variance", 5, 7, resamples=10)
     # other priors on the operator x task spread: the model's own is dispatch_hedged exactly
     rows = {r["name"]: r for r in bench.headroom(
-        "shift", 8, 7, resamples=50, overrides=("scenario.operator_model.sd_operator_task=0.1",),
-        prior_sd_task=(0.1, 0.0))}
-    assert rows["dispatch_hedged (prior sd_task=0.1)"]["mean"] == rows["dispatch_hedged"]["mean"]
-    assert rows["dispatch_hedged (prior sd_task=0)"]["mean"] != rows["dispatch_hedged"]["mean"]
+        "shift", 8, 7, resamples=50, overrides=("scenario.operator_model.sd_operator_task=0.1",
+                                                "scenario.operator_model.interruption_rate=0.05"),
+        prior_sd_task=(0.1, 0.0), prior_outlier_rate=(0.05, 0.0))}
+    hedged = rows["dispatch_hedged"]["mean"]
+    assert rows["dispatch_hedged (prior sd_task=0.1)"]["mean"] == hedged
+    assert rows["dispatch_hedged (prior sd_task=0)"]["mean"] != hedged
+    # and on the outlier rate: the model's interruption rate is the default
+    assert rows["dispatch_hedged (prior outlier_rate=0.05)"]["mean"] == hedged
+    assert rows["dispatch_hedged (prior outlier_rate=0)"]["mean"] != hedged
 
 
 def test_adaptive_rules_report_the_prior_they_assume(folder_assembly) -> None:
     """The evaluation's record of each adaptive rule names its prior's spreads, the operator x
     task one included, and only ``dispatch_hedged`` says it ranks by the expected makespan."""
-    _, inputs = _problem("shift", "scenario.operator_model.sd_operator_task=0.07")
+    _, inputs = _problem("shift", "scenario.operator_model.sd_operator_task=0.07",
+                         "scenario.operator_model.interruption_rate=0.02")
     for name in ("dispatch_adaptive", "dispatch_hedged"):
         sched, info = registry.build(name, inputs)
         assert sched.name == name and sched.hedge == (name == "dispatch_hedged")
         assert info["prior"] == {"sd_operator": pytest.approx(0.10), "sd_folder": pytest.approx(0.08),
-                                 "sd_operator_task": pytest.approx(0.07)}
+                                 "sd_operator_task": pytest.approx(0.07),
+                                 "outlier_rate": pytest.approx(0.02)}
         assert ("estimate" in info) == (name == "dispatch_hedged")

@@ -415,6 +415,33 @@ def test_population_common_random_numbers_across_parameters(folder: Assembly) ->
     assert torch.allclose(ratio, ratio[:, :1, :1].expand_as(ratio), atol=1e-5)
 
 
+def test_population_interruptions_add_exponential_minutes(folder: Assembly) -> None:
+    """Interruptions are drawn after everything else, so the same generator gives the same
+    log-normal part: the difference to the model without them is 0 or an interruption, on a
+    share ``interruption_rate`` of the executions, of mean ``interruption_minutes``
+    (exponential: sd = mean); ``expected_times`` adds ``rate x minutes``."""
+    rate, minutes = 0.05, 0.8
+    plain = make_operator_model(folder, POP)
+    hit = make_operator_model(folder, {**POP, "interruption_rate": rate,
+                                       "interruption_minutes": minutes})
+    op = list(folder.operator_tasks)
+    a = plain.sample((4000, 5), _gen(31))[..., op].double()
+    b = hit.sample((4000, 5), _gen(31))[..., op].double()
+    extra = b - a
+    assert float(extra.min()) > -1e-5  # float32 rounding only
+    on = extra > 1e-5
+    n = on.numel()
+    share = float(on.double().mean())
+    assert abs(share - rate) < 5 * math.sqrt(rate * (1 - rate) / n)
+    x = extra[on]
+    assert abs(float(x.mean()) - minutes) < 5 * minutes / math.sqrt(x.numel())
+    assert abs(float(x.std()) - minutes) < 0.1 * minutes
+    want = plain.expected_times()[op].double() + rate * minutes
+    assert torch.allclose(hit.expected_times()[op].double(), want, rtol=1e-6)
+    assert hit.to_cfg()["interruption_rate"] == rate
+    assert make_operator_model(folder, hit.to_cfg()).interruption_minutes == minutes
+
+
 def test_population_refuses_more_than_two_batch_dims(folder: Assembly) -> None:
     with pytest.raises(ValueError, match="episodes"):
         make_operator_model(folder, POP).sample((2, 3, 4), _gen(0))
@@ -441,6 +468,9 @@ def test_population_refuses_more_than_two_batch_dims(folder: Assembly) -> None:
     ({"experience": 3}, "scenario.operator_model.experience", "3"),
     ({"experience": [-1, 5]}, "scenario.operator_model.experience[0]", "-1"),
     ({"fatigue": -0.5}, "scenario.operator_model.fatigue", "-0.5"),
+    ({"interruption_rate": -0.01}, "scenario.operator_model.interruption_rate", "-0.01"),
+    ({"interruption_rate": 0.9}, "scenario.operator_model.interruption_rate", "0.9"),
+    ({"interruption_minutes": 0.0}, "scenario.operator_model.interruption_minutes", "0.0"),
     ({"sigma": 0.2}, "scenario.operator_model", "sigma"),
 ])
 def test_population_bad_parameters_refused(folder: Assembly, cfg: dict, key: str,

@@ -15,3 +15,5 @@ learning_slope: -0.01     # d log(time) / d folder at experience 0
 learning_floor: 0.75      # time after unlimited practice / time at experience 0
 experience: [0, 20]       # the operator's experience at the episode's first folder ~ U[low, high]
 fatigue: 0.0              # durations x exp(fatigue * stress) at assignment (applied by the env)
+interruption_rate: 0.0    # probability that one operator task execution is interrupted (0: none)
+interruption_minutes: 1.0 # mean extra minutes of an interruption (exponential)

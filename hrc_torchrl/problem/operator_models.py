@@ -210,10 +210,14 @@ POPULATION_DEFAULTS: dict[str, Any] = {
     "learning_floor": 0.75,   # time after unlimited practice, as a fraction of the time at 0
     "experience": [0.0, 20.0],  # starting experience f (folders), uniform on this range
     "fatigue": 0.0,           # exp(fatigue * stress) factor, applied by the env at assignment
+    "interruption_rate": 0.0,  # probability that one operator task execution is interrupted
+    "interruption_minutes": 1.0,  # mean extra minutes of an interruption (exponential)
 }
 MAX_LOG_SD = 1.0          # a factor e per sd: far beyond any recorded spread
 MAX_EXPERIENCE = 1e4      # folders
 MAX_FATIGUE = 10.0
+MAX_INTERRUPTION_RATE = 0.5  # an interruption is the exception, not the rule
+MAX_INTERRUPTION_MINUTES = 60.0
 
 
 class PopulationTimeModel(OperatorTimeModel):
@@ -225,6 +229,8 @@ class PopulationTimeModel(OperatorTimeModel):
         log d[e, i, k] = log m_k - s_k^2/2 + u_e + w[e, k] + v[e, i] + L(f_e + i) + s_k z[e, i, k]
         u_e ~ N(0, sd_operator^2)   w[e, k] ~ N(0, sd_operator_task^2)   v[e, i] ~ N(0, sd_folder^2)
         z ~ N(0, 1)
+        d[e, i, k] += b[e, i, k] x[e, i, k]     (optional interruptions, off by default)
+        b ~ Bernoulli(interruption_rate)   x ~ Exponential(mean interruption_minutes)
         f_e ~ U[experience[0], experience[1]]
         L(n) = log(floor + (1 - floor) exp(-rate n)),   rate = -learning_slope / (1 - floor)
 
@@ -232,14 +238,17 @@ class PopulationTimeModel(OperatorTimeModel):
     ``w = 0``) on an average day (``v = 0``) at experience 0 (``L = 0``); its median is
     ``m_k exp(-s_k^2 / 2)``. ``w`` is the operator's own profile over the tasks (one is quicker
     than its pace at task 3, slower at task 7), fixed for the episode like ``u``. ``L`` starts at
-    0 with slope ``learning_slope`` per folder and tends to ``log(floor)``. Within one folder the
+    0 with slope ``learning_slope`` per folder and tends to ``log(floor)``. An interruption (a
+    dropped part, a question, a fetch: a heavy right tail that the log-normal has not) adds its
+    minutes to one execution and says nothing about the operator's pace. Within one folder the
     log-durations of two tasks have correlation ``(sd_operator^2 + sd_folder^2) / (sd_operator^2
     + sd_folder^2 + sd_operator_task^2 + s_k s_l)`` across the population (0.49 with the
     defaults) and ``sd_folder^2 / (sd_folder^2 + s_k s_l)`` for one operator (0.31).
 
     The generator is consumed in a fixed order whatever the parameter values (``u`` ``[E]``, ``f``
     ``[E]``, ``v`` ``[E, I]``, ``z`` ``[E, I, K]``, then ``w`` ``[E, K]`` only where
-    ``sd_operator_task > 0``), so models that differ only in their parameters see common random
+    ``sd_operator_task > 0``, then ``b`` and ``x`` ``[E, I, K]`` only where
+    ``interruption_rate > 0``), so models that differ only in their parameters see common random
     numbers (and a model without the operator x task term draws exactly what it drew before the
     term existed). Samples are clamped to ``[MIN_MINUTES, MAX_MINUTES]`` (never active
     at realistic parameters). ``fatigue`` is carried, not applied: the environments multiply an
@@ -253,7 +262,8 @@ class PopulationTimeModel(OperatorTimeModel):
     def __init__(self, assembly: Assembly, *, task_means: torch.Tensor, task_log_sd: torch.Tensor,
                  sd_operator: float, sd_folder: float, learning_slope: float,
                  learning_floor: float, experience: tuple[float, float], fatigue: float = 0.0,
-                 sd_operator_task: float = 0.0, device="cpu"):
+                 sd_operator_task: float = 0.0, interruption_rate: float = 0.0,
+                 interruption_minutes: float = 1.0, device="cpu"):
         super().__init__(assembly, device)
         k = len(assembly.operator_tasks)
         if task_means.shape != (k,) or task_log_sd.shape != (k,):
@@ -267,6 +277,8 @@ class PopulationTimeModel(OperatorTimeModel):
         self.learning_slope, self.learning_floor = float(learning_slope), float(learning_floor)
         self.experience = (float(experience[0]), float(experience[1]))
         self.fatigue = float(fatigue)
+        self.interruption_rate = float(interruption_rate)
+        self.interruption_minutes = float(interruption_minutes)
         self.rate = (-self.learning_slope / (1.0 - self.learning_floor)
                      if self.learning_slope < 0 else 0.0)
         self._mu = torch.log(self.task_means) - 0.5 * self.task_log_sd ** 2
@@ -318,10 +330,15 @@ class PopulationTimeModel(OperatorTimeModel):
         if hi < lo:
             raise ConfigError(f"{w}.experience: expected low <= high, got {short_repr(exp_range)}")
         fatigue = check_number(f"{w}.fatigue", c["fatigue"], nonneg=True, maximum=MAX_FATIGUE)
+        irate = check_number(f"{w}.interruption_rate", c["interruption_rate"], nonneg=True,
+                             maximum=MAX_INTERRUPTION_RATE)
+        imin = check_number(f"{w}.interruption_minutes", c["interruption_minutes"], positive=True,
+                            maximum=MAX_INTERRUPTION_MINUTES)
         return cls(assembly, task_means=torch.tensor(means, dtype=torch.float64),
                    task_log_sd=torch.tensor(sds, dtype=torch.float64), sd_operator=sd_op,
                    sd_folder=sd_f, learning_slope=slope, learning_floor=floor,
-                   experience=(lo, hi), fatigue=fatigue, sd_operator_task=sd_ot, device=device)
+                   experience=(lo, hi), fatigue=fatigue, sd_operator_task=sd_ot,
+                   interruption_rate=irate, interruption_minutes=imin, device=device)
 
     def to_cfg(self) -> dict[str, Any]:
         """The plain ``operator_model`` block that :meth:`from_cfg` reads back to this model."""
@@ -334,7 +351,9 @@ class PopulationTimeModel(OperatorTimeModel):
                 "sd_operator": self.sd_operator, "sd_folder": self.sd_folder,
                 "sd_operator_task": self.sd_operator_task,
                 "learning_slope": self.learning_slope, "learning_floor": self.learning_floor,
-                "experience": list(self.experience), "fatigue": self.fatigue}
+                "experience": list(self.experience), "fatigue": self.fatigue,
+                "interruption_rate": self.interruption_rate,
+                "interruption_minutes": self.interruption_minutes}
 
     # ---- the model -------------------------------------------------------------------------
     def learning(self, n: torch.Tensor) -> torch.Tensor:
@@ -382,7 +401,13 @@ class PopulationTimeModel(OperatorTimeModel):
             w = torch.randn((e, k), generator=generator, device=dev, dtype=f64)
             level = level + self.sd_operator_task * w[:, None, :]
         log_d = self._mu.to(dev) + level + self.task_log_sd.to(dev) * z
-        d = torch.exp(log_d).clamp(min=MIN_MINUTES, max=MAX_MINUTES)
+        d = torch.exp(log_d)
+        if self.interruption_rate > 0:
+            hit = torch.rand((e, i, k), generator=generator, device=dev, dtype=f64)
+            x = torch.rand((e, i, k), generator=generator, device=dev, dtype=f64)
+            d = d + (hit < self.interruption_rate).double() * self.interruption_minutes \
+                * -torch.log1p(-x)
+        d = d.clamp(min=MIN_MINUTES, max=MAX_MINUTES)
         return d.reshape(*shape, k), level
 
     def mean_learning_factor(self, iteration: int = 0) -> float:
@@ -400,13 +425,17 @@ class PopulationTimeModel(OperatorTimeModel):
         """The true expectation ``[T]`` float32 (minutes, NaN where the operator cannot work) of
         the durations of iteration ``iteration`` of an episode:
         ``m_k exp((sd_operator^2 + sd_operator_task^2 + sd_folder^2) / 2)
-        E[exp L(f + iteration)]``."""
+        E[exp L(f + iteration)] + interruption_rate interruption_minutes``."""
         scale = math.exp(0.5 * (self.sd_operator ** 2 + self.sd_operator_task ** 2
                                 + self.sd_folder ** 2)) \
             * self.mean_learning_factor(iteration)
         out = torch.full((self.assembly.num_tasks,), math.nan, dtype=torch.float64)
-        out[self.op_idx] = self.task_means * scale
+        out[self.op_idx] = self.task_means * scale + self.interruption_delay()
         return out.to(torch.float32)
+
+    def interruption_delay(self) -> float:
+        """The expected extra minutes of interruptions per operator task execution."""
+        return self.interruption_rate * self.interruption_minutes
 
     def within_folder_correlation(self, *, same_operator: bool = False) -> float:
         """Correlation of two tasks' log-durations in one folder, at the mean task-level variance

@@ -23,6 +23,7 @@ is the model's expectation. Only completed durations enter, never the sampled fu
 
 from __future__ import annotations
 
+import dataclasses
 import math
 from dataclasses import dataclass
 
@@ -33,6 +34,7 @@ from hrc_torchrl.problem.operator_models import OperatorTimeModel, PopulationTim
 DEFAULT_SD_OPERATOR = 0.10  # assumed spreads for a model that has none (docs/populations.md §2)
 DEFAULT_SD_FOLDER = 0.08
 MIN_LOG_SD = 0.01  # a floor on s_k: a model without spread would give an infinite precision
+DEFAULT_OUTLIER_LOG_SD = 1.0  # an outlier's log-duration spread beyond the predictive (a factor e)
 
 
 @dataclass(frozen=True)
@@ -40,7 +42,12 @@ class PacePrior:
     """What the estimate starts from. ``base [T]`` (``b_k``, log-minutes; NaN where the operator
     cannot work), ``log_var [T]`` (``s_k^2``), ``sd_operator``, ``sd_folder`` (log-sd),
     ``offsets [I]`` (``l_i`` of each folder of an episode, log scale) and ``sd_task`` (log-sd of
-    the operator x task effect ``w_k``)."""
+    the operator x task effect ``w_k``). ``delay`` / ``delay_var``: mean (minutes) and variance
+    (minutes^2) of the interruption time added to one execution (the population model's
+    ``interruption_*``; 0 for a model without). ``outlier_rate``: the probability the estimate
+    gives a completion of being an outlier that says nothing about the pace (an interruption,
+    a mis-recorded time), whose log-duration is spread ``outlier_log_sd`` beyond the predictive
+    (0: every completion is believed, the plain Kalman filter)."""
 
     base: torch.Tensor
     log_var: torch.Tensor
@@ -48,17 +55,23 @@ class PacePrior:
     sd_folder: float
     offsets: torch.Tensor
     sd_task: float = 0.0
+    delay: float = 0.0
+    delay_var: float = 0.0
+    outlier_rate: float = 0.0
+    outlier_log_sd: float = DEFAULT_OUTLIER_LOG_SD
 
     @classmethod
     def from_model(cls, model: OperatorTimeModel, iterations: int, *,
                    sd_operator: float | None = None, sd_folder: float | None = None,
-                   sd_task: float | None = None, samples: int = 20_000, seed: int = 25_000
-                   ) -> PacePrior:
+                   sd_task: float | None = None, outlier_rate: float | None = None,
+                   outlier_log_sd: float = DEFAULT_OUTLIER_LOG_SD, samples: int = 20_000,
+                   seed: int = 25_000) -> PacePrior:
         """The prior of ``model`` for episodes of ``iterations`` folders. A population model gives
         its own parameters (``sd_operator`` / ``sd_folder`` / ``sd_task`` override them when
         given); another model its Monte Carlo mean and log-sd (``samples`` draws of generator
         ``seed``), with ``sd_operator`` / ``sd_folder`` / ``sd_task`` defaulting to 0.10 / 0.08
-        / 0."""
+        / 0. ``outlier_rate`` None: a population model's ``interruption_rate`` (0 for another
+        model)."""
         T = model.assembly.num_tasks
         op = torch.as_tensor(model.assembly.operator_tasks, dtype=torch.long)
         base = torch.full((T,), math.nan, dtype=torch.float64)
@@ -72,7 +85,11 @@ class PacePrior:
             log_var[op] = s2
             offsets = torch.tensor([math.log(model.mean_learning_factor(i))
                                     for i in range(iterations)], dtype=torch.float64)
-            return cls(base, log_var, su, sv, offsets, sw)
+            rate, minutes = model.interruption_rate, model.interruption_minutes
+            p = rate if outlier_rate is None else float(outlier_rate)
+            return cls(base, log_var, su, sv, offsets, sw, delay=rate * minutes,
+                       delay_var=rate * 2.0 * minutes ** 2 - (rate * minutes) ** 2,
+                       outlier_rate=p, outlier_log_sd=float(outlier_log_sd))
         su = DEFAULT_SD_OPERATOR if sd_operator is None else float(sd_operator)
         sv = DEFAULT_SD_FOLDER if sd_folder is None else float(sd_folder)
         sw = 0.0 if sd_task is None else float(sd_task)
@@ -82,23 +99,29 @@ class PacePrior:
         s2 = x.log().std(0).clamp(min=MIN_LOG_SD) ** 2
         base[op] = torch.log(mean) - 0.5 * s2 - 0.5 * (su ** 2 + sv ** 2 + sw ** 2)
         log_var[op] = s2
-        return cls(base, log_var, su, sv, torch.zeros(iterations, dtype=torch.float64), sw)
+        return cls(base, log_var, su, sv, torch.zeros(iterations, dtype=torch.float64), sw,
+                   outlier_rate=0.0 if outlier_rate is None else float(outlier_rate),
+                   outlier_log_sd=float(outlier_log_sd))
 
     def task_variance(self, expected: torch.Tensor, extra: torch.Tensor | None = None
                       ) -> torch.Tensor:
-        """Each task's variance given the pace, ``E_k^2 (exp(s_k^2 + extra_k) - 1)`` ``[N, T]``
-        (minutes^2), for expected durations ``expected [N, T]`` (0 where the operator cannot
-        work, and so the variance) and an optional further log-variance ``extra [N, T]``."""
+        """Each task's variance given the pace ``[N, T]`` (minutes^2), for expected durations
+        ``expected [N, T]`` (:meth:`expected`: 0 where the operator cannot work, and so the
+        variance) and an optional further log-variance ``extra [N, T]``: the log-normal part's
+        ``(E_k - delay)^2 (exp(s_k^2 + extra_k) - 1)`` plus the interruptions' ``delay_var``."""
         s2 = self.log_var.nan_to_num(0.0)
-        return expected ** 2 * torch.expm1(s2 if extra is None else s2 + extra)
+        works = torch.isfinite(self.base).double()
+        lognormal = (expected - self.delay * works).clamp(min=0.0)
+        return lognormal ** 2 * torch.expm1(s2 if extra is None else s2 + extra) \
+            + self.delay_var * works
 
     def expected(self, mu: torch.Tensor, var: torch.Tensor) -> torch.Tensor:
         """Expected durations ``[N, T]`` float64 (minutes, 0 where the operator cannot work)
         under a level ``theta ~ N(mu, var)``: one per env (``[N]``) or one per env and task
-        (``[N, T]``)."""
+        (``[N, T]``); interruptions add ``delay``."""
         if mu.dim() == 1:
             mu, var = mu.unsqueeze(-1), var.unsqueeze(-1)
-        e = torch.exp(self.base + 0.5 * self.log_var + mu + 0.5 * var)
+        e = torch.exp(self.base + 0.5 * self.log_var + mu + 0.5 * var) + self.delay
         return torch.nan_to_num(e, nan=0.0)
 
 
@@ -125,8 +148,9 @@ class PaceEstimate:
     def __init__(self, prior: PacePrior, num_envs: int, device: torch.device | str = "cpu",
                  state: dict[str, torch.Tensor] | None = None):
         dev = torch.device(device)
-        self.prior = PacePrior(prior.base.to(dev), prior.log_var.to(dev), prior.sd_operator,
-                               prior.sd_folder, prior.offsets.to(dev), prior.sd_task)
+        self.prior = dataclasses.replace(prior, base=prior.base.to(dev),
+                                         log_var=prior.log_var.to(dev),
+                                         offsets=prior.offsets.to(dev))
         self.n, self.device = int(num_envs), dev
         self.dim = prior.base.numel() + 2
         state = self.new_state(self.n, self.dim, dev) if state is None else state
@@ -177,11 +201,28 @@ class PaceEstimate:
             2, col.view(-1, 1, 1).expand(-1, self.dim, 1)).squeeze(-1)  # [N, D] P h
         hph = ph[:, 0] + ph[:, 1] + ph.gather(1, col).squeeze(-1)
         pred = self.mean[:, 0] + self.mean[:, 1] + self.mean.gather(1, col).squeeze(-1)
-        gain = torch.where(ok.unsqueeze(-1), ph / (hph + s2.nan_to_num(1.0)).unsqueeze(-1),
-                           torch.zeros_like(ph))
-        self.mean.add_(gain * torch.where(ok, y - pred, torch.zeros_like(y)).unsqueeze(-1))
+        innov = hph + s2.nan_to_num(1.0)  # [N] the predictive variance of y
+        gain = torch.where(ok.unsqueeze(-1), ph / innov.unsqueeze(-1), torch.zeros_like(ph))
+        r = torch.where(ok, y - pred, torch.zeros_like(y))
+        step = gain * r.unsqueeze(-1)  # [N, D] the full Kalman step
         self.cov.sub_(gain.unsqueeze(-1) * ph.unsqueeze(-2))
+        if self.prior.outlier_rate > 0:
+            w = self._inlier_weight(r, innov)
+            # moment-matched mixture: believed (prob. w) or an outlier (posterior = prior)
+            self.cov.add_((1.0 - w).view(-1, 1, 1) * gain.unsqueeze(-1) * ph.unsqueeze(-2))
+            self.cov.add_((w * (1.0 - w)).view(-1, 1, 1) * step.unsqueeze(-1) * step.unsqueeze(-2))
+            step = step * w.unsqueeze(-1)
+        self.mean.add_(step)
         self.count += ok.long()
+
+    def _inlier_weight(self, r: torch.Tensor, innov: torch.Tensor) -> torch.Tensor:
+        """The posterior probability ``[N]`` that a completion of innovation ``r [N]`` (log
+        scale, predictive variance ``innov [N]``) is not an outlier: prior ``1 - outlier_rate``,
+        likelihood ``N(r; 0, innov)`` against ``N(r; 0, innov + outlier_log_sd^2)``."""
+        p, wide = self.prior.outlier_rate, innov + self.prior.outlier_log_sd ** 2
+        log_in = -0.5 * (r * r / innov + torch.log(innov))
+        log_out = -0.5 * (r * r / wide + torch.log(wide))
+        return torch.sigmoid(math.log1p(-p) - math.log(p) + log_in - log_out)
 
     def end_folder(self, rows: torch.Tensor) -> None:
         """Close the current folder of ``rows`` (bool ``[N]``): its evidence stays in ``u`` and

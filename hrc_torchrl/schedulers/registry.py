@@ -163,7 +163,7 @@ def _adaptive(hedge: bool, name: str) -> Callable[[BuildInputs], Built]:
                                           name=name)
         info = {"rule": "replan", "expected_times": "online pace estimate",
                 "prior": {"sd_operator": prior.sd_operator, "sd_folder": prior.sd_folder,
-                          "sd_operator_task": prior.sd_task}}
+                          "sd_operator_task": prior.sd_task, "outlier_rate": prior.outlier_rate}}
         if hedge:
             info["estimate"] = "expected makespan under the predictive uncertainty"
         return sched, info
