@@ -251,6 +251,9 @@ def test_outlier_rate_guards_the_estimate_against_an_interruption(folder_assembl
     assert moved["plain", 4.0] > 0.4
     assert 0 <= moved["robust", 4.0] < 0.1 * moved["plain", 4.0]
     assert moved["robust", 1.1] == pytest.approx(moved["plain", 1.1], rel=0.02)
+    for bad in (1.0, -0.1):
+        with pytest.raises(ValueError, match="outlier_rate"):
+            PacePrior.from_model(problem.operator_model, 1, outlier_rate=bad)
 
 
 def test_fast_operator_is_learned(folder_assembly) -> None:

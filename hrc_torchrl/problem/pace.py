@@ -17,8 +17,11 @@ s_k z`` (an exact Gaussian update of the joint posterior); at a folder's end ``v
 by a fresh draw (what the folder said about ``u`` and the ``w`` stays). So a shift learns the
 operator's pace from every task and its profile over the tasks from the tasks it repeats. The
 expected duration of task ``k`` given what was observed is ``exp(b_k + mu_k + var_k / 2 +
-s_k^2 / 2)`` with ``(mu_k, var_k)`` the posterior of ``theta_k``; before any observation that
-is the model's expectation. Only completed durations enter, never the sampled future ones.
+s_k^2 / 2)`` with ``(mu_k, var_k)`` the posterior of ``theta_k`` (plus the mean interruption
+delay of a model with interruptions); before any observation that is the model's expectation.
+With an outlier rate (a model with interruptions), each completion is believed with its
+posterior probability of not being an outlier, and the state takes the moments of that
+two-component posterior. Only completed durations enter, never the sampled future ones.
 """
 
 from __future__ import annotations
@@ -59,6 +62,12 @@ class PacePrior:
     delay_var: float = 0.0
     outlier_rate: float = 0.0
     outlier_log_sd: float = DEFAULT_OUTLIER_LOG_SD
+
+    def __post_init__(self) -> None:
+        if not 0.0 <= self.outlier_rate < 1.0:
+            raise ValueError(f"PacePrior: outlier_rate must be in [0, 1), got {self.outlier_rate!r}")
+        if not self.outlier_log_sd > 0.0:
+            raise ValueError(f"PacePrior: outlier_log_sd must be > 0, got {self.outlier_log_sd!r}")
 
     @classmethod
     def from_model(cls, model: OperatorTimeModel, iterations: int, *,
