@@ -436,6 +436,7 @@ def test_population_interruptions_add_exponential_minutes(folder: Assembly) -> N
     x = extra[on]
     assert abs(float(x.mean()) - minutes) < 5 * minutes / math.sqrt(x.numel())
     assert abs(float(x.std()) - minutes) < 0.1 * minutes
+    assert float(extra.var()) == pytest.approx(hit.interruption_variance(), rel=0.1)
     want = plain.expected_times()[op].double() + rate * minutes
     assert torch.allclose(hit.expected_times()[op].double(), want, rtol=1e-6)
     assert hit.to_cfg()["interruption_rate"] == rate

@@ -437,6 +437,12 @@ class PopulationTimeModel(OperatorTimeModel):
         """The expected extra minutes of interruptions per operator task execution."""
         return self.interruption_rate * self.interruption_minutes
 
+    def interruption_variance(self) -> float:
+        """Their variance per execution (minutes^2): ``rate 2 m^2 - (rate m)^2`` for a
+        Bernoulli(``rate``) times an exponential of mean ``m``."""
+        return self.interruption_rate * 2.0 * self.interruption_minutes ** 2 \
+            - self.interruption_delay() ** 2
+
     def within_folder_correlation(self, *, same_operator: bool = False) -> float:
         """Correlation of two tasks' log-durations in one folder, at the mean task-level variance
         (learning spread excluded): across the population, or for one operator (``u`` and ``w``

@@ -94,11 +94,10 @@ class PacePrior:
             log_var[op] = s2
             offsets = torch.tensor([math.log(model.mean_learning_factor(i))
                                     for i in range(iterations)], dtype=torch.float64)
-            rate, minutes = model.interruption_rate, model.interruption_minutes
-            p = rate if outlier_rate is None else float(outlier_rate)
-            return cls(base, log_var, su, sv, offsets, sw, delay=rate * minutes,
-                       delay_var=rate * 2.0 * minutes ** 2 - (rate * minutes) ** 2,
-                       outlier_rate=p, outlier_log_sd=float(outlier_log_sd))
+            p = model.interruption_rate if outlier_rate is None else float(outlier_rate)
+            return cls(base, log_var, su, sv, offsets, sw, delay=model.interruption_delay(),
+                       delay_var=model.interruption_variance(), outlier_rate=p,
+                       outlier_log_sd=float(outlier_log_sd))
         su = DEFAULT_SD_OPERATOR if sd_operator is None else float(sd_operator)
         sv = DEFAULT_SD_FOLDER if sd_folder is None else float(sd_folder)
         sw = 0.0 if sd_task is None else float(sd_task)
@@ -214,13 +213,13 @@ class PaceEstimate:
         gain = torch.where(ok.unsqueeze(-1), ph / innov.unsqueeze(-1), torch.zeros_like(ph))
         r = torch.where(ok, y - pred, torch.zeros_like(y))
         step = gain * r.unsqueeze(-1)  # [N, D] the full Kalman step
-        self.cov.sub_(gain.unsqueeze(-1) * ph.unsqueeze(-2))
         if self.prior.outlier_rate > 0:
+            # moment-matched mixture: believed (prob. w) or an outlier (posterior = prior):
+            # mean m + w K r, cov P - w K h P + w (1 - w) (K r)(K r)^T
             w = self._inlier_weight(r, innov)
-            # moment-matched mixture: believed (prob. w) or an outlier (posterior = prior)
-            self.cov.add_((1.0 - w).view(-1, 1, 1) * gain.unsqueeze(-1) * ph.unsqueeze(-2))
             self.cov.add_((w * (1.0 - w)).view(-1, 1, 1) * step.unsqueeze(-1) * step.unsqueeze(-2))
-            step = step * w.unsqueeze(-1)
+            gain, step = gain * w.unsqueeze(-1), step * w.unsqueeze(-1)
+        self.cov.sub_(gain.unsqueeze(-1) * ph.unsqueeze(-2))
         self.mean.add_(step)
         self.count += ok.long()
 
