@@ -8,8 +8,12 @@ population model (the defaults of ``conf/population/default.yaml``, changed by t
 ``key=value`` arguments, YAML values; ``experience: [0, 0]`` as in the shipped example), with
 ``--missing`` of the operator's entries left unrecorded, fits each without a bootstrap and
 prints, per parameter, the truth and the mean and sd of the estimates over the data sets (task
-log-sd and task means as their averages over tasks, the means as a ratio to the truth), and the
-seconds per point fit.
+log-sd and task means as their averages over tasks, the means as a ratio to the truth; the
+interruptions' mean delay over the data sets where they were kept), in how many data sets
+interruptions were kept, and the seconds per point fit.
+
+    python benchmarks/fit_accuracy.py interruption_rate=0.03 interruption_minutes=1
+    python benchmarks/fit_accuracy.py --interruptions off interruption_rate=0.03   # step 7 off
 """
 
 from __future__ import annotations
@@ -35,6 +39,8 @@ def main() -> None:
     ap.add_argument("--folders", type=int, default=20)
     ap.add_argument("--missing", type=float, default=0.1)
     ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--interruptions", choices=("auto", "off"), default="auto",
+                    help="fit's step 7 (off: fit as if there were no interruptions)")
     ap.add_argument("params", nargs="*", help="population parameters (key=value)")
     args = ap.parse_args()
     asm = load_assembly("folder")
@@ -46,8 +52,11 @@ def main() -> None:
         cfg[key] = yaml.safe_load(value)
     model = make_operator_model(asm, cfg)
     truth = model.to_cfg()
-    names = ("sd_operator", "sd_folder", "sd_operator_task", "learning_slope")
-    est: dict[str, list[float]] = {n: [] for n in (*names, "task_log_sd", "task_means")}
+    names = ("sd_operator", "sd_folder", "sd_operator_task", "learning_slope",
+             "interruption_rate")
+    est: dict[str, list[float]] = {n: [] for n in (*names, "interruption_minutes",
+                                                   "task_log_sd", "task_means")}
+    kept = 0
     seconds, rows = [], []
     true_means = np.array(list(truth["task_means"].values()))
     for r in range(args.sets):
@@ -56,20 +65,27 @@ def main() -> None:
         t[torch.rand(t.shape, generator=gen, dtype=torch.float64) < args.missing] = math.nan
         rec = recordings_from_times(asm, t)
         t0 = time.perf_counter()
-        fit = fit_population(rec, bootstrap=0)
+        fit = fit_population(rec, bootstrap=0, interruptions=args.interruptions == "auto")
         seconds.append(time.perf_counter() - t0)
         rows.append(rec.num_rows)
         for n in names:
             est[n].append(getattr(fit, n))
+        if fit.interruption_test is not None and fit.interruption_test.verdict == "kept":
+            kept += 1
+            est["interruption_minutes"].append(fit.interruption_minutes)
         est["task_log_sd"].append(float(np.mean(fit.task_log_sd)))
         est["task_means"].append(float(np.mean(fit.task_means / true_means)))
-    want = {n: truth[n] for n in names}
+    want = {n: truth[n] for n in (*names, "interruption_minutes")}
     want["task_log_sd"] = float(np.mean(list(truth["task_log_sd"].values())))
     want["task_means"] = 1.0
     print(f"{args.sets} data sets of {args.operators} operators x {args.folders} folders "
-          f"({np.mean(rows):.0f} rows on average); point fit {np.mean(seconds):.3f} s each")
+          f"({np.mean(rows):.0f} rows on average); point fit {np.mean(seconds):.3f} s each; "
+          f"interruptions kept in {kept}")
     print(f"{'parameter':<18}{'truth':>9}{'mean':>9}{'sd':>9}")
     for n, v in est.items():
+        if len(v) < 2:
+            print(f"{n:<18}{want[n]:>9.4f}  (kept in {len(v)} data sets)")
+            continue
         label = "task_means/truth" if n == "task_means" else n
         print(f"{label:<18}{want[n]:>9.4f}{np.mean(v):>9.4f}{np.std(v, ddof=1):>9.4f}")
 

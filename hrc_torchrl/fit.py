@@ -1,7 +1,7 @@
 """Fit the operator population model (``kind: population``) to recorded task executions.
 
 ``python -m hrc_torchrl.fit <recorded.csv> [assembly=<name|path>] [out=<file.yaml>]
-[figure=<file.png>] [floor=0.75] [bootstrap=200] [seed=0]``
+[figure=<file.png>] [floor=0.75] [bootstrap=200] [seed=0] [interruptions=auto|off]``
 
 Reads a recordings CSV (:mod:`hrc_torchrl.problem.recordings`), estimates the parameters of
 :class:`~hrc_torchrl.problem.operator_models.PopulationTimeModel` from the operator's executions,
@@ -31,10 +31,19 @@ Estimator (sequential method of moments on the log-durations ``y = log d``; docs
 5. Operator variance: the variance of the operator intercepts ``b_e`` minus their mean sampling
    variance ``(sd_folder^2 + w) / F_e``.
 6. Task means ``m_k = exp(a_k + mean(b) + s_k^2 / 2)`` (the model's ``m_k`` is a mean).
+7. Interruptions (the model's ``d = exp(log-normal) + Bernoulli(rate) x Exponential(minutes)``):
+   an ECM fit by maximum likelihood of the two-component mixture, the interrupted density by
+   quadrature over the base duration. Each iteration takes the E-step (each execution's
+   posterior probability of an interruption, its expected delay, and the mean and variance of
+   its log base duration), then the rate and mean delay, and steps 1-6 on the expected log base
+   durations with their conditional variances added to the task-level ones. Interruptions are
+   kept only where twice the log-likelihood gain over none is at least 13.82 (chi-square, 2
+   degrees of freedom, 0.999; conservative on the boundary); otherwise the fit is steps 1-6 on
+   the data, with rate 0. ``interruptions=off`` skips the step.
 
 Variance estimates below 0 are reported as 0. Uncertainty: a nonparametric bootstrap over
-operators (operators resampled with replacement, the whole estimator re-run), 95 % percentile
-intervals.
+operators (operators resampled with replacement, steps 1-6 re-run; with interruptions the rows
+keep the point fit's E-step), 95 % percentile intervals.
 """
 
 from __future__ import annotations
@@ -54,12 +63,19 @@ import yaml
 from hrc_torchrl.errors import AssemblyError, ConfigError, check_int, check_number
 from hrc_torchrl.files import write_bytes, write_text
 from hrc_torchrl.problem.assembly import Assembly, load_assembly
-from hrc_torchrl.problem.operator_models import POPULATION_DEFAULTS, make_operator_model
+from hrc_torchrl.problem.operator_models import (
+    MAX_INTERRUPTION_MINUTES,
+    MAX_INTERRUPTION_RATE,
+    POPULATION_DEFAULTS,
+    make_operator_model,
+)
 from hrc_torchrl.problem.recordings import RecordingError, Recordings, load_recordings
 
 USAGE = ("usage: python -m hrc_torchrl.fit <recorded.csv> [assembly=<name|path>] "
-         "[out=<file.yaml>] [figure=<file.png>] [floor=0.75] [bootstrap=200] [seed=0]")
-KEYS = ("assembly", "out", "figure", "floor", "bootstrap", "seed")
+         "[out=<file.yaml>] [figure=<file.png>] [floor=0.75] [bootstrap=200] [seed=0] "
+         "[interruptions=auto|off]")
+KEYS = ("assembly", "out", "figure", "floor", "bootstrap", "seed", "interruptions")
+INTERRUPTIONS = ("auto", "off")
 MIN_TASK_ROWS = 3  # below this a task's log-sd is the pooled one
 
 
@@ -73,9 +89,13 @@ class PopulationFit:
 
     ``task_ids`` are the operator tasks with recorded executions (``K`` of them); arrays over
     tasks have shape ``[K]``. ``intervals`` maps a parameter name (``sd_operator``, ``sd_folder``,
-    ``sd_operator_task``, ``learning_slope``, ``linear_slope``) to its 95 % interval; ``task_mean_ci`` /
-    ``task_log_sd_ci`` are ``[K, 2]``. ``residual`` ``[N]`` (within-folder residuals of step 1)
-    and ``residual_task`` ``[N]`` (position in ``task_ids``) feed the QQ plot.
+    ``sd_operator_task``, ``learning_slope``, ``linear_slope``, and ``interruption_rate`` /
+    ``interruption_minutes`` where interruptions were detected) to its 95 % interval;
+    ``task_mean_ci`` / ``task_log_sd_ci`` are ``[K, 2]``. ``residual`` ``[N]`` (the
+    log-durations minus their fitted fixed effects, interrupted rows included) and
+    ``residual_task`` ``[N]`` (position in ``task_ids``) feed the QQ plot.
+    ``interruption_test``: step 7's outcome (``None``: not run); ``interruption_rate`` is 0
+    unless its verdict is ``"kept"``.
     """
 
     assembly: Assembly
@@ -104,6 +124,9 @@ class PopulationFit:
     operator_folders: np.ndarray | None = None
     operator_slope: np.ndarray | None = None
     sd_operator_task: float = 0.0
+    interruption_rate: float = 0.0
+    interruption_minutes: float = float(POPULATION_DEFAULTS["interruption_minutes"])
+    interruption_test: InterruptionTest | None = None
 
     def to_cfg(self) -> dict[str, Any]:
         """The ``operator_model`` block (``kind: population``); tasks without recordings are left
@@ -121,6 +144,8 @@ class PopulationFit:
             "learning_floor": _round(self.learning_floor),
             "experience": [float(self.experience[0]), float(self.experience[1])],
             "fatigue": 0.0,
+            "interruption_rate": _round(self.interruption_rate),
+            "interruption_minutes": _round(self.interruption_minutes),
         }
 
     def within_folder_correlation(self) -> tuple[float, float]:
@@ -191,9 +216,12 @@ def _additive_fit(x: np.ndarray, first: tuple[np.ndarray, np.ndarray],
 
 def _estimate(y: np.ndarray, k: np.ndarray, cell: np.ndarray, cell_op: np.ndarray,
               cell_f: np.ndarray, n_tasks: int, n_ops: int, floor: float,
-              start: np.ndarray | None = None) -> dict[str, Any]:
+              start: np.ndarray | None = None, extra_var: np.ndarray | None = None
+              ) -> dict[str, Any]:
     """Steps 1-6 of the module docstring on rows ``y`` (log minutes) with task ``k``, cell
-    ``cell``; cells have operator ``cell_op`` and folder index ``cell_f``."""
+    ``cell``; cells have operator ``cell_op`` and folder index ``cell_f``. ``extra_var`` ``[N]``:
+    each row's conditional variance of its log base duration given its data (step 7's E-step;
+    ``None``: 0), added to its squared residual in the task-level variances."""
     n, n_cells = y.shape[0], cell_op.shape[0]
     dfc = n_cells - n_ops - 1
     if dfc <= 0:
@@ -216,8 +244,9 @@ def _estimate(y: np.ndarray, k: np.ndarray, cell: np.ndarray, cell_op: np.ndarra
         raise FitError(f"too few rows: {n} executions in {n_cells} folders of {n_tasks} tasks "
                        "leave no within-folder degrees of freedom")
     nk = np.maximum(nk_raw, 1.0)  # a task absent from a bootstrap sample: no rows use it
-    s2_task = np.bincount(k, eps * eps, n_tasks) / nk * (n / df)
-    pooled = float((eps * eps).sum() / df)
+    sq = eps * eps if extra_var is None else eps * eps + extra_var
+    s2_task = np.bincount(k, sq, n_tasks) / nk * (n / df)
+    pooled = float(sq.sum() / df)
     s2 = np.where(nk_raw >= MIN_TASK_ROWS, s2_task, pooled)
     # g = a_k + h_e + w_ek (additive fit on the cells present); h_e moves to the folder cells
     n_task_cells = np.maximum(np.bincount(ek_task, minlength=n_tasks), 1).astype(np.float64)
@@ -231,6 +260,7 @@ def _estimate(y: np.ndarray, k: np.ndarray, cell: np.ndarray, cell_op: np.ndarra
            if df_w > 0 else 0.0)
     w = np.bincount(cell, s2[k], n_cells) / nc ** 2  # sampling variance of each cell effect
     ne = np.bincount(cell_op, minlength=n_ops).astype(np.float64)
+    n_rows_op = np.bincount(cell_op, nc, n_ops)
 
     def within(slope: float) -> tuple[np.ndarray, np.ndarray]:
         z = c - _learning(cell_f, slope, floor)
@@ -253,7 +283,8 @@ def _estimate(y: np.ndarray, k: np.ndarray, cell: np.ndarray, cell_op: np.ndarra
     return {"a": a, "task_means": np.exp(mu + s2 / 2.0), "task_log_sd": np.sqrt(s2),
             "sd_operator": math.sqrt(so2), "sd_folder": math.sqrt(sf2),
             "sd_operator_task": math.sqrt(sw2), "learning_slope": slope,
-            "linear_slope": linear, "eps": eps, "b": b,
+            "linear_slope": linear, "eps": eps, "b": b, "mu": y - eps,
+            "leverage": 1.0 / nc[cell] + 1.0 / nek[ek] - 1.0 / n_rows_op[cell_op[cell]],
             "operator_slopes": _ratios(np.bincount(cell_op, fc * zc, n_ops),
                                        np.bincount(cell_op, fc * fc, n_ops))}
 
@@ -264,16 +295,140 @@ def _ratios(a: np.ndarray, b: np.ndarray) -> np.ndarray:
     return out
 
 
+# ---- step 7: interruptions ---------------------------------------------------------------------
+_GL_X, _GL_W = np.polynomial.legendre.leggauss(48)  # nodes and weights on [-1, 1]
+_Z_RANGE = 8.0              # the base duration's standard-normal range integrated over
+_SQRT_2PI = math.sqrt(2.0 * math.pi)
+LR_THRESHOLD = 13.82        # chi-square with 2 degrees of freedom at 0.999
+EM_START_RATE = 0.01        # the EM's start: 1 % of executions, by the median duration
+MIN_INTERRUPTION_SHARE = 0.25  # a mean delay below this share of the median duration is noise
+MAX_EM_ITERATIONS = 300
+MAX_LEVERAGE = 0.75         # a row that its fixed effects fit almost alone: variance x 4 at most
+
+
+@dataclass
+class _EStep:
+    """The E-step of the interruption mixture, per operator execution ``[N]``: ``r`` the
+    posterior probability that it was interrupted, ``extra`` the expected extra minutes given
+    that it was, ``log_base`` / ``log_base_var`` the mean and variance of its log base duration
+    given its duration (over both components); ``loglik`` the data's log-likelihood."""
+
+    r: np.ndarray
+    extra: np.ndarray
+    log_base: np.ndarray
+    log_base_var: np.ndarray
+    loglik: float
+
+
+def _mixture(d: np.ndarray, mu: np.ndarray, s: np.ndarray, rate: float, minutes: float
+             ) -> _EStep:
+    """Rows with durations ``d`` [N] (minutes) whose base log-duration is ``N(mu, s^2)`` [N],
+    interrupted with probability ``rate`` by an exponential delay of mean ``minutes``. The
+    interrupted density ``f1(d) = int_0^d LN(b; mu, s) Exp(d - b; minutes) db`` is, with
+    ``b = exp(mu + s z)``, ``int phi(z) exp(-(d - b) / minutes) / minutes dz`` over
+    ``z in [-8, min(z_d, 8)]``, ``z_d = (log d - mu) / s``: Gauss-Legendre, 48 nodes."""
+    y = np.log(d)
+    zd = (y - mu) / s
+    f0 = np.exp(-0.5 * zd * zd) / (_SQRT_2PI * s * d)
+    half = np.maximum(np.minimum(zd, _Z_RANGE) + _Z_RANGE, 0.0) / 2.0           # [N]
+    z = -_Z_RANGE + half[:, None] * (_GL_X + 1.0)                               # [N, Q]
+    lb = mu[:, None] + s[:, None] * z                                           # log base
+    x = np.maximum(d[:, None] - np.exp(lb), 0.0)                                # the delay
+    g = np.exp(-0.5 * z * z - x / minutes) * (half[:, None] * _GL_W) / (_SQRT_2PI * minutes)
+    f1 = g.sum(1)
+    mix = (1.0 - rate) * f0 + rate * f1
+    r = np.divide(rate * f1, mix, out=np.zeros_like(mix), where=mix > 0)
+    f1_safe = np.where(f1 > 0, f1, 1.0)
+    m1, m2 = (g * lb).sum(1) / f1_safe, (g * lb * lb).sum(1) / f1_safe
+    log_base = (1.0 - r) * y + r * m1
+    var = np.maximum((1.0 - r) * y * y + r * m2 - log_base * log_base, 0.0)
+    loglik = float(np.log(np.maximum(mix, np.finfo(np.float64).tiny)).sum())
+    return _EStep(r=r, extra=(g * x).sum(1) / f1_safe, log_base=log_base, log_base_var=var,
+                  loglik=loglik)
+
+
+def _predictive(est: dict[str, Any], k: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Each row's base log-duration predicted without that row: the fixed effects fit each row's
+    own value in part (its leverage ``h``, at most ``MAX_LEVERAGE``), so its leave-one-out
+    residual is ``eps / (1 - h)``, of variance ``s^2 / (1 - h)``. Returns ``(mean, sd)`` [N]."""
+    keep = 1.0 - np.minimum(est["leverage"], MAX_LEVERAGE)
+    eps, mu = est["eps"], est["mu"]
+    return mu + eps - eps / keep, est["task_log_sd"][k] / np.sqrt(keep)
+
+
+@dataclass
+class InterruptionTest:
+    """Step 7's outcome. ``verdict``: ``"kept"``; ``"weak"`` (the likelihood ratio is below
+    ``LR_THRESHOLD``); ``"small"`` (the EM's mean delay fell below ``floor_minutes``, a share
+    ``MIN_INTERRUPTION_SHARE`` of the median duration: delays that short are the task-level
+    noise's to explain). ``lr``: twice the log-likelihood gain over no interruptions at the EM's
+    last iterate."""
+
+    verdict: str
+    lr: float
+    floor_minutes: float
+
+    def describe(self) -> str:
+        if self.verdict == "kept":
+            return f"kept (likelihood ratio {self.lr:.1f} against none, >= {LR_THRESHOLD:g})"
+        if self.verdict == "weak":
+            return (f"none detected (likelihood ratio {self.lr:.1f} against none, below "
+                    f"{LR_THRESHOLD:g}): rate 0")
+        return (f"none detected (the fitted mean delay fell below {self.floor_minutes:.3g} min, "
+                f"{MIN_INTERRUPTION_SHARE:g} x the median duration: task-level noise): rate 0")
+
+
+def _fit_interruptions(d: np.ndarray, est0: dict[str, Any], k: np.ndarray, *layout
+                       ) -> tuple[dict[str, Any], float, float, InterruptionTest, _EStep | None]:
+    """Step 7: an ECM fit of the rate and mean delay with the log-normal part (steps 1-6 on the
+    E-step's expected log base durations, their conditional variances added to the task-level
+    ones), from ``est0`` (steps 1-6 on the data), each E-step on the rows' leave-one-out
+    predictions (``_predictive``). ``layout``: ``_estimate``'s arguments after ``y`` and ``k``.
+    Returns ``(estimate, rate, minutes, test, e_step)``; unless the test's verdict is ``"kept"``
+    that is ``(est0, 0, the default minutes, test, None)``."""
+    mu, s = _predictive(est0, k)
+    loglik0 = _mixture(d, mu, s, 0.0, 1.0).loglik
+    floor = MIN_INTERRUPTION_SHARE * float(np.median(d))
+    rate, minutes, est, verdict = EM_START_RATE, float(np.median(d)), est0, "kept"
+    for _ in range(MAX_EM_ITERATIONS):
+        e = _mixture(d, mu, s, rate, minutes)
+        total = float(e.r.sum())
+        new_rate = min(total / d.shape[0], MAX_INTERRUPTION_RATE)
+        new_minutes = min(float((e.r * e.extra).sum()) / max(total, 1e-300),
+                          MAX_INTERRUPTION_MINUTES)
+        est = _estimate(e.log_base, k, *layout, extra_var=e.log_base_var)
+        new_mu, new_s = _predictive(est, k)
+        done = (abs(new_rate - rate) < 1e-7 and abs(new_minutes - minutes) < 1e-6 * minutes
+                and float(np.abs(new_s - s).max()) < 1e-7)
+        rate, minutes, mu, s = new_rate, new_minutes, new_mu, new_s
+        if minutes < floor or total <= 0.0:
+            verdict = "small"
+            break
+        if done:
+            break
+    final = _mixture(d, mu, s, rate, minutes)
+    test = InterruptionTest(verdict=verdict, lr=2.0 * (final.loglik - loglik0),
+                            floor_minutes=floor)
+    if test.verdict == "kept" and test.lr < LR_THRESHOLD:
+        test.verdict = "weak"
+    if test.verdict != "kept":
+        return est0, 0.0, float(POPULATION_DEFAULTS["interruption_minutes"]), test, None
+    return est, rate, minutes, test, final
+
+
 def fit_population(rec: Recordings, *, floor: float = POPULATION_DEFAULTS["learning_floor"],
-                   bootstrap: int = 200, seed: int = 0) -> PopulationFit:
+                   bootstrap: int = 200, seed: int = 0, interruptions: bool = True
+                   ) -> PopulationFit:
     """Estimate the population model from the operator's executions in ``rec`` (cobot rows are
     ignored). ``floor``: the learning floor, held fixed; ``bootstrap``: resamples over operators
-    for the 95 % intervals (0: none); ``seed``: the bootstrap's numpy generator."""
+    for the 95 % intervals (0: none); ``seed``: the bootstrap's numpy generator;
+    ``interruptions``: run step 7 (``False``: the fit has no interruptions, untested)."""
     t0 = time.perf_counter()
     m = rec.operator_rows()
     if not m.any():
         raise FitError(f"{rec.source}: no operator executions to fit")
-    y = np.log(rec.duration[m])
+    d = rec.duration[m].astype(np.float64)
+    y = np.log(d)
     op, fol, task = rec.operator[m], rec.folder[m], rec.task[m]
     tasks_present, k = np.unique(task, return_inverse=True)
     ops_present, e = np.unique(op, return_inverse=True)
@@ -284,7 +439,12 @@ def fit_population(rec: Recordings, *, floor: float = POPULATION_DEFAULTS["learn
     f_max = int(fol.max()) + 1
     cell_key, cell = np.unique(e * f_max + fol, return_inverse=True)
     cell_op, cell_f = cell_key // f_max, (cell_key % f_max).astype(np.float64)
-    est = _estimate(y, k, cell, cell_op, cell_f, n_tasks, n_ops, floor)
+    layout = (cell, cell_op, cell_f, n_tasks, n_ops, floor)
+    est = _estimate(y, k, *layout)
+    rate, minutes = 0.0, float(POPULATION_DEFAULTS["interruption_minutes"])
+    test, e_step = None, None
+    if interruptions:
+        est, rate, minutes, test, e_step = _fit_interruptions(d, est, k, *layout)
 
     ids = [rec.assembly.tasks[int(i)].id for i in tasks_present]
     fit = PopulationFit(
@@ -294,25 +454,34 @@ def fit_population(rec: Recordings, *, floor: float = POPULATION_DEFAULTS["learn
         sd_operator_task=est["sd_operator_task"],
         learning_slope=est["learning_slope"], learning_floor=floor,
         linear_slope=est["linear_slope"], experience=(0.0, float(f_max)), rows=int(y.shape[0]),
-        operators=n_ops, folders=int(cell_key.shape[0]), residual=est["eps"], residual_task=k,
+        operators=n_ops, folders=int(cell_key.shape[0]), residual=y - est["mu"], residual_task=k,
         bootstrap=int(bootstrap), operator_ids=tuple(rec.operators[int(j)] for j in ops_present),
         operator_pace=np.exp(est["b"] - est["b"].mean()),
         operator_folders=np.bincount(cell_op, minlength=n_ops),
-        operator_slope=est["operator_slopes"])
+        operator_slope=est["operator_slopes"], interruption_rate=rate,
+        interruption_minutes=minutes, interruption_test=test)
     if bootstrap > 0:
-        _bootstrap(fit, y, k, e, fol, n_tasks, n_ops, f_max, floor, est["a"], bootstrap, seed)
+        _bootstrap(fit, y, k, e, fol, n_tasks, n_ops, f_max, floor, est["a"], bootstrap, seed,
+                   e_step)
     fit.seconds = time.perf_counter() - t0
     return fit
 
 
-def _bootstrap(fit: PopulationFit, y, k, e, fol, n_tasks, n_ops, f_max, floor, a0, reps, seed
-               ) -> None:
+def _bootstrap(fit: PopulationFit, y, k, e, fol, n_tasks, n_ops, f_max, floor, a0, reps, seed,
+               e_step: _EStep | None) -> None:
+    """Operators resampled with replacement, steps 1-6 re-run on each resample. With
+    interruptions (``e_step``: the point fit's final E-step) the rows keep their E-step (their
+    expected log base durations and conditional variances; the rate and delay are the resample's
+    posterior means): a one-step bootstrap, which leaves out the E-step's own variation."""
     rng = np.random.default_rng(seed)
     order = np.argsort(e, kind="stable")
     bounds = np.searchsorted(e[order], np.arange(n_ops + 1))
     rows_of = [order[bounds[j]:bounds[j + 1]] for j in range(n_ops)]
     names = ("sd_operator", "sd_folder", "sd_operator_task", "learning_slope", "linear_slope")
     scal = {n: [] for n in names}
+    if e_step is not None:
+        y = e_step.log_base
+        scal |= {"interruption_rate": [], "interruption_minutes": []}
     means, sds = [], []
     for _ in range(reps):
         pick = rng.integers(0, n_ops, n_ops)
@@ -323,11 +492,17 @@ def _bootstrap(fit: PopulationFit, y, k, e, fol, n_tasks, n_ops, f_max, floor, a
         key, cell = np.unique(new_e * f_max + fol[idx], return_inverse=True)
         try:
             est = _estimate(y[idx], kb, cell, key // f_max, (key % f_max).astype(np.float64),
-                            n_tasks, n_ops, floor, start=np.where(present, a0, 0.0))
+                            n_tasks, n_ops, floor, start=np.where(present, a0, 0.0),
+                            extra_var=None if e_step is None else e_step.log_base_var[idx])
         except FitError:
             continue
         for n in names:
             scal[n].append(est[n])
+        if e_step is not None:
+            r = e_step.r[idx]
+            scal["interruption_rate"].append(float(r.mean()))
+            scal["interruption_minutes"].append(
+                float((r * e_step.extra[idx]).sum()) / max(float(r.sum()), 1e-300))
         means.append(np.where(present, est["task_means"], np.nan))
         sds.append(np.where(present, est["task_log_sd"], np.nan))
     if not means:
@@ -355,7 +530,8 @@ def format_report(fit: PopulationFit, source: str) -> str:
         f"{len(fit.task_ids)} tasks; {fit.seconds:.2f} s",
         "estimator: operator x task and folder fixed effects on log-durations, learning by within-operator "
         f"least squares (floor {fit.learning_floor:g} fixed), variance components by method of "
-        f"moments; 95 % intervals: bootstrap over operators (B = {fit.bootstrap})",
+        f"moments; interruptions by an EM on the mixture (kept at a likelihood ratio >= "
+        f"{LR_THRESHOLD:g}); 95 % intervals: bootstrap over operators (B = {fit.bootstrap})",
         "",
         f"{'parameter':<16}{'estimate':>10}  95 % interval",
         f"{'sd_operator':<16}{fit.sd_operator:>+10.4f}  {ci('sd_operator')}",
@@ -366,6 +542,7 @@ def format_report(fit: PopulationFit, source: str) -> str:
         "(log-time per folder at experience 0)",
         f"{'linear slope':<16}{fit.linear_slope:>+10.4f}  {ci('linear_slope')}  "
         "(straight line over the recorded folders, for reference)",
+        *_interruption_lines(fit, ci),
         f"within-folder correlation of log-durations: {corr_pop:.2f} across operators, "
         f"{corr_op:.2f} for one operator",
         "",
@@ -397,6 +574,19 @@ def format_report(fit: PopulationFit, source: str) -> str:
     return "\n".join(lines)
 
 
+def _interruption_lines(fit: PopulationFit, ci) -> list[str]:
+    test = fit.interruption_test
+    if test is None:
+        return ["interruptions: not fitted (interruptions=off)"]
+    if test.verdict != "kept":
+        return [f"interruptions: {test.describe()}"]
+    return [f"{'interruptions':<16}{fit.interruption_rate:>+10.4f}  "
+            f"{ci('interruption_rate')}  (share of executions; likelihood ratio "
+            f"{test.lr:.1f} against none)",
+            f"{'  mean delay':<16}{fit.interruption_minutes:>+10.4f}  "
+            f"{ci('interruption_minutes')}  (minutes, exponential)"]
+
+
 def fit_yaml(fit: PopulationFit, source: str) -> str:
     """The ``operator_model`` block as YAML text, with the fit's provenance and intervals as
     comments."""
@@ -408,7 +598,10 @@ def fit_yaml(fit: PopulationFit, source: str) -> str:
         f"# learning_floor held fixed; experience = the recorded folder range [0, "
         f"{fit.experience[1]:g}]",
     ]
-    for n in ("sd_operator", "sd_folder", "sd_operator_task", "learning_slope"):
+    test = fit.interruption_test
+    head.append(f"# interruptions: {'not fitted' if test is None else test.describe()}")
+    for n in ("sd_operator", "sd_folder", "sd_operator_task", "learning_slope",
+              "interruption_rate", "interruption_minutes"):
         if n in iv:
             head.append(f"# {n}: 95 % bootstrap interval over operators [{iv[n][0]:.4g}, "
                         f"{iv[n][1]:.4g}] (B = {fit.bootstrap})")
@@ -493,6 +686,10 @@ def main(argv: Sequence[str] | None = None) -> int:
                          minimum=0, maximum=100_000)
         seed = check_int("seed", _num("seed", opts.get("seed", "0"), int), minimum=0,
                          maximum=2**63 - 1)
+        interruptions = opts.get("interruptions", "auto")
+        if interruptions not in INTERRUPTIONS:
+            raise ConfigError(f"interruptions: expected one of {list(INTERRUPTIONS)}, got "
+                              f"{interruptions!r}")
         out = Path(opts.get("out") or f"{csv_path.stem}_population.yaml")
         if out.suffix not in (".yaml", ".yml"):
             raise ConfigError(f"out: expected a .yaml file, got {str(out)!r}")
@@ -501,7 +698,8 @@ def main(argv: Sequence[str] | None = None) -> int:
             raise ConfigError(f"figure: expected a .png file, got {str(figure)!r}")
         assembly = load_assembly(opts.get("assembly") or "folder")
         rec = load_recordings(csv_path, assembly)
-        fit = fit_population(rec, floor=floor, bootstrap=reps, seed=seed)
+        fit = fit_population(rec, floor=floor, bootstrap=reps, seed=seed,
+                             interruptions=interruptions == "auto")
         text = fit_yaml(fit, csv_path.name)
         make_operator_model(assembly, yaml.safe_load(text))  # what is written loads back
         png = qq_figure_png(fit, f"{csv_path.name}: within-folder log-residuals per task")

@@ -99,6 +99,96 @@ def test_no_learning_and_no_operator_spread_fit_to_zero(folder_assembly: Assembl
     assert fit.intervals == {} and fit.task_mean_ci is None
 
 
+def _interrupted(asm: Assembly) -> dict:
+    return {**_truth(asm), "interruption_rate": 0.03, "interruption_minutes": 1.0}
+
+
+def test_round_trip_recovers_interruptions(folder_assembly: Assembly) -> None:
+    """3 % of executions interrupted, 1 min on average, on the round trip's draw (~4200 rows):
+    step 7 recovers the rate and the mean delay (measured over 12 seeds at this size: 0.0285 +-
+    0.0034 and 0.99 +- 0.07), and the log-normal part as if there were none (mean task log-sd
+    0.131 +- 0.002 against 0.1325), with intervals around the truth. Without step 7 the
+    interruptions go into the task-level log-sd (about 0.21) and the task means (+3 %)."""
+    truth = _interrupted(folder_assembly)
+    rec = _draw(folder_assembly, truth, 24, 15, seed=7)
+    fit = fit_population(rec, bootstrap=60, seed=0)
+    assert fit.interruption_test.verdict == "kept" and fit.interruption_test.lr > 1000
+    assert fit.interruption_rate == pytest.approx(0.03, abs=0.01)
+    assert fit.interruption_minutes == pytest.approx(1.0, abs=0.21)
+    for name, true in (("interruption_rate", 0.03), ("interruption_minutes", 1.0)):
+        lo, hi = fit.intervals[name]
+        assert lo <= true <= hi, (name, lo, hi)
+    mean_sd = float(np.mean([truth["task_log_sd"][t] for t in fit.task_ids]))
+    assert float(np.mean(fit.task_log_sd)) == pytest.approx(mean_sd, abs=0.007)
+    assert fit.sd_folder == pytest.approx(0.06, abs=0.012)
+    assert fit.learning_slope == pytest.approx(-0.015, abs=0.004)
+    mean_true = np.array([truth["task_means"][t] for t in fit.task_ids])
+    np.testing.assert_allclose(fit.task_means, mean_true, rtol=0.08)
+    model = make_operator_model(folder_assembly, fit.to_cfg())
+    assert model.interruption_rate == pytest.approx(fit.interruption_rate, rel=1e-5)
+    assert model.interruption_minutes == pytest.approx(fit.interruption_minutes, rel=1e-5)
+    plain = fit_population(rec, bootstrap=0, interruptions=False)
+    assert plain.interruption_test is None and plain.interruption_rate == 0.0
+    assert float(np.mean(plain.task_log_sd)) > 0.18
+    assert float(np.mean(plain.task_means / fit.task_means)) > 1.02
+
+
+@pytest.mark.parametrize("seed", range(4))
+def test_no_interruptions_are_none_kept(folder_assembly: Assembly, seed: int) -> None:
+    """Data without interruptions: step 7 keeps none (measured: none in 120 data sets of 6-40
+    operators, the defaults, the round trip's truth and a task log-sd of 0.25), and the fit is
+    then exactly the fit without step 7."""
+    for cfg, size in (({"kind": "population", "experience": [0, 0]}, (40, 20)),
+                      (_truth(folder_assembly), (24, 15))):
+        rec = _draw(folder_assembly, cfg, *size, seed=100 + seed)
+        fit = fit_population(rec, bootstrap=0)
+        assert fit.interruption_test.verdict in ("weak", "small"), fit.interruption_test
+        assert fit.interruption_rate == 0.0
+        assert fit.to_cfg() == fit_population(rec, bootstrap=0, interruptions=False).to_cfg()
+
+
+def test_interruption_e_step_matches_direct_integration() -> None:
+    """The E-step's quadrature (in the base's standard-normal variable) against adaptive
+    integration over the base duration ``b`` in (0, d): the posterior probability of an
+    interruption, its expected delay and the mixture's mean and variance of ``log b``."""
+    from scipy import integrate, stats
+
+    from hrc_torchrl.fit import _mixture
+
+    mu = np.array([-0.7, -0.7, -0.7, -0.7, 0.0])
+    s = np.array([0.12, 0.12, 0.12, 0.3, 0.12])
+    d = np.array([0.45, 0.6, 2.0, 0.8, 1.3])
+    rate, minutes = 0.03, 0.8
+    e = _mixture(d, mu, s, rate, minutes)
+    for i in range(d.shape[0]):
+        def base(b, i=i):
+            return stats.lognorm.pdf(b, s[i], scale=math.exp(mu[i]))
+
+        def joint(b, i=i):
+            return base(b) * math.exp(-(d[i] - b) / minutes) / minutes
+
+        def moment(fn, i=i):
+            return integrate.quad(lambda b: joint(b) * fn(b), 1e-12, d[i], limit=200,
+                                  epsabs=0.0, epsrel=1e-10)[0]
+
+        f1 = moment(lambda b: 1.0)
+        f0 = base(d[i])
+        r = rate * f1 / ((1 - rate) * f0 + rate * f1)
+        m1, m2 = moment(math.log) / f1, moment(lambda b: math.log(b) ** 2) / f1
+        y = math.log(d[i])
+        mean = (1 - r) * y + r * m1
+        assert e.r[i] == pytest.approx(r, rel=1e-6, abs=1e-12)
+        assert e.extra[i] == pytest.approx(moment(lambda b, i=i: d[i] - b) / f1, rel=1e-6)
+        assert e.log_base[i] == pytest.approx(mean, rel=1e-6)
+        assert e.log_base_var[i] == pytest.approx((1 - r) * y * y + r * m2 - mean ** 2,
+                                                  rel=1e-5, abs=1e-12)
+    assert e.loglik == pytest.approx(float(np.log((1 - rate) * stats.lognorm.pdf(
+        d, s, scale=np.exp(mu)) + rate * np.array([
+            integrate.quad(lambda b, i=i: stats.lognorm.pdf(b, s[i], scale=math.exp(mu[i]))
+                           * math.exp(-(d[i] - b) / minutes) / minutes, 1e-12, d[i],
+                           limit=200)[0] for i in range(d.shape[0])])).sum()), rel=1e-8)
+
+
 def test_fit_is_fast_on_10k_rows(folder_assembly: Assembly) -> None:
     rec = _draw(folder_assembly, {"kind": "population", "experience": [0, 0]}, 40, 20, seed=1,
                 missing=0.0)
@@ -108,6 +198,13 @@ def test_fit_is_fast_on_10k_rows(folder_assembly: Assembly) -> None:
     seconds = time.perf_counter() - t0
     assert fit.bootstrap == 200
     assert seconds < 30, seconds  # ~1 s on one core; generous for a busy machine
+    rec = _draw(folder_assembly, {"kind": "population", "experience": [0, 0],
+                                  "interruption_rate": 0.03}, 40, 20, seed=1, missing=0.0)
+    t0 = time.perf_counter()
+    fit = fit_population(rec, bootstrap=200)
+    seconds = time.perf_counter() - t0
+    assert fit.interruption_test.verdict == "kept" and fit.bootstrap == 200
+    assert seconds < 30, seconds  # ~1 s with interruptions
 
 
 def test_too_little_data_is_refused(folder_assembly: Assembly) -> None:
@@ -123,6 +220,7 @@ def test_cli_writes_yaml_and_figure(tmp_path: Path, capsys, folder_assembly: Ass
     assert rc == 0
     report = capsys.readouterr().out
     assert "sd_operator" in report and "learning_slope" in report and "95 % interval" in report
+    assert "interruptions: none detected" in report
     assert f"wrote {out}" in report
     block = yaml.safe_load(out.read_text())
     assert block["kind"] == "population" and set(block["task_means"]) == {
@@ -131,6 +229,14 @@ def test_cli_writes_yaml_and_figure(tmp_path: Path, capsys, folder_assembly: Ass
     png = tmp_path / "fitted_qq.png"
     assert png.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n" and png.stat().st_size > 10_000
     assert sorted(p.name for p in tmp_path.iterdir()) == ["fitted.yaml", "fitted_qq.png"]
+
+
+def test_cli_interruptions_off(tmp_path: Path, capsys) -> None:
+    out = tmp_path / "fitted.yaml"
+    assert main([str(EXAMPLE), f"out={out}", "bootstrap=0", "interruptions=off"]) == 0
+    assert "interruptions: not fitted (interruptions=off)" in capsys.readouterr().out
+    assert "# interruptions: not fitted" in out.read_text()
+    assert yaml.safe_load(out.read_text())["interruption_rate"] == 0.0
 
 
 def test_cli_help_and_unwritable_output(tmp_path: Path, capsys) -> None:
@@ -163,6 +269,8 @@ def _bad_csv(tmp_path: Path, text: str) -> str:
     (lambda d: [str(EXAMPLE), "floor=0"], "floor: expected a positive number"),
     (lambda d: [str(EXAMPLE), "bootstrap=-1"], "bootstrap: expected an integer in [0, 100000]"),
     (lambda d: [str(EXAMPLE), str(EXAMPLE)], "a second recordings file"),
+    (lambda d: [str(EXAMPLE), "interruptions=yes"],
+     "interruptions: expected one of ['auto', 'off'], got 'yes'"),
     (lambda d: [_bad_csv(d, "operator,folder,task,duration_min\nA,0,1,30\nA,0,2,41\n")],
      "looks like seconds"),
     (lambda d: [_bad_csv(d, "operator,folder,task,duration_min\nA,0,1,0.5\nA,1,1,0.5\n")],

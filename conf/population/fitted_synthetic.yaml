@@ -1,6 +1,7 @@
 # Population model fitted by `python -m hrc_torchrl.fit` from recorded_synthetic.csv
 # assembly 'folder' (eaae11585306); 1387 operator executions, 6 operators, 120 folders
 # learning_floor held fixed; experience = the recorded folder range [0, 20]
+# interruptions: none detected (the fitted mean delay fell below 0.138 min, 0.25 x the median duration: task-level noise): rate 0
 # sd_operator: 95 % bootstrap interval over operators [0.0287, 0.1291] (B = 200)
 # sd_folder: 95 % bootstrap interval over operators [0.07088, 0.08723] (B = 200)
 # sd_operator_task: 95 % bootstrap interval over operators [0.0141, 0.05636] (B = 200)
@@ -17,3 +18,5 @@ learning_slope: -0.0112726
 learning_floor: 0.75
 experience: [0.0, 20.0]
 fatigue: 0.0
+interruption_rate: 0.0
+interruption_minutes: 1.0
