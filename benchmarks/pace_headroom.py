@@ -6,6 +6,7 @@
         scenario.operator_model.sd_operator_task=0.1 scenario.operator_model.task_log_sd=0.083
     python benchmarks/pace_headroom.py --prior-outlier-rate 0 \
         scenario.operator_model.interruption_rate=0.03
+    python benchmarks/pace_headroom.py --scenario shift --prior-population fitted.yaml
 
 On the evaluation's folders (the same ``eval_seed`` and sampler as ``python -m
 hrc_torchrl.evaluate``) it runs ``dispatch`` (the population's expected times),
@@ -18,7 +19,9 @@ for a shift). For each it prints the mean, the paired difference to ``dispatch``
 is an upper limit for any scheduler that re-plans on expected times, however well it learns who
 it works with; what is left is the task-level noise and the certainty-equivalent plan (which
 ``dispatch_hedged`` addresses in part; ``dispatch_pace_oracle_hedged`` is the oracle ranking by
-the expected makespan under the task-level noise alone).
+the expected makespan under the task-level noise alone). ``--prior-population`` adds
+``dispatch_hedged`` on the prior of another population block (``operator_model`` YAML, e.g.
+written by ``python -m hrc_torchrl.fit``): a site's fitted population run on the true one.
 Scenarios with a population operator model only (``kind: population``); ``key=value``
 arguments are config overrides for every scenario.
 """
@@ -28,15 +31,21 @@ from __future__ import annotations
 import argparse
 import sys
 import time
+from pathlib import Path
 
 import numpy as np
 import torch
+import yaml
 from omegaconf import OmegaConf
 
 from hrc_torchrl.config import compose_config, problem_from_cfg
 from hrc_torchrl.evaluation.metrics import paired_difference, paired_quantile_difference
 from hrc_torchrl.evaluation.runner import run_bound, run_scheduler, sample_folders
-from hrc_torchrl.problem.operator_models import PopulationTimeModel
+from hrc_torchrl.problem.operator_models import (
+    PopulationTimeModel,
+    expected_durations,
+    make_operator_model,
+)
 from hrc_torchrl.problem.pace import PacePrior
 from hrc_torchrl.schedulers import registry
 from hrc_torchrl.schedulers.adaptive import (
@@ -50,14 +59,17 @@ from hrc_torchrl.schedulers.solver import nominal_schedule
 
 def headroom(scenario: str, episodes: int, eval_seed: int, resamples: int,
              overrides: tuple[str, ...] = (), prior_sd_task: tuple[float, ...] = (),
-             prior_outlier_rate: tuple[float, ...] = ()) -> list[dict]:
+             prior_outlier_rate: tuple[float, ...] = (),
+             prior_population: tuple[str, ...] = ()) -> list[dict]:
     """One row per scheduler: ``name``, ``mean``, ``vs_dispatch`` / ``p95_vs_dispatch``
     (paired, with CIs), ``closes`` (share of ``dispatch``'s gap to the bound closed); a row
     with another prior also ``vs_hedged`` (paired with ``dispatch_hedged`` on the model's own).
     ``prior_sd_task``: also ``dispatch_hedged`` with its prior's operator x task spread set to
     each of these values instead of the model's (a prior that is wrong about the profiles);
     ``prior_outlier_rate``: the same with the estimate's outlier rate (0: the plain filter,
-    which believes every completion) instead of the model's interruption rate."""
+    which believes every completion) instead of the model's interruption rate;
+    ``prior_population``: the same on the prior (and the expected times before any
+    observation) of each of these population blocks (YAML files)."""
     cfg = compose_config([f"scenario={scenario}", *overrides], config_name="evaluate")
     problem = problem_from_cfg(cfg)
     model = problem.operator_model
@@ -81,6 +93,16 @@ def headroom(scenario: str, episodes: int, eval_seed: int, resamples: int,
         other = PacePrior.from_model(model, problem.iterations, **kwargs)
         schedulers.append(AdaptiveDispatchScheduler(
             other, hedge=True, operator_means=means, name=f"dispatch_hedged (prior {label})"))
+    d = inputs.settings["dispatch"]
+    for path in prior_population:
+        block = make_operator_model(problem.assembly, _load_block(path))
+        if not isinstance(block, PopulationTimeModel):
+            raise SystemExit(f"error: {path}: expected a population block (kind: population)")
+        block_means = (expected_durations(block, samples=int(d["samples"]), seed=int(d["seed"]))
+                       if d["expected_times"] == "model" else None)  # as registry.dispatch_means
+        schedulers.append(AdaptiveDispatchScheduler(
+            PacePrior.from_model(block, problem.iterations), hedge=True,
+            operator_means=block_means, name=f"dispatch_hedged (prior {Path(path).name})"))
     schedulers += [PaceOracleDispatchScheduler(prior, level.cpu(), operator_means=means),
                   PaceOracleDispatchScheduler(prior, level.cpu(), hedge=True, operator_means=means,
                                               name="dispatch_pace_oracle_hedged")]
@@ -107,6 +129,16 @@ def headroom(scenario: str, episodes: int, eval_seed: int, resamples: int,
     return rows
 
 
+def _load_block(path: str) -> dict:
+    try:
+        block = yaml.safe_load(Path(path).read_text())
+    except (OSError, yaml.YAMLError) as exc:
+        raise SystemExit(f"error: {path}: {exc}") from None
+    if not isinstance(block, dict):
+        raise SystemExit(f"error: {path}: expected an operator_model mapping")
+    return block
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--scenario", nargs="+", default=["population", "shift"])
@@ -118,6 +150,8 @@ def main() -> None:
                     help="add dispatch_hedged with these operator x task spreads in its prior")
     ap.add_argument("--prior-outlier-rate", type=float, nargs="+", default=[],
                     help="add dispatch_hedged with these outlier rates in its prior")
+    ap.add_argument("--prior-population", nargs="+", default=[],
+                    help="add dispatch_hedged on the prior of these population blocks (YAML)")
     argv = sys.argv[1:]  # key=value anywhere on the line: config overrides
     overrides = [a for a in argv if "=" in a and not a.startswith("-")]
     args = ap.parse_args([a for a in argv if a not in overrides])
@@ -129,7 +163,7 @@ def main() -> None:
     for scenario in args.scenario:
         for r in headroom(scenario, args.episodes, args.eval_seed, args.resamples,
                           tuple(overrides), tuple(args.prior_sd_task),
-                          tuple(args.prior_outlier_rate)):
+                          tuple(args.prior_outlier_rate), tuple(args.prior_population)):
             d, q, h = r.get("vs_dispatch"), r.get("p95_vs_dispatch"), r.get("vs_hedged")
             cells = [scenario, r["name"], f"{r['mean']:.3f}", f"{r['p95']:.3f}",
                      f"{d['mean']:+.3f} [{d['ci_low']:+.3f}, {d['ci_high']:+.3f}]" if d else "—",

@@ -586,7 +586,7 @@ def test_population_recipe_builds_an_adaptive_env(folder_assembly) -> None:
         assert cfg.network.prior == "makespan"  # the residual on dispatch_hedged
 
 
-def test_pace_headroom_benchmark_rows(folder_assembly) -> None:
+def test_pace_headroom_benchmark_rows(folder_assembly, tmp_path) -> None:
     import importlib.util
     from pathlib import Path
 
@@ -615,6 +615,24 @@ def test_pace_headroom_benchmark_rows(folder_assembly) -> None:
     # and on the outlier rate: the model's interruption rate is the default
     assert rows["dispatch_hedged (prior outlier_rate=0.05)"]["mean"] == hedged
     assert rows["dispatch_hedged (prior outlier_rate=0)"]["mean"] != hedged
+    # and on another population block: the scenario's own block is dispatch_hedged exactly
+    import yaml
+
+    from hrc_torchrl.config import compose_config, problem_from_cfg
+
+    own = problem_from_cfg(compose_config(["scenario=shift"], config_name="evaluate")
+                           ).operator_model.to_cfg()
+    (tmp_path / "own.yaml").write_text(yaml.safe_dump(own))
+    (tmp_path / "flat.yaml").write_text(yaml.safe_dump({**own, "sd_operator_task": 0.0}))
+    rows = {r["name"]: r for r in bench.headroom(
+        "shift", 8, 7, resamples=50,
+        prior_population=(str(tmp_path / "own.yaml"), str(tmp_path / "flat.yaml")))}
+    hedged = rows["dispatch_hedged"]["mean"]
+    assert rows["dispatch_hedged (prior own.yaml)"]["mean"] == hedged
+    assert rows["dispatch_hedged (prior flat.yaml)"]["mean"] != hedged
+    assert "vs_hedged" in rows["dispatch_hedged (prior flat.yaml)"]
+    with pytest.raises(SystemExit, match="missing.yaml"):
+        bench.headroom("shift", 2, 7, resamples=10, prior_population=(str(tmp_path / "missing.yaml"),))
 
 
 def test_adaptive_rules_report_the_prior_they_assume(folder_assembly) -> None:
