@@ -14,6 +14,10 @@ interruptions were kept, and the seconds per point fit.
 
     python benchmarks/fit_accuracy.py interruption_rate=0.03 interruption_minutes=1
     python benchmarks/fit_accuracy.py --interruptions off interruption_rate=0.03   # step 7 off
+    python benchmarks/fit_accuracy.py --bootstrap 200 --sets 40 interruption_rate=0.03
+
+With ``--bootstrap B`` each data set is fitted with ``B`` resamples, and a last column counts
+the data sets whose 95 % interval covers the truth (the interval's own nominal rate: 95 %).
 """
 
 from __future__ import annotations
@@ -41,6 +45,8 @@ def main() -> None:
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--interruptions", choices=("auto", "off"), default="auto",
                     help="fit's step 7 (off: fit as if there were no interruptions)")
+    ap.add_argument("--bootstrap", type=int, default=0,
+                    help="bootstrap resamples per fit (> 0: report the intervals' coverage)")
     ap.add_argument("params", nargs="*", help="population parameters (key=value)")
     args = ap.parse_args()
     asm = load_assembly("folder")
@@ -57,6 +63,7 @@ def main() -> None:
     est: dict[str, list[float]] = {n: [] for n in (*names, "interruption_minutes",
                                                    "task_log_sd", "task_means")}
     kept = 0
+    covered: dict[str, int] = {}
     seconds, rows = [], []
     true_means = np.array(list(truth["task_means"].values()))
     for r in range(args.sets):
@@ -65,7 +72,11 @@ def main() -> None:
         t[torch.rand(t.shape, generator=gen, dtype=torch.float64) < args.missing] = math.nan
         rec = recordings_from_times(asm, t)
         t0 = time.perf_counter()
-        fit = fit_population(rec, bootstrap=0, interruptions=args.interruptions == "auto")
+        fit = fit_population(rec, bootstrap=args.bootstrap, seed=args.seed + r,
+                             interruptions=args.interruptions == "auto")
+        for n, (lo, hi) in fit.intervals.items():
+            if n in truth:
+                covered[n] = covered.get(n, 0) + int(lo <= truth[n] <= hi)
         seconds.append(time.perf_counter() - t0)
         rows.append(rec.num_rows)
         for n in names:
@@ -81,13 +92,15 @@ def main() -> None:
     print(f"{args.sets} data sets of {args.operators} operators x {args.folders} folders "
           f"({np.mean(rows):.0f} rows on average); point fit {np.mean(seconds):.3f} s each; "
           f"interruptions kept in {kept}")
-    print(f"{'parameter':<18}{'truth':>9}{'mean':>9}{'sd':>9}")
+    print(f"{'parameter':<18}{'truth':>9}{'mean':>9}{'sd':>9}"
+          + (f"  {'95 % interval covers':>20}" if args.bootstrap else ""))
     for n, v in est.items():
         if len(v) < 2:
             print(f"{n:<18}{want[n]:>9.4f}  (kept in {len(v)} data sets)")
             continue
         label = "task_means/truth" if n == "task_means" else n
-        print(f"{label:<18}{want[n]:>9.4f}{np.mean(v):>9.4f}{np.std(v, ddof=1):>9.4f}")
+        cover = f"  {covered[n]:>12} of {len(v):<5}" if n in covered else ""
+        print(f"{label:<18}{want[n]:>9.4f}{np.mean(v):>9.4f}{np.std(v, ddof=1):>9.4f}{cover}")
 
 
 if __name__ == "__main__":

@@ -471,8 +471,9 @@ def _bootstrap(fit: PopulationFit, y, k, e, fol, n_tasks, n_ops, f_max, floor, a
                e_step: _EStep | None) -> None:
     """Operators resampled with replacement, steps 1-6 re-run on each resample. With
     interruptions (``e_step``: the point fit's final E-step) the rows keep their E-step (their
-    expected log base durations and conditional variances; the rate and delay are the resample's
-    posterior means): a one-step bootstrap, which leaves out the E-step's own variation."""
+    expected log base durations and conditional variances), and each resampled row is drawn
+    interrupted with its posterior probability ``r``: the rate is the share drawn, the delay
+    the mean of their expected delays. A one-step bootstrap: the EM is not re-run."""
     rng = np.random.default_rng(seed)
     order = np.argsort(e, kind="stable")
     bounds = np.searchsorted(e[order], np.arange(n_ops + 1))
@@ -499,10 +500,10 @@ def _bootstrap(fit: PopulationFit, y, k, e, fol, n_tasks, n_ops, f_max, floor, a
         for n in names:
             scal[n].append(est[n])
         if e_step is not None:
-            r = e_step.r[idx]
-            scal["interruption_rate"].append(float(r.mean()))
+            hit = rng.random(idx.shape[0]) < e_step.r[idx]  # which rows were interrupted
+            scal["interruption_rate"].append(float(hit.mean()))
             scal["interruption_minutes"].append(
-                float((r * e_step.extra[idx]).sum()) / max(float(r.sum()), 1e-300))
+                float(e_step.extra[idx][hit].sum()) / max(int(hit.sum()), 1))
         means.append(np.where(present, est["task_means"], np.nan))
         sds.append(np.where(present, est["task_log_sd"], np.nan))
     if not means:
