@@ -238,3 +238,30 @@ def test_the_suggested_evaluation_carries_the_problem_overrides():
     assert format_summary(base, keep).endswith(
         "python -m hrc_torchrl.evaluate scenario=shift population@scenario.operator_model=site "
         "scenario.operator_model.sd_operator=0.2 assembly=a.yaml checkpoint=/r")
+
+
+def test_policy_vs_rule_benchmark_counts_where_the_network_departs():
+    """benchmarks/policy_vs_rule.py: the untrained residual never departs from its rule; one
+    whose output favours one task departs where that task is valid and not the rule's choice,
+    with the estimate's regret of that choice as the margin."""
+    import importlib.util
+    from pathlib import Path
+
+    path = Path(__file__).resolve().parents[1] / "benchmarks" / "policy_vs_rule.py"
+    spec = importlib.util.spec_from_file_location("policy_vs_rule", path)
+    bench = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(bench)
+    env = make_env("population", num_envs=16, seed=3, obs_mode="hedged")
+    torch.manual_seed(0)
+    actor = make_qvalue_actor(env.obs_dim, env.action_spec_unbatched, RESIDUAL, env=env)
+    r = bench.compare(actor, env)
+    assert r["decisions"] >= 16 * env.T // 2 and r["differ"] == 0 and r["margin"] == []
+    favoured = 1 + env.problem.assembly.common_tasks[0]  # a task both agents may take
+    with torch.no_grad():
+        actor.module[0].module.mlp[-1].bias[favoured] = 1.0  # +1 min for that action
+    r = bench.compare(actor, make_env("population", num_envs=16, seed=3, obs_mode="hedged"))
+    assert r["differ"] > 0 and set(r["task"]) == {favoured}
+    assert len(r["margin"]) == r["differ"] and min(r["margin"]) >= -1e-9  # the rule: least regret
+    plain = make_qvalue_actor(env.obs_dim, env.action_spec_unbatched, {"num_cells": [8]})
+    with pytest.raises(SystemExit, match="network.prior=makespan"):
+        bench.compare(plain, env)
