@@ -6,7 +6,8 @@
 Draws ``--sets`` recordings of ``--operators`` operators x ``--folders`` folders from the
 population model (the defaults of ``conf/population/default.yaml``, changed by trailing
 ``key=value`` arguments, YAML values; ``experience: [0, 0]`` as in the shipped example), with
-``--missing`` of the operator's entries left unrecorded, fits each without a bootstrap and
+``--missing`` of the operator's entries left unrecorded, fits each (without a bootstrap unless
+``--bootstrap``) and
 prints, per parameter, the truth and the mean and sd of the estimates over the data sets (task
 log-sd and task means as their averages over tasks, the means as a ratio to the truth; the
 interruptions' mean delay over the data sets where they were kept), in how many data sets
@@ -63,7 +64,7 @@ def main() -> None:
     est: dict[str, list[float]] = {n: [] for n in (*names, "interruption_minutes",
                                                    "task_log_sd", "task_means")}
     kept = 0
-    covered: dict[str, int] = {}
+    covered: dict[str, list[int]] = {}  # parameter -> [intervals covering the truth, intervals]
     seconds, rows = [], []
     true_means = np.array(list(truth["task_means"].values()))
     for r in range(args.sets):
@@ -76,7 +77,9 @@ def main() -> None:
                              interruptions=args.interruptions == "auto")
         for n, (lo, hi) in fit.intervals.items():
             if n in truth:
-                covered[n] = covered.get(n, 0) + int(lo <= truth[n] <= hi)
+                c = covered.setdefault(n, [0, 0])
+                c[0] += int(lo <= truth[n] <= hi)
+                c[1] += 1
         seconds.append(time.perf_counter() - t0)
         rows.append(rec.num_rows)
         for n in names:
@@ -90,7 +93,9 @@ def main() -> None:
     want["task_log_sd"] = float(np.mean(list(truth["task_log_sd"].values())))
     want["task_means"] = 1.0
     print(f"{args.sets} data sets of {args.operators} operators x {args.folders} folders "
-          f"({np.mean(rows):.0f} rows on average); point fit {np.mean(seconds):.3f} s each; "
+          f"({np.mean(rows):.0f} rows on average); "
+          f"{'point fit' if not args.bootstrap else f'fit with {args.bootstrap} resamples'} "
+          f"{np.mean(seconds):.3f} s each; "
           f"interruptions kept in {kept}")
     print(f"{'parameter':<18}{'truth':>9}{'mean':>9}{'sd':>9}"
           + (f"  {'95 % interval covers':>20}" if args.bootstrap else ""))
@@ -99,7 +104,7 @@ def main() -> None:
             print(f"{n:<18}{want[n]:>9.4f}  (kept in {len(v)} data sets)")
             continue
         label = "task_means/truth" if n == "task_means" else n
-        cover = f"  {covered[n]:>12} of {len(v):<5}" if n in covered else ""
+        cover = f"  {covered[n][0]:>12} of {covered[n][1]:<5}" if n in covered else ""
         print(f"{label:<18}{want[n]:>9.4f}{np.mean(v):>9.4f}{np.std(v, ddof=1):>9.4f}{cover}")
 
 

@@ -33,17 +33,19 @@ Estimator (sequential method of moments on the log-durations ``y = log d``; docs
 6. Task means ``m_k = exp(a_k + mean(b) + s_k^2 / 2)`` (the model's ``m_k`` is a mean).
 7. Interruptions (the model's ``d = exp(log-normal) + Bernoulli(rate) x Exponential(minutes)``):
    an ECM fit by maximum likelihood of the two-component mixture, the interrupted density by
-   quadrature over the base duration. Each iteration takes the E-step (each execution's
-   posterior probability of an interruption, its expected delay, and the mean and variance of
-   its log base duration), then the rate and mean delay, and steps 1-6 on the expected log base
-   durations with their conditional variances added to the task-level ones. Interruptions are
-   kept only where twice the log-likelihood gain over none is at least 13.82 (chi-square, 2
-   degrees of freedom, 0.999; conservative on the boundary); otherwise the fit is steps 1-6 on
-   the data, with rate 0. ``interruptions=off`` skips the step.
+   quadrature over the base duration. Each iteration takes the E-step on each execution's
+   leave-one-out prediction of its base (its posterior probability of an interruption, its
+   expected delay, and the mean and variance of its log base duration), then the rate and mean
+   delay, and steps 1-6 on the expected log base durations with their conditional variances
+   added to the task-level ones. Interruptions are kept only where twice the log-likelihood
+   gain over none is at least 13.82 (chi-square, 2 degrees of freedom, 0.999) and the mean
+   delay stays above a quarter of the median duration (shorter ones are the task-level noise);
+   otherwise the fit is steps 1-6 on the data, with rate 0. ``interruptions=off`` skips it.
 
 Variance estimates below 0 are reported as 0. Uncertainty: a nonparametric bootstrap over
 operators (operators resampled with replacement, steps 1-6 re-run; with interruptions the rows
-keep the point fit's E-step), 95 % percentile intervals.
+keep the point fit's E-step and are drawn interrupted with their posterior probability), 95 %
+percentile intervals.
 """
 
 from __future__ import annotations
@@ -300,7 +302,7 @@ _GL_X, _GL_W = np.polynomial.legendre.leggauss(48)  # nodes and weights on [-1, 
 _Z_RANGE = 8.0              # the base duration's standard-normal range integrated over
 _SQRT_2PI = math.sqrt(2.0 * math.pi)
 LR_THRESHOLD = 13.82        # chi-square with 2 degrees of freedom at 0.999
-EM_START_RATE = 0.01        # the EM's start: 1 % of executions, by the median duration
+EM_START_RATE = 0.01        # the EM's start: 1 % of executions (mean delay: the median duration)
 MIN_INTERRUPTION_SHARE = 0.25  # a mean delay below this share of the median duration is noise
 MAX_EM_ITERATIONS = 300
 MAX_LEVERAGE = 0.75         # a row that its fixed effects fit almost alone: variance x 4 at most
