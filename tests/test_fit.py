@@ -135,9 +135,9 @@ def test_round_trip_recovers_interruptions(folder_assembly: Assembly) -> None:
 
 @pytest.mark.parametrize("seed", range(4))
 def test_no_interruptions_are_none_kept(folder_assembly: Assembly, seed: int) -> None:
-    """Data without interruptions: step 7 keeps none (measured: none in 120 data sets of 6-40
-    operators, the defaults, the round trip's truth and a task log-sd of 0.25), and the fit is
-    then exactly the fit without step 7."""
+    """Data without interruptions: step 7 keeps none (none in the 90 data sets of
+    ``benchmarks/fit_accuracy.py`` in docs/populations.md §3, 6-40 operators), nor here on the
+    defaults and the round trip's truth, and the fit is then exactly the fit without step 7."""
     for cfg, size in (({"kind": "population", "experience": [0, 0]}, (40, 20)),
                       (_truth(folder_assembly), (24, 15))):
         rec = _draw(folder_assembly, cfg, *size, seed=100 + seed)
