@@ -306,6 +306,7 @@ EM_START_RATE = 0.01        # the EM's start: 1 % of executions (mean delay: the
 MIN_INTERRUPTION_SHARE = 0.25  # a mean delay below this share of the median duration is noise
 MAX_EM_ITERATIONS = 300
 MAX_LEVERAGE = 0.75         # a row that its fixed effects fit almost alone: variance x 4 at most
+MIN_LOG_SD = 1e-12          # data without task-level spread: keeps the E-step's z-scores finite
 
 
 @dataclass
@@ -355,7 +356,8 @@ def _predictive(est: dict[str, Any], k: np.ndarray) -> tuple[np.ndarray, np.ndar
     residual is ``eps / (1 - h)``, of variance ``s^2 / (1 - h)``. Returns ``(mean, sd)`` [N]."""
     keep = 1.0 - np.minimum(est["leverage"], MAX_LEVERAGE)
     eps, mu = est["eps"], est["mu"]
-    return mu + eps - eps / keep, est["task_log_sd"][k] / np.sqrt(keep)
+    sd = np.maximum(est["task_log_sd"][k], MIN_LOG_SD) / np.sqrt(keep)
+    return mu + eps - eps / keep, sd
 
 
 @dataclass
