@@ -16,14 +16,19 @@ interruptions were kept, and the seconds per point fit.
     python benchmarks/fit_accuracy.py interruption_rate=0.03 interruption_minutes=1
     python benchmarks/fit_accuracy.py --interruptions off interruption_rate=0.03   # step 7 off
     python benchmarks/fit_accuracy.py --bootstrap 200 --sets 40 interruption_rate=0.03
+    python benchmarks/fit_accuracy.py fatigue=0.2            # with a recorded stress column
 
 With ``--bootstrap B`` each data set is fitted with ``B`` resamples, and a last column counts
 the data sets whose 95 % interval covers the truth (the interval's own nominal rate: 95 %).
+With ``fatigue`` > 0 the recordings get a ``stress`` column, uniform on ``[0, --stress-max]``
+at each task's start, and each duration is multiplied by ``exp(fatigue x stress)`` (the
+environments' ``fatigued_duration``); with 0 they have no stress column.
 """
 
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import math
 import time
 
@@ -48,6 +53,8 @@ def main() -> None:
                     help="fit's step 7 (off: fit as if there were no interruptions)")
     ap.add_argument("--bootstrap", type=int, default=0,
                     help="bootstrap resamples per fit (> 0: report the intervals' coverage)")
+    ap.add_argument("--stress-max", type=float, default=1.5,
+                    help="with fatigue > 0: the recorded stress ~ U[0, this]")
     ap.add_argument("params", nargs="*", help="population parameters (key=value)")
     args = ap.parse_args()
     asm = load_assembly("folder")
@@ -60,7 +67,7 @@ def main() -> None:
     model = make_operator_model(asm, cfg)
     truth = model.to_cfg()
     names = ("sd_operator", "sd_folder", "sd_operator_task", "learning_slope",
-             "interruption_rate")
+             "interruption_rate", "fatigue")
     est: dict[str, list[float]] = {n: [] for n in (*names, "interruption_minutes",
                                                    "task_log_sd", "task_means")}
     kept = 0
@@ -72,6 +79,10 @@ def main() -> None:
         t = model.sample((args.operators, args.folders), gen).double()
         t[torch.rand(t.shape, generator=gen, dtype=torch.float64) < args.missing] = math.nan
         rec = recordings_from_times(asm, t)
+        if model.fatigue > 0:
+            lam = np.random.default_rng(args.seed + r).uniform(0.0, args.stress_max, rec.num_rows)
+            rec = dataclasses.replace(rec, stress=lam, columns=(*rec.columns, "stress"),
+                                      duration=rec.duration * np.exp(model.fatigue * lam))
         t0 = time.perf_counter()
         fit = fit_population(rec, bootstrap=args.bootstrap, seed=args.seed + r,
                              interruptions=args.interruptions == "auto")

@@ -41,6 +41,10 @@ Estimator (sequential method of moments on the log-durations ``y = log d``; docs
    gain over none is at least 13.82 (chi-square, 2 degrees of freedom, 0.999) and the mean
    delay stays above a quarter of the median duration (shorter ones are the task-level noise);
    otherwise the fit is steps 1-6 on the data, with rate 0. ``interruptions=off`` skips it.
+   With fatigue, base and delay are both scaled by ``exp(fatigue x stress)``.
+8. Fatigue, where every operator execution has a recorded ``stress``: a covariate of step 1
+   (and of step 7's fits), ``y = g + c + fatigue x stress + eps``, its slope by least squares
+   on the fixed effects' residuals (Frisch-Waugh-Lovell), held at 0 where negative.
 
 Variance estimates below 0 are reported as 0. Uncertainty: a nonparametric bootstrap over
 operators (operators resampled with replacement, steps 1-6 re-run; with interruptions the rows
@@ -79,6 +83,8 @@ USAGE = ("usage: python -m hrc_torchrl.fit <recorded.csv> [assembly=<name|path>]
 KEYS = ("assembly", "out", "figure", "floor", "bootstrap", "seed", "interruptions")
 INTERRUPTIONS = ("auto", "off")
 MIN_TASK_ROWS = 3  # below this a task's log-sd is the pooled one
+MIN_STRESS_VARIATION = 1e-6  # mean squared within-cell stress variation below which fatigue is
+                             # not identified
 
 
 class FitError(ValueError):
@@ -97,7 +103,8 @@ class PopulationFit:
     log-durations minus their fitted fixed effects, interrupted rows included) and
     ``residual_task`` ``[N]`` (position in ``task_ids``) feed the QQ plot.
     ``interruption_test``: step 7's outcome (``None``: not run); ``interruption_rate`` is 0
-    unless its verdict is ``"kept"``.
+    unless its verdict is ``"kept"``. ``fatigue``: the slope of log-duration on the recorded
+    stress (0 where ``fatigue_note`` says it was not fitted).
     """
 
     assembly: Assembly
@@ -129,6 +136,8 @@ class PopulationFit:
     interruption_rate: float = 0.0
     interruption_minutes: float = float(POPULATION_DEFAULTS["interruption_minutes"])
     interruption_test: InterruptionTest | None = None
+    fatigue: float = 0.0
+    fatigue_note: str = "not fitted: no stress column"
 
     def to_cfg(self) -> dict[str, Any]:
         """The ``operator_model`` block (``kind: population``); tasks without recordings are left
@@ -145,7 +154,7 @@ class PopulationFit:
             "learning_slope": _round(self.learning_slope),
             "learning_floor": _round(self.learning_floor),
             "experience": [float(self.experience[0]), float(self.experience[1])],
-            "fatigue": 0.0,
+            "fatigue": _round(self.fatigue),
             "interruption_rate": _round(self.interruption_rate),
             "interruption_minutes": _round(self.interruption_minutes),
         }
@@ -218,12 +227,14 @@ def _additive_fit(x: np.ndarray, first: tuple[np.ndarray, np.ndarray],
 
 def _estimate(y: np.ndarray, k: np.ndarray, cell: np.ndarray, cell_op: np.ndarray,
               cell_f: np.ndarray, n_tasks: int, n_ops: int, floor: float,
-              start: np.ndarray | None = None, extra_var: np.ndarray | None = None
-              ) -> dict[str, Any]:
+              start: np.ndarray | None = None, extra_var: np.ndarray | None = None,
+              stress: np.ndarray | None = None) -> dict[str, Any]:
     """Steps 1-6 of the module docstring on rows ``y`` (log minutes) with task ``k``, cell
     ``cell``; cells have operator ``cell_op`` and folder index ``cell_f``. ``extra_var`` ``[N]``:
     each row's conditional variance of its log base duration given its data (step 7's E-step;
-    ``None``: 0), added to its squared residual in the task-level variances."""
+    ``None``: 0), added to its squared residual in the task-level variances. ``stress`` ``[N]``:
+    the operator's stress at each task's start, a covariate of slope ``fatigue`` (>= 0) fitted
+    with the fixed effects of step 1 (``None``: no covariate)."""
     n, n_cells = y.shape[0], cell_op.shape[0]
     dfc = n_cells - n_ops - 1
     if dfc <= 0:
@@ -238,10 +249,19 @@ def _estimate(y: np.ndarray, k: np.ndarray, cell: np.ndarray, cell_op: np.ndarra
     n_ek = ek_key.shape[0]
     ek_op, ek_task = ek_key // n_tasks, ek_key % n_tasks
     nek = np.bincount(ek, minlength=n_ek).astype(np.float64)
+    y_in, fatigue, fatigue_identified = y, 0.0, False
+    if stress is not None:  # Frisch-Waugh-Lovell: the slope on the fixed effects' residuals
+        rz = stress - _fixed_effects_fit(stress, (cell, nc), (ek, nek))
+        szz = float(rz @ rz)
+        fatigue_identified = szz > MIN_STRESS_VARIATION * n
+        if fatigue_identified:
+            ry = y - _fixed_effects_fit(y, (cell, nc), (ek, nek))
+            fatigue = max(0.0, float(rz @ ry) / szz)  # the model's fatigue is >= 0
+            y = y - fatigue * stress
     g0 = np.bincount(ek, y, n_ek) / nek if start is None else start[ek_task].astype(np.float64)
     c, g = _additive_fit(y, (cell, nc), (ek, nek), g0)
     eps = y - g[ek] - c[cell]
-    df = n - n_cells - n_ek + n_ops  # one constant per operator is shared by c and g
+    df = n - n_cells - n_ek + n_ops - int(fatigue_identified)  # c and g share one per operator
     if df <= 0:
         raise FitError(f"too few rows: {n} executions in {n_cells} folders of {n_tasks} tasks "
                        "leave no within-folder degrees of freedom")
@@ -285,10 +305,19 @@ def _estimate(y: np.ndarray, k: np.ndarray, cell: np.ndarray, cell_op: np.ndarra
     return {"a": a, "task_means": np.exp(mu + s2 / 2.0), "task_log_sd": np.sqrt(s2),
             "sd_operator": math.sqrt(so2), "sd_folder": math.sqrt(sf2),
             "sd_operator_task": math.sqrt(sw2), "learning_slope": slope,
-            "linear_slope": linear, "eps": eps, "b": b, "mu": y - eps,
+            "linear_slope": linear, "eps": eps, "b": b, "mu": y_in - eps,
+            "fatigue": fatigue, "fatigue_identified": fatigue_identified,
             "leverage": 1.0 / nc[cell] + 1.0 / nek[ek] - 1.0 / n_rows_op[cell_op[cell]],
             "operator_slopes": _ratios(np.bincount(cell_op, fc * zc, n_ops),
                                        np.bincount(cell_op, fc * fc, n_ops))}
+
+
+def _fixed_effects_fit(x: np.ndarray, cells: tuple[np.ndarray, np.ndarray],
+                       ek: tuple[np.ndarray, np.ndarray]) -> np.ndarray:
+    """The fitted values ``[N]`` of step 1's fixed effects (folder and operator x task cells,
+    each as ``(row's index, count per level)``) for the rows ``x``."""
+    c, g = _additive_fit(x, cells, ek, np.bincount(ek[0], x, ek[1].shape[0]) / ek[1])
+    return c[cells[0]] + g[ek[0]]
 
 
 def _ratios(a: np.ndarray, b: np.ndarray) -> np.ndarray:
@@ -323,13 +352,18 @@ class _EStep:
     loglik: float
 
 
-def _mixture(d: np.ndarray, mu: np.ndarray, s: np.ndarray, rate: float, minutes: float
-             ) -> _EStep:
+def _mixture(d: np.ndarray, mu: np.ndarray, s: np.ndarray, rate: float, minutes: float,
+             shift: np.ndarray | None = None) -> _EStep:
     """Rows with durations ``d`` [N] (minutes) whose base log-duration is ``N(mu, s^2)`` [N],
     interrupted with probability ``rate`` by an exponential delay of mean ``minutes``. The
     interrupted density ``f1(d) = int_0^d LN(b; mu, s) Exp(d - b; minutes) db`` is, with
     ``b = exp(mu + s z)``, ``int phi(z) exp(-(d - b) / minutes) / minutes dz`` over
-    ``z in [-8, min(z_d, 8)]``, ``z_d = (log d - mu) / s``: Gauss-Legendre, 48 nodes."""
+    ``z in [-8, min(z_d, 8)]``, ``z_d = (log d - mu) / s``: Gauss-Legendre, 48 nodes.
+    ``shift`` [N]: a log factor on base and delay alike (fatigue, ``fatigue x stress``; the
+    model's ``d = exp(shift) (b + B x)``), so ``minutes`` is the delay at no stress; the E-step
+    is taken on ``d exp(-shift)`` and returned on the scale of ``d`` (log base and likelihood)."""
+    if shift is not None:
+        d, mu = d * np.exp(-shift), mu - shift
     y = np.log(d)
     zd = (y - mu) / s
     f0 = np.exp(-0.5 * zd * zd) / (_SQRT_2PI * s * d)
@@ -346,6 +380,8 @@ def _mixture(d: np.ndarray, mu: np.ndarray, s: np.ndarray, rate: float, minutes:
     log_base = (1.0 - r) * y + r * m1
     var = np.maximum((1.0 - r) * y * y + r * m2 - log_base * log_base, 0.0)
     loglik = float(np.log(np.maximum(mix, np.finfo(np.float64).tiny)).sum())
+    if shift is not None:
+        log_base, loglik = log_base + shift, loglik - float(shift.sum())
     return _EStep(r=r, extra=(g * x).sum(1) / f1_safe, log_base=log_base, log_base_var=var,
                   loglik=loglik)
 
@@ -382,35 +418,42 @@ class InterruptionTest:
                 f"{MIN_INTERRUPTION_SHARE:g} x the median duration: task-level noise): rate 0")
 
 
-def _fit_interruptions(d: np.ndarray, est0: dict[str, Any], k: np.ndarray, *layout
+def _fit_interruptions(d: np.ndarray, est0: dict[str, Any], k: np.ndarray, *layout,
+                       stress: np.ndarray | None = None
                        ) -> tuple[dict[str, Any], float, float, InterruptionTest, _EStep | None]:
     """Step 7: an ECM fit of the rate and mean delay with the log-normal part (steps 1-6 on the
     E-step's expected log base durations, their conditional variances added to the task-level
     ones), from ``est0`` (steps 1-6 on the data), each E-step on the rows' leave-one-out
-    predictions (``_predictive``). ``layout``: ``_estimate``'s arguments after ``y`` and ``k``.
+    predictions (``_predictive``). ``layout``: ``_estimate``'s arguments after ``y`` and ``k``;
+    ``stress``: its covariate.
     Returns ``(estimate, rate, minutes, test, e_step)``; unless the test's verdict is ``"kept"``
     that is ``(est0, 0, the default minutes, test, None)``."""
     mu, s = _predictive(est0, k)
     loglik0 = _mixture(d, mu, s, 0.0, 1.0).loglik
     floor = MIN_INTERRUPTION_SHARE * float(np.median(d))
     rate, minutes, est, verdict = EM_START_RATE, float(np.median(d)), est0, "kept"
+
+    def shift(est: dict[str, Any]) -> np.ndarray | None:
+        return None if stress is None else est["fatigue"] * stress
+
     for _ in range(MAX_EM_ITERATIONS):
-        e = _mixture(d, mu, s, rate, minutes)
+        e = _mixture(d, mu, s, rate, minutes, shift(est))
+        fatigue = est["fatigue"]
         total = float(e.r.sum())
         new_rate = min(total / d.shape[0], MAX_INTERRUPTION_RATE)
         new_minutes = min(float((e.r * e.extra).sum()) / max(total, 1e-300),
                           MAX_INTERRUPTION_MINUTES)
-        est = _estimate(e.log_base, k, *layout, extra_var=e.log_base_var)
+        est = _estimate(e.log_base, k, *layout, extra_var=e.log_base_var, stress=stress)
         new_mu, new_s = _predictive(est, k)
         done = (abs(new_rate - rate) < 1e-7 and abs(new_minutes - minutes) < 1e-6 * minutes
-                and float(np.abs(new_s - s).max()) < 1e-7)
+                and float(np.abs(new_s - s).max()) < 1e-7 and abs(est["fatigue"] - fatigue) < 1e-7)
         rate, minutes, mu, s = new_rate, new_minutes, new_mu, new_s
         if minutes < floor or total <= 0.0:
             verdict = "small"
             break
         if done:
             break
-    final = _mixture(d, mu, s, rate, minutes)
+    final = _mixture(d, mu, s, rate, minutes, shift(est))
     test = InterruptionTest(verdict=verdict, lr=2.0 * (final.loglik - loglik0),
                             floor_minutes=floor)
     if test.verdict == "kept" and test.lr < LR_THRESHOLD:
@@ -444,11 +487,22 @@ def fit_population(rec: Recordings, *, floor: float = POPULATION_DEFAULTS["learn
     cell_key, cell = np.unique(e * f_max + fol, return_inverse=True)
     cell_op, cell_f = cell_key // f_max, (cell_key % f_max).astype(np.float64)
     layout = (cell, cell_op, cell_f, n_tasks, n_ops, floor)
-    est = _estimate(y, k, *layout)
+    lam = rec.stress[m].astype(np.float64)
+    stress = lam if bool(np.isfinite(lam).all()) else None
+    est = _estimate(y, k, *layout, stress=stress)
     rate, minutes = 0.0, float(POPULATION_DEFAULTS["interruption_minutes"])
     test, e_step = None, None
     if interruptions:
-        est, rate, minutes, test, e_step = _fit_interruptions(d, est, k, *layout)
+        est, rate, minutes, test, e_step = _fit_interruptions(d, est, k, *layout, stress=stress)
+    if stress is None:
+        recorded = int(np.isfinite(lam).sum())
+        fatigue_note = ("not fitted: no stress column" if recorded == 0 else
+                        f"not fitted: stress recorded for {recorded} of {lam.shape[0]} operator "
+                        "executions, not all")
+    elif not est["fatigue_identified"]:
+        fatigue_note = "not fitted: the recorded stress does not vary within folders"
+    else:
+        fatigue_note = "fitted"
 
     ids = [rec.assembly.tasks[int(i)].id for i in tasks_present]
     fit = PopulationFit(
@@ -463,21 +517,23 @@ def fit_population(rec: Recordings, *, floor: float = POPULATION_DEFAULTS["learn
         operator_pace=np.exp(est["b"] - est["b"].mean()),
         operator_folders=np.bincount(cell_op, minlength=n_ops),
         operator_slope=est["operator_slopes"], interruption_rate=rate,
-        interruption_minutes=minutes, interruption_test=test)
+        interruption_minutes=minutes, interruption_test=test, fatigue=est["fatigue"],
+        fatigue_note=fatigue_note)
     if bootstrap > 0:
         _bootstrap(fit, y, k, e, fol, n_tasks, n_ops, f_max, floor, est["a"], bootstrap, seed,
-                   e_step)
+                   e_step, stress if est["fatigue_identified"] else None)
     fit.seconds = time.perf_counter() - t0
     return fit
 
 
 def _bootstrap(fit: PopulationFit, y, k, e, fol, n_tasks, n_ops, f_max, floor, a0, reps, seed,
-               e_step: _EStep | None) -> None:
+               e_step: _EStep | None, stress: np.ndarray | None) -> None:
     """Operators resampled with replacement, steps 1-6 re-run on each resample. With
     interruptions (``e_step``: the point fit's final E-step) the rows keep their E-step (their
     expected log base durations and conditional variances), and each resampled row is drawn
     interrupted with its posterior probability ``r``: the rate is the share drawn, the delay
-    the mean of their expected delays. A one-step bootstrap: the EM is not re-run."""
+    the mean of their expected delays. A one-step bootstrap: the EM is not re-run. ``stress``:
+    the fatigue covariate (its slope gets an interval), or ``None``."""
     rng = np.random.default_rng(seed)
     order = np.argsort(e, kind="stable")
     bounds = np.searchsorted(e[order], np.arange(n_ops + 1))
@@ -487,6 +543,8 @@ def _bootstrap(fit: PopulationFit, y, k, e, fol, n_tasks, n_ops, f_max, floor, a
     if e_step is not None:
         y = e_step.log_base
         scal |= {"interruption_rate": [], "interruption_minutes": []}
+    if stress is not None:
+        scal["fatigue"] = []
     means, sds = [], []
     for _ in range(reps):
         pick = rng.integers(0, n_ops, n_ops)
@@ -498,11 +556,14 @@ def _bootstrap(fit: PopulationFit, y, k, e, fol, n_tasks, n_ops, f_max, floor, a
         try:
             est = _estimate(y[idx], kb, cell, key // f_max, (key % f_max).astype(np.float64),
                             n_tasks, n_ops, floor, start=np.where(present, a0, 0.0),
-                            extra_var=None if e_step is None else e_step.log_base_var[idx])
+                            extra_var=None if e_step is None else e_step.log_base_var[idx],
+                            stress=None if stress is None else stress[idx])
         except FitError:
             continue
         for n in names:
             scal[n].append(est[n])
+        if stress is not None:
+            scal["fatigue"].append(est["fatigue"])
         if e_step is not None:
             hit = rng.random(idx.shape[0]) < e_step.r[idx]  # which rows were interrupted
             scal["interruption_rate"].append(float(hit.mean()))
@@ -548,6 +609,8 @@ def format_report(fit: PopulationFit, source: str) -> str:
         f"{'linear slope':<16}{fit.linear_slope:>+10.4f}  {ci('linear_slope')}  "
         "(straight line over the recorded folders, for reference)",
         *_interruption_lines(fit, ci),
+        (f"{'fatigue':<16}{fit.fatigue:>+10.4f}  {ci('fatigue')}  (log-time per unit of the "
+         "recorded stress)" if fit.fatigue_note == "fitted" else f"fatigue: {fit.fatigue_note}"),
         f"within-folder correlation of log-durations: {corr_pop:.2f} across operators, "
         f"{corr_op:.2f} for one operator",
         "",
@@ -605,8 +668,9 @@ def fit_yaml(fit: PopulationFit, source: str) -> str:
     ]
     test = fit.interruption_test
     head.append(f"# interruptions: {'not fitted' if test is None else test.describe()}")
+    head.append(f"# fatigue: {fit.fatigue_note}")
     for n in ("sd_operator", "sd_folder", "sd_operator_task", "learning_slope",
-              "interruption_rate", "interruption_minutes"):
+              "interruption_rate", "interruption_minutes", "fatigue"):
         if n in iv:
             head.append(f"# {n}: 95 % bootstrap interval over operators [{iv[n][0]:.4g}, "
                         f"{iv[n][1]:.4g}] (B = {fit.bootstrap})")

@@ -2,6 +2,7 @@
 # assembly 'folder' (eaae11585306); 1387 operator executions, 6 operators, 120 folders
 # learning_floor held fixed; experience = the recorded folder range [0, 20]
 # interruptions: none detected (the fitted mean delay fell below 0.138 min, 0.25 x the median duration: task-level noise): rate 0
+# fatigue: not fitted: no stress column
 # sd_operator: 95 % bootstrap interval over operators [0.0287, 0.1291] (B = 200)
 # sd_folder: 95 % bootstrap interval over operators [0.07088, 0.08723] (B = 200)
 # sd_operator_task: 95 % bootstrap interval over operators [0.0141, 0.05636] (B = 200)
