@@ -75,6 +75,8 @@ def main() -> None:
     path = Path(args.run)
     if path.is_dir():
         path = path / "checkpoints" / args.checkpoint
+    if not path.is_file():
+        raise SystemExit(f"error: {path}: no such checkpoint")
     actor, cfg = load_policy(path)
     cfg = cfg.copy()
     OmegaConf.set_struct(cfg, False)
