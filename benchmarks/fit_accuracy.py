@@ -20,9 +20,10 @@ interruptions were kept, and the seconds per point fit.
 
 With ``--bootstrap B`` each data set is fitted with ``B`` resamples, and a last column counts
 the data sets whose 95 % interval covers the truth (the interval's own nominal rate: 95 %).
-With ``fatigue`` > 0 the recordings get a ``stress`` column, uniform on ``[0, --stress-max]``
-at each task's start, and each duration is multiplied by ``exp(fatigue x stress)`` (the
-environments' ``fatigued_duration``); with 0 they have no stress column.
+With ``fatigue`` > 0 the recordings get a ``stress`` column, one value per folder uniform on
+``[0, --stress-max]``, and each duration is multiplied by ``exp(fatigue x stress)`` (the
+environments' ``fatigued_duration``); with 0 they have no stress column. Recordings whose stress
+builds up task by task, as the simulator's: ``examples/simulate_stress_recordings.py``.
 """
 
 from __future__ import annotations
@@ -53,8 +54,8 @@ def main() -> None:
                     help="fit's step 7 (off: fit as if there were no interruptions)")
     ap.add_argument("--bootstrap", type=int, default=0,
                     help="bootstrap resamples per fit (> 0: report the intervals' coverage)")
-    ap.add_argument("--stress-max", type=float, default=1.5,
-                    help="with fatigue > 0: the recorded stress ~ U[0, this]")
+    ap.add_argument("--stress-max", type=float, default=1.0,
+                    help="with fatigue > 0: each folder's recorded stress ~ U[0, this]")
     ap.add_argument("params", nargs="*", help="population parameters (key=value)")
     args = ap.parse_args()
     asm = load_assembly("folder")
@@ -80,7 +81,9 @@ def main() -> None:
         t[torch.rand(t.shape, generator=gen, dtype=torch.float64) < args.missing] = math.nan
         rec = recordings_from_times(asm, t)
         if model.fatigue > 0:
-            lam = np.random.default_rng(args.seed + r).uniform(0.0, args.stress_max, rec.num_rows)
+            per_folder = np.random.default_rng(args.seed + r).uniform(
+                0.0, args.stress_max, (args.operators, args.folders))
+            lam = per_folder[rec.operator, rec.folder]
             rec = dataclasses.replace(rec, stress=lam, columns=(*rec.columns, "stress"),
                                       duration=rec.duration * np.exp(model.fatigue * lam))
         t0 = time.perf_counter()

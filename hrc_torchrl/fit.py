@@ -42,9 +42,11 @@ Estimator (sequential method of moments on the log-durations ``y = log d``; docs
    delay stays above a quarter of the median duration (shorter ones are the task-level noise);
    otherwise the fit is steps 1-6 on the data, with rate 0. ``interruptions=off`` skips it.
    With fatigue, base and delay are both scaled by ``exp(fatigue x stress)``.
-8. Fatigue, where every operator execution has a recorded ``stress``: a covariate of step 1
-   (and of step 7's fits), ``y = g + c + fatigue x stress + eps``, its slope by least squares
-   on the fixed effects' residuals (Frisch-Waugh-Lovell), held at 0 where negative.
+8. Fatigue, where every operator execution has a recorded ``stress``: in step 3 the folder
+   effects also get a slope ``fatigue`` on the folder's starting stress (its lowest recorded
+   one), within operator, jointly with the learning slope, held at 0 where negative. The
+   stress within a folder is left out: it builds up with the folder's own durations, so it is
+   not exogenous to them.
 
 Variance estimates below 0 are reported as 0. Uncertainty: a nonparametric bootstrap over
 operators (operators resampled with replacement, steps 1-6 re-run; with interruptions the rows
@@ -83,8 +85,8 @@ USAGE = ("usage: python -m hrc_torchrl.fit <recorded.csv> [assembly=<name|path>]
 KEYS = ("assembly", "out", "figure", "floor", "bootstrap", "seed", "interruptions")
 INTERRUPTIONS = ("auto", "off")
 MIN_TASK_ROWS = 3  # below this a task's log-sd is the pooled one
-MIN_STRESS_VARIATION = 1e-6  # mean squared within-cell stress variation below which fatigue is
-                             # not identified
+MIN_STRESS_VARIATION = 1e-6  # mean squared within-operator spread of the folders' starting
+                             # stress below which fatigue is not identified
 
 
 class FitError(ValueError):
@@ -233,8 +235,8 @@ def _estimate(y: np.ndarray, k: np.ndarray, cell: np.ndarray, cell_op: np.ndarra
     ``cell``; cells have operator ``cell_op`` and folder index ``cell_f``. ``extra_var`` ``[N]``:
     each row's conditional variance of its log base duration given its data (step 7's E-step;
     ``None``: 0), added to its squared residual in the task-level variances. ``stress`` ``[N]``:
-    the operator's stress at each task's start, a covariate of slope ``fatigue`` (>= 0) fitted
-    with the fixed effects of step 1 (``None``: no covariate)."""
+    the operator's stress at each task's start; the folder effects of step 3 get the slope
+    ``fatigue`` (>= 0) on each folder's starting stress (``None``: none)."""
     n, n_cells = y.shape[0], cell_op.shape[0]
     dfc = n_cells - n_ops - 1
     if dfc <= 0:
@@ -249,19 +251,10 @@ def _estimate(y: np.ndarray, k: np.ndarray, cell: np.ndarray, cell_op: np.ndarra
     n_ek = ek_key.shape[0]
     ek_op, ek_task = ek_key // n_tasks, ek_key % n_tasks
     nek = np.bincount(ek, minlength=n_ek).astype(np.float64)
-    y_in, fatigue, fatigue_identified = y, 0.0, False
-    if stress is not None:  # Frisch-Waugh-Lovell: the slope on the fixed effects' residuals
-        rz = stress - _fixed_effects_fit(stress, (cell, nc), (ek, nek))
-        szz = float(rz @ rz)
-        fatigue_identified = szz > MIN_STRESS_VARIATION * n
-        if fatigue_identified:
-            ry = y - _fixed_effects_fit(y, (cell, nc), (ek, nek))
-            fatigue = max(0.0, float(rz @ ry) / szz)  # the model's fatigue is >= 0
-            y = y - fatigue * stress
     g0 = np.bincount(ek, y, n_ek) / nek if start is None else start[ek_task].astype(np.float64)
     c, g = _additive_fit(y, (cell, nc), (ek, nek), g0)
     eps = y - g[ek] - c[cell]
-    df = n - n_cells - n_ek + n_ops - int(fatigue_identified)  # c and g share one per operator
+    df = n - n_cells - n_ek + n_ops  # one constant per operator is shared by c and g
     if df <= 0:
         raise FitError(f"too few rows: {n} executions in {n_cells} folders of {n_tasks} tasks "
                        "leave no within-folder degrees of freedom")
@@ -284,17 +277,34 @@ def _estimate(y: np.ndarray, k: np.ndarray, cell: np.ndarray, cell_op: np.ndarra
     ne = np.bincount(cell_op, minlength=n_ops).astype(np.float64)
     n_rows_op = np.bincount(cell_op, nc, n_ops)
 
-    def within(slope: float) -> tuple[np.ndarray, np.ndarray]:
+    # fatigue: the folder effects' slope on the stress at the folder's start (its lowest
+    # recorded stress: within a folder stress only grows), within operator
+    fatigue_identified = False
+    if stress is not None:
+        s0 = np.full(n_cells, np.inf)
+        np.minimum.at(s0, cell, stress)
+        s0_op = np.bincount(cell_op, s0, n_ops) / ne
+        s_dm = s0 - s0_op[cell_op]
+        s_ss = float(s_dm @ s_dm)
+        fatigue_identified = s_ss > MIN_STRESS_VARIATION * n_cells
+        if fatigue_identified:
+            dfc -= 1
+
+    def within(slope: float) -> tuple[np.ndarray, np.ndarray, float]:
         z = c - _learning(cell_f, slope, floor)
         b = np.bincount(cell_op, z, n_ops) / ne
-        return z - b[cell_op], b
+        r, beta = z - b[cell_op], 0.0
+        if fatigue_identified:
+            beta = max(0.0, float(s_dm @ r) / s_ss)  # the model's fatigue is >= 0
+            r, b = r - beta * s_dm, b - beta * s0_op  # b: the operator at no stress
+        return r, b, beta
 
     def ss(slope: float) -> float:
-        r, _ = within(slope)
+        r, _, _ = within(slope)
         return float(r @ r)
 
     slope = _minimise_slope(ss) if floor < 1.0 else 0.0
-    r, b = within(slope)
+    r, b, fatigue = within(slope)
     sf2 = max(0.0, float(r @ r) / dfc - float(w.mean()))
     w_op = np.bincount(cell_op, w, n_ops) / ne
     so2 = max(0.0, float(np.var(b, ddof=1)) - float(np.mean((sf2 + w_op) / ne)))
@@ -305,19 +315,11 @@ def _estimate(y: np.ndarray, k: np.ndarray, cell: np.ndarray, cell_op: np.ndarra
     return {"a": a, "task_means": np.exp(mu + s2 / 2.0), "task_log_sd": np.sqrt(s2),
             "sd_operator": math.sqrt(so2), "sd_folder": math.sqrt(sf2),
             "sd_operator_task": math.sqrt(sw2), "learning_slope": slope,
-            "linear_slope": linear, "eps": eps, "b": b, "mu": y_in - eps,
+            "linear_slope": linear, "eps": eps, "b": b, "mu": y - eps,
             "fatigue": fatigue, "fatigue_identified": fatigue_identified,
             "leverage": 1.0 / nc[cell] + 1.0 / nek[ek] - 1.0 / n_rows_op[cell_op[cell]],
             "operator_slopes": _ratios(np.bincount(cell_op, fc * zc, n_ops),
                                        np.bincount(cell_op, fc * fc, n_ops))}
-
-
-def _fixed_effects_fit(x: np.ndarray, cells: tuple[np.ndarray, np.ndarray],
-                       ek: tuple[np.ndarray, np.ndarray]) -> np.ndarray:
-    """The fitted values ``[N]`` of step 1's fixed effects (folder and operator x task cells,
-    each as ``(row's index, count per level)``) for the rows ``x``."""
-    c, g = _additive_fit(x, cells, ek, np.bincount(ek[0], x, ek[1].shape[0]) / ek[1])
-    return c[cells[0]] + g[ek[0]]
 
 
 def _ratios(a: np.ndarray, b: np.ndarray) -> np.ndarray:

@@ -190,35 +190,57 @@ def test_interruption_e_step_matches_direct_integration() -> None:
                            limit=200)[0] for i in range(d.shape[0])])).sum()), rel=1e-8)
 
 
-def _stressed(rec, fatigue: float, seed: int, low: float = 0.0, high: float = 1.5):
-    """``rec`` with a recorded stress ~ U[low, high] at each task's start, its durations x
-    exp(fatigue x stress) (the env's ``fatigued_duration``, interruptions included)."""
-    lam = np.random.default_rng(seed).uniform(low, high, rec.num_rows)
+def _stressed(rec, fatigue: float, seed: int, low: float = 0.0, high: float = 1.0):
+    """``rec`` with a recorded stress, one ~ U[low, high] per folder (as at a folder's start),
+    its durations x exp(fatigue x stress) (the env's ``fatigued_duration``, interruptions
+    included)."""
+    rng = np.random.default_rng(seed)
+    per_folder = rng.uniform(low, high, (len(rec.operators), int(rec.folder.max()) + 1))
+    lam = per_folder[rec.operator, rec.folder]
     return dataclasses.replace(rec, stress=lam, duration=rec.duration * np.exp(fatigue * lam),
                                columns=(*rec.columns, "stress"))
 
 
 def test_round_trip_recovers_fatigue_from_recorded_stress(folder_assembly: Assembly) -> None:
-    """Stress recorded at each task's start, durations x exp(0.2 stress): the slope is fitted
-    back (measured over 12 seeds at this size: 0.2007 +- 0.0044) with an interval around it, the
-    rest as without; with interruptions as well, their delay is the one at no stress."""
+    """A stress recorded per folder, durations x exp(0.2 stress): the folder effects' slope on
+    it is fitted back (measured over 12 seeds at this size: 0.199 +- 0.016) with an interval
+    around it, the rest as without; with interruptions as well, their delay is the one at no
+    stress."""
     truth = _truth(folder_assembly)
     rec = _stressed(_draw(folder_assembly, truth, 24, 15, seed=7), 0.2, seed=7)
     fit = fit_population(rec, bootstrap=60, seed=0)
     assert fit.fatigue_note == "fitted"
-    assert fit.fatigue == pytest.approx(0.2, abs=0.015)
+    assert fit.fatigue == pytest.approx(0.2, abs=0.05)
     lo, hi = fit.intervals["fatigue"]
-    assert lo <= 0.2 <= hi and hi - lo < 0.05
+    assert lo <= 0.2 <= hi and hi - lo < 0.15
     mean_sd = float(np.mean([truth["task_log_sd"][t] for t in fit.task_ids]))
     assert float(np.mean(fit.task_log_sd)) == pytest.approx(mean_sd, abs=0.007)
     assert fit.sd_folder == pytest.approx(0.06, abs=0.012)
+    plain = fit_population(dataclasses.replace(rec, stress=np.full(rec.num_rows, np.nan)),
+                           bootstrap=0)
+    assert plain.sd_folder > fit.sd_folder + 0.01  # the stress went into the days
     model = make_operator_model(folder_assembly, fit.to_cfg())
     assert model.fatigue == pytest.approx(fit.fatigue, rel=1e-5)
     both = fit_population(_stressed(_draw(folder_assembly, _interrupted(folder_assembly), 24, 15,
                                           seed=7), 0.2, seed=7), bootstrap=0)
-    assert both.fatigue == pytest.approx(0.2, abs=0.015)
+    assert both.fatigue == pytest.approx(0.2, abs=0.05)
     assert both.interruption_rate == pytest.approx(0.03, abs=0.01)
     assert both.interruption_minutes == pytest.approx(1.0, abs=0.21)  # not x E[exp(0.2 stress)]
+
+
+def test_fatigue_from_simulated_recordings_whose_stress_builds_up() -> None:
+    """Recordings made by the simulator (``examples/simulate_stress_recordings.py``:
+    ``stress_fatigue``, 48 operators x 15 folders under ``dispatch``), whose stress grows with
+    each task: the fit finds the scenario's fatigue 0.2 (measured on seeds 5-7: 0.18-0.24), and
+    about 0 where the scenario has none."""
+    import runpy
+
+    simulate = runpy.run_path(str(ROOT / "examples" / "simulate_stress_recordings.py"))["simulate"]
+    fit = fit_population(simulate(seed=7), bootstrap=0)
+    assert fit.fatigue_note == "fitted" and fit.fatigue == pytest.approx(0.2, abs=0.1)
+    none = fit_population(simulate(seed=7, overrides=("scenario.operator_model.fatigue=0",)),
+                          bootstrap=0)
+    assert none.fatigue < 0.1
 
 
 def test_fatigue_is_fitted_only_where_the_stress_can_identify_it(folder_assembly: Assembly
@@ -232,24 +254,21 @@ def test_fatigue_is_fitted_only_where_the_stress_can_identify_it(folder_assembly
     flat = _stressed(rec, 0.2, seed=1, low=0.5, high=0.5)  # the same stress everywhere
     fit = fit_population(flat, bootstrap=0)
     assert fit.fatigue == 0.0 and "does not vary" in fit.fatigue_note
-    base = fit_population(rec, bootstrap=0, interruptions=False)
-    unstressed = fit_population(_stressed(rec, 0.0, seed=1), bootstrap=0, interruptions=False)
-    assert unstressed.fatigue_note == "fitted" and 0.0 <= unstressed.fatigue < 0.02
-    assert unstressed.sd_folder == pytest.approx(base.sd_folder, abs=0.005)
-    faster = fit_population(_stressed(rec, -0.1, seed=1), bootstrap=0)
+    faster = fit_population(_stressed(rec, -0.3, seed=1), bootstrap=0)
+    assert faster.fatigue_note == "fitted"
     assert faster.fatigue == 0.0  # the model's fatigue is >= 0: the constrained fit
 
 
 def test_cli_fits_fatigue_from_a_stress_column(tmp_path: Path, capsys,
                                                folder_assembly: Assembly) -> None:
     rec = _stressed(_draw(folder_assembly, {"kind": "population", "experience": [0, 0]},
-                          12, 10, seed=4), 0.3, seed=2)
+                          24, 10, seed=4), 0.3, seed=2)
     path = write_recordings(tmp_path / "stressed.csv", rec)
     out = tmp_path / "fit.yaml"
     assert main([str(path), f"out={out}", "bootstrap=20"]) == 0
     assert "fatigue " in capsys.readouterr().out
     block = yaml.safe_load(out.read_text())
-    assert block["fatigue"] == pytest.approx(0.3, abs=0.04)
+    assert block["fatigue"] == pytest.approx(0.3, abs=0.08)
     assert "# fatigue: fitted" in out.read_text()
     assert make_operator_model(folder_assembly, block).fatigue == block["fatigue"]
 
