@@ -29,6 +29,7 @@ arguments are config overrides for every scenario.
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import sys
 import time
 from pathlib import Path
@@ -41,11 +42,7 @@ from omegaconf import OmegaConf
 from hrc_torchrl.config import compose_config, problem_from_cfg
 from hrc_torchrl.evaluation.metrics import paired_difference, paired_quantile_difference
 from hrc_torchrl.evaluation.runner import run_bound, run_scheduler, sample_folders
-from hrc_torchrl.problem.operator_models import (
-    PopulationTimeModel,
-    expected_durations,
-    make_operator_model,
-)
+from hrc_torchrl.problem.operator_models import PopulationTimeModel, make_operator_model
 from hrc_torchrl.problem.pace import PacePrior
 from hrc_torchrl.schedulers import registry
 from hrc_torchrl.schedulers.adaptive import (
@@ -93,16 +90,16 @@ def headroom(scenario: str, episodes: int, eval_seed: int, resamples: int,
         other = PacePrior.from_model(model, problem.iterations, **kwargs)
         schedulers.append(AdaptiveDispatchScheduler(
             other, hedge=True, operator_means=means, name=f"dispatch_hedged (prior {label})"))
-    d = inputs.settings["dispatch"]
     for path in prior_population:
         block = make_operator_model(problem.assembly, _load_block(path))
         if not isinstance(block, PopulationTimeModel):
             raise SystemExit(f"error: {path}: expected a population block (kind: population)")
-        block_means = (expected_durations(block, samples=int(d["samples"]), seed=int(d["seed"]))
-                       if d["expected_times"] == "model" else None)  # as registry.dispatch_means
-        schedulers.append(AdaptiveDispatchScheduler(
-            PacePrior.from_model(block, problem.iterations), hedge=True,
-            operator_means=block_means, name=f"dispatch_hedged (prior {Path(path).name})"))
+        # the registry's dispatch_hedged, built as if the block were the scenario's model
+        told = dataclasses.replace(inputs, problem=dataclasses.replace(problem,
+                                                                       operator_model=block))
+        rule = registry.build("dispatch_hedged", told)[0]
+        rule.name = f"dispatch_hedged (prior {Path(path).name})"
+        schedulers.append(rule)
     schedulers += [PaceOracleDispatchScheduler(prior, level.cpu(), operator_means=means),
                   PaceOracleDispatchScheduler(prior, level.cpu(), hedge=True, operator_means=means,
                                               name="dispatch_pace_oracle_hedged")]
