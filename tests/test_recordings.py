@@ -81,6 +81,10 @@ def test_bom_whitespace_comments_and_blank_lines(folder_assembly: Assembly) -> N
     ("operator,folder,task\nA,0,1\n", "line 1, column duration_min", "required column missing"),
     ("operator,folder,task,duration_min,colour\nA,0,1,0.5,red\n", "line 1, column colour",
      "unknown column"),
+    ("operator;folder;task;duration_min\nA;0;1;0.5\n",
+     "line 1, column operator;folder;task;duration_min", "';'-separated"),
+    ("operator\tfolder\ttask\tduration_min\nA\t0\t1\t0.5\n",  # whitespace shown as one space
+     "line 1, column operator folder task duration_min", "'\\t'-separated"),
     ("operator,folder,task,duration_min,task\nA,0,1,0.5,1\n", "line 1, column task", "twice"),
     (HEADER + "A,0,1,0.5\nA,0,2\n", "line 3", "3 cells, expected 4"),
     (HEADER + "A,0,1,0.5\n,1,1,0.5\n", "line 3, column operator", "empty"),

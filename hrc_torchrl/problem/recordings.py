@@ -156,8 +156,12 @@ def parse_recordings(text: str, assembly: Assembly, *, source: str = "recordings
         raise _fail(source, head_no, dup[0], "column appears twice in the header")
     extra = [c for c in header if c not in COLUMNS]
     if extra:
+        sep = next((s for s in (";", "\t") if len(header) == 1 and s in header[0]), None)
+        hint = "" if sep is None else (f" (the header is {sep!r}-separated, as a spreadsheet "
+                                        "may export it: the columns must be separated by commas)")
         raise _fail(source, head_no, extra[0], f"unknown column; expected the columns "
-                                               f"{list(REQUIRED)} and optionally {list(OPTIONAL)}")
+                                               f"{list(REQUIRED)} and optionally {list(OPTIONAL)}"
+                                               f"{hint}")
     missing = [c for c in REQUIRED if c not in header]
     if missing:
         raise _fail(source, head_no, missing[0], f"required column missing from the header "
