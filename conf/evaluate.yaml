@@ -21,7 +21,9 @@ seed: 0                 # env seed (unused by the replayed folders; kept for the
 episodes: 1000          # evaluation folders (episodes), the same for every scheduler
 eval_seed: 10000        # seeds the sampled folders; disjoint from training seeds (< 10000)
 replay: null            # a recorded-executions CSV (docs/populations.md §5): run on its folders
-                        # instead of sampled ones (episodes/eval_seed unused; missing entries imputed)
+                        # instead of sampled ones (episodes unused; missing entries imputed)
+replay_imputation: mean # mean | draw: a missing entry gets the mean of the operator's recorded
+                        # durations of that task, or one of them drawn (seeded by eval_seed)
 checkpoint: null        # trained checkpoint (.pt or run dir) for `rl`; null = non-learning only
                         # a list [run_a,run_b,...]: `rl` is greedy on the mean of their Q-values
                         # it must have been trained on the same assembly (content hash);

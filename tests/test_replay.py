@@ -70,6 +70,50 @@ def test_shift_blocks_of_consecutive_folders(folder_assembly) -> None:
         replay_folders(rec, 10, [1.0] * folder_assembly.num_tasks)
 
 
+def test_draw_imputation_takes_recorded_durations(folder_assembly) -> None:
+    # A records task 4 in three folders and misses it in two; B never records task 4; nobody
+    # records task 2
+    rows = "".join(f"A,{f},4,{d},operator\n" for f, d in ((0, 1.0), (1, 1.2), (2, 1.4)))
+    rows += "A,3,1,0.5,operator\nA,4,1,0.5,operator\nB,0,1,0.6,operator\nB,1,1,0.6,operator\n"
+    rec = parse_recordings(_rows(rows), folder_assembly)
+    fallback = [float(i + 1) for i in range(folder_assembly.num_tasks)]
+    mean = replay_folders(rec, 1, fallback)
+    k4, k2 = folder_assembly.index_of(4), folder_assembly.index_of(2)
+    recorded = {1.0, 1.2, 1.4}
+    seen = set()
+    for seed in range(12):
+        r = replay_folders(rec, 1, fallback, imputation="draw", seed=seed)
+        assert r.imputed == mean.imputed and r.imputation == "draw"
+        t = r.times[:, 0].double()
+        # recorded entries are kept, as with the mean
+        assert torch.equal(torch.isfinite(t), torch.isfinite(mean.times[:, 0].double()))
+        assert [round(float(x), 6) for x in t[:3, k4]] == [1.0, 1.2, 1.4]
+        # A's folders 3 and 4, and B's folders (from every operator's: only A's), draw task 4
+        # from A's recorded values; nobody's task 2 is the model's expected duration
+        drawn = {round(float(x), 6) for x in t[3:, k4]}
+        assert drawn <= recorded
+        seen |= drawn
+        assert torch.all(t[:, k2] == k2 + 1.0)
+        again = replay_folders(rec, 1, fallback, imputation="draw", seed=seed)
+        assert torch.equal(again.times.nan_to_num(-1), r.times.nan_to_num(-1))
+    assert seen == recorded  # 12 seeds x 4 draws reach every recorded value
+    assert float(mean.times[3, 0, k4]) == pytest.approx(1.2)  # the mean, for comparison
+    assert r.info()["imputation_mode"] == "draw" and "draw" in r.info()["imputation"]
+    with pytest.raises(ConfigError, match=r"replay_imputation: expected one of \['mean', 'draw'\]"):
+        replay_folders(rec, 1, fallback, imputation="median")
+
+
+def test_bad_imputation_is_refused_at_start_up() -> None:
+    from hrc_torchrl.config import compose_config
+    from hrc_torchrl.evaluation.settings import EvalSettings
+
+    cfg = compose_config(["scenario=population", "replay_imputation=median"],
+                         config_name="evaluate")
+    with pytest.raises(ConfigError, match=r"replay_imputation: expected one of \['mean', "
+                                          r"'draw'\], got 'median'"):
+        EvalSettings.from_cfg(cfg)
+
+
 def test_shipped_example_replays_with_imputation(folder_assembly) -> None:
     from hrc_torchrl.problem.recordings import load_recordings
 
@@ -91,17 +135,20 @@ def _evaluate(tmp_path: Path, *args: str):
                           env={**os.environ, "PYTHONPATH": str(ROOT)})
 
 
-def test_cli_replay_runs_every_scheduler_on_the_recorded_folders(tmp_path: Path) -> None:
+@pytest.mark.parametrize("imputation", ["mean", "draw"])
+def test_cli_replay_runs_every_scheduler_on_the_recorded_folders(tmp_path: Path,
+                                                                 imputation: str) -> None:
     p = _evaluate(tmp_path, "scenario=population", f"replay={EXAMPLE}",
                   "schedulers=[static,dispatch,dispatch_adaptive,clairvoyant]",
-                  "paired_with=[dispatch,dispatch_adaptive]")
+                  "paired_with=[dispatch,dispatch_adaptive]", f"replay_imputation={imputation}")
     assert p.returncode == 0, p.stderr
     res = json.loads((tmp_path / "run" / "results.json").read_text())
     rep = res["meta"]["replay"]
     assert rep["episodes"] == 120 and rep["imputed"] == 173 and rep["entries"] == 120 * 13
+    assert rep["imputation_mode"] == imputation
     assert res["stats"]["dispatch"]["total_time"]["n"] == 120
     assert "vs_dispatch_adaptive" in res["stats"]["dispatch"]
-    assert "173 of 1560 operator entries imputed" in p.stdout
+    assert f"173 of 1560 operator entries imputed ({imputation}: own 173," in p.stdout
     episodes = (tmp_path / "run" / "episodes.csv").read_text().splitlines()
     assert len(episodes) == 1 + 4 * 120
 

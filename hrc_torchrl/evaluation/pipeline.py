@@ -80,7 +80,8 @@ def run_evaluation(settings: EvalSettings, problem: Problem, out_dir: str | Path
     """The evaluation of typed inputs: run, compute the statistics, write the outputs into
     ``out_dir``, log to W&B and print the table. Returns the content of ``results.json``."""
     t_start = time.perf_counter()
-    replayed = load_replay(settings.replay, problem) if settings.replay else None
+    replayed = load_replay(settings.replay, problem, imputation=settings.replay_imputation,
+                           seed=settings.eval_seed) if settings.replay else None
     if replayed is not None:  # the episodes are the recorded ones
         settings = dataclasses.replace(settings, episodes=replayed.num_episodes)
     names, skipped = applicable(settings, problem, policy is not None, log)
@@ -164,7 +165,8 @@ def _print_summary(settings, problem, payload, out, wandb_dir, log) -> None:
         r = payload["meta"]["replay"]
         by = ", ".join(f"{k} {v}" for k, v in r["imputed_by"].items())
         log(f"replayed from {r['file']}: {r['episodes']} episodes of {r['iterations']} recorded "
-            f"folder(s); {r['imputed']} of {r['entries']} operator entries imputed ({by}); "
+            f"folder(s); {r['imputed']} of {r['entries']} operator entries imputed "
+            f"({r['imputation_mode']}: {by}); "
             f"{r['left_out_folders']} recorded folders left out")
     log("")
     log(payload["table"])

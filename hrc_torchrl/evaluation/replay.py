@@ -10,11 +10,16 @@ A recorded folder is an ``(operator, folder)`` pair with at least one row.
 Imputation: an operator-task entry of a replayed folder that the operator did not record
 (a missing row, or a row done by the cobot) gets, in this order of preference,
 
-1. ``own``: the mean of that operator's recorded durations of that task (all its folders);
-2. ``population``: the mean of every operator's recorded durations of that task;
+1. ``own``: from that operator's recorded durations of that task (all its folders);
+2. ``population``: from every operator's recorded durations of that task;
 3. ``model``: the scenario's operator model's expected duration of that task.
 
-The counts of each kind are reported (``results.json`` ``meta.replay``, the printed header).
+``imputation="mean"`` (the default) takes the mean of those recorded durations;
+``imputation="draw"`` one of them drawn uniformly (numpy generator ``seed``; entries in the
+order of the episodes, folders and tasks), which keeps the recorded spread of the folders'
+loads where a mean would shrink it. Rule 3 has nothing recorded to draw from and gives the
+expected duration in both. The counts of each kind are reported (``results.json``
+``meta.replay``, the printed header).
 """
 
 from __future__ import annotations
@@ -31,9 +36,14 @@ from hrc_torchrl.problem.problem import Problem
 from hrc_torchrl.problem.recordings import RecordingError, Recordings, load_recordings
 
 IMPUTATION = ("own", "population", "model")
-IMPUTATION_POLICY = ("a missing operator entry gets that operator's own mean on that task, else "
-                     "every operator's recorded mean on that task, else the scenario model's "
-                     "expected duration")
+IMPUTATION_MODES = ("mean", "draw")
+IMPUTATION_POLICY = {
+    "mean": ("a missing operator entry gets that operator's own mean on that task, else every "
+             "operator's recorded mean on that task, else the scenario model's expected duration"),
+    "draw": ("a missing operator entry gets a uniform draw of that operator's own recorded "
+             "durations of that task, else of every operator's, else the scenario model's "
+             "expected duration"),
+}
 
 
 @dataclass(frozen=True)
@@ -49,6 +59,7 @@ class ReplayedFolders:
     imputed: dict[str, int]
     left_out: int
     source: str
+    imputation: str = "mean"
 
     @property
     def num_episodes(self) -> int:
@@ -64,15 +75,22 @@ class ReplayedFolders:
                 "iterations": int(self.times.shape[1]),
                 "operators": sorted({op for op, _ in self.episodes}),
                 "entries": self.entries, "imputed": self.num_imputed,
-                "imputed_by": dict(self.imputed), "imputation": IMPUTATION_POLICY,
+                "imputed_by": dict(self.imputed), "imputation_mode": self.imputation,
+                "imputation": IMPUTATION_POLICY[self.imputation],
                 "left_out_folders": self.left_out,
                 "episode_folders": [[op, list(f)] for op, f in self.episodes]}
 
 
-def replay_folders(rec: Recordings, iterations: int, fallback: Sequence[float]) -> ReplayedFolders:
+def replay_folders(rec: Recordings, iterations: int, fallback: Sequence[float], *,
+                   imputation: str = "mean", seed: int = 0) -> ReplayedFolders:
     """The episodes of ``rec`` for ``iterations`` folders per episode (see the module docstring);
-    ``fallback [T]`` are the expected durations of imputation rule 3 (minutes). Raises
+    ``fallback [T]`` are the expected durations of imputation rule 3 (minutes); ``imputation``
+    one of :data:`IMPUTATION_MODES` (``seed``: the draws of ``"draw"``). Raises
     :class:`ConfigError` when no episode can be formed."""
+    if imputation not in IMPUTATION_MODES:
+        raise ConfigError(f"replay_imputation: expected one of {list(IMPUTATION_MODES)}, got "
+                          f"{imputation!r}")
+    rng = np.random.default_rng(seed) if imputation == "draw" else None
     asm = rec.assembly
     T = asm.num_tasks
     op_tasks = np.asarray(asm.operator_tasks, dtype=np.int64)
@@ -104,6 +122,11 @@ def replay_folders(rec: Recordings, iterations: int, fallback: Sequence[float]) 
                                 np.where(np.isfinite(pop[op_tasks]), 1, 2))
                 for j, k in enumerate(IMPUTATION):
                     counts[k] += int((missing & (kind == j)).sum())
+                if rng is not None:  # a recorded duration instead of the mean
+                    for j in np.flatnonzero(missing & (kind < 2)):
+                        col = x[e, :, op_tasks[j]] if kind[j] == 0 else x[:, :, op_tasks[j]]
+                        pool = col[np.isfinite(col)]
+                        fill[j] = pool[rng.integers(pool.size)]
                 block[i, op_tasks] = np.where(missing, fill, row)
             blocks.append(block)
             episodes.append((name, tuple(fs)))
@@ -114,16 +137,18 @@ def replay_folders(rec: Recordings, iterations: int, fallback: Sequence[float]) 
     times = torch.from_numpy(np.stack(blocks)).to(torch.float32)
     return ReplayedFolders(times=times, episodes=tuple(episodes),
                            entries=len(blocks) * iterations * len(op_tasks), imputed=counts,
-                           left_out=left_out, source=rec.source)
+                           left_out=left_out, source=rec.source, imputation=imputation)
 
 
-def load_replay(path: str, problem: Problem) -> ReplayedFolders:
+def load_replay(path: str, problem: Problem, *, imputation: str = "mean", seed: int = 0
+                ) -> ReplayedFolders:
     """Load and validate the recordings at ``path`` against ``problem``'s assembly and turn them
-    into episodes of ``problem.iterations`` folders. Any problem with the file is one
-    :class:`ConfigError` line (``replay: <file> line <n>, column <c>: ...``)."""
+    into episodes of ``problem.iterations`` folders (``imputation``, ``seed``: as
+    :func:`replay_folders`). Any problem with the file is one :class:`ConfigError` line
+    (``replay: <file> line <n>, column <c>: ...``)."""
     try:
         rec = load_recordings(path, problem.assembly)
     except RecordingError as exc:
         raise ConfigError(f"replay: {exc}") from None
     fallback = expected_durations(problem.operator_model)
-    return replay_folders(rec, problem.iterations, fallback)
+    return replay_folders(rec, problem.iterations, fallback, imputation=imputation, seed=seed)

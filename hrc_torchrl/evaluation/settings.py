@@ -14,6 +14,7 @@ from omegaconf import DictConfig, ListConfig, OmegaConf
 
 from hrc_torchrl.config import problem_from_cfg
 from hrc_torchrl.errors import ConfigError, check_choice, check_int, short_repr
+from hrc_torchrl.evaluation.replay import IMPUTATION_MODES
 from hrc_torchrl.problem.problem import Problem
 from hrc_torchrl.problem.settings import OBS_MODES
 from hrc_torchrl.schedulers import registry
@@ -65,6 +66,7 @@ class EvalSettings:
     num_threads: int | None = None
     config: Mapping[str, Any] = field(default_factory=dict)
     replay: str | None = None
+    replay_imputation: str = "mean"
 
     @classmethod
     def from_cfg(cls, cfg: DictConfig, *, obs_mode_requested: bool | None = None
@@ -107,7 +109,10 @@ class EvalSettings:
             bootstrap=plain_config(cfg.get("bootstrap")) or {}, output=output, logger=lcfg,
             run_name=str(cfg.get("run_name") or f"{cfg.scenario.name}-eval-e{cfg.eval_seed}"),
             num_threads=None if threads is None else check_int("num_threads", threads, minimum=1),
-            config=OmegaConf.to_container(cfg, resolve=True), replay=_replay_path(cfg))
+            config=OmegaConf.to_container(cfg, resolve=True), replay=_replay_path(cfg),
+            replay_imputation=check_choice("replay_imputation",
+                                           cfg.get("replay_imputation", "mean"),
+                                           IMPUTATION_MODES))
 
 
 def _replay_path(cfg: DictConfig) -> str | None:
