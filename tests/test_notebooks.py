@@ -13,7 +13,7 @@ nbclient = pytest.importorskip("nbclient", reason="nbclient is not installed")
 pytest.importorskip("ipykernel", reason="ipykernel is not installed (the notebooks' kernel)")
 
 NOTEBOOKS = Path(__file__).resolve().parents[1] / "notebooks"
-NAMES = ("quickstart", "results")
+NAMES = ("quickstart", "results", "populations")
 
 
 def _read(name: str):
