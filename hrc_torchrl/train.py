@@ -305,7 +305,7 @@ def _validator(s: TrainSettings, learner: Learner, eval_env,
     return validation.Validator(
         learner.actor, eval_env, validation.folder_bank(eval_env, s.eval_episodes, s.eval_seed),
         checkpointer, keep_best=s.keep_best, weight_average=learner.weight_average,
-        average_from_episodes=average_from)
+        average_from_episodes=average_from, paired_gate=s.best_gate == "paired")
 
 
 def final_summary(cfg: DictConfig, s: TrainSettings, state: TrainState, run_dir: Path,
@@ -326,7 +326,7 @@ def final_summary(cfg: DictConfig, s: TrainSettings, state: TrainState, run_dir:
             "frames": state.frames, "train_episodes": state.episodes,
             "updates": state.updates, "wall_s": round(state.wall_s, 2),
             "best_checkpoint_frames": state.best_frames,
-            "best_is_weight_average": state.best_is_average,
+            "best_is_weight_average": state.best_is_average, "best_gate": s.best_gate,
             "weight_average_snapshots": averaged_snapshots,
             "best_validation_return": state.best_return
             if math.isfinite(state.best_return) else None, **stats}
@@ -358,7 +358,8 @@ def format_summary(summary: dict[str, Any], overrides: list[str] | None = None) 
             and summary.get("network_prior") == "makespan"):
         rule = PRIOR_RULES.get(summary.get("obs_mode"), "its rule")
         which += (f": the untrained residual, i.e. {rule}; no trained network beat it on the "
-                  "validation folders")
+                  "validation folders" + (" with a paired 95 % interval above 0"
+                                          if summary.get("best_gate") == "paired" else ""))
     return "\n".join([
         f"run directory: {run_dir}",
         f"trained:       {summary['train_episodes']} episodes, {summary['frames']} frames, "

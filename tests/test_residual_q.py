@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import csv
+import json
 
 import pytest
 import torch
@@ -124,9 +125,12 @@ def test_residual_loss_gradients_reach_the_mlp_only(impl):
     assert all(float(gr.abs().sum()) > 0 for gr in losses[1][1][-2:])
 
 
-def test_residual_training_checkpoint_reloads_the_same_q(tmp_path):
-    """A tiny run with the prior trains, and its checkpoint rebuilds the same residual Q."""
-    cfg = tiny_cfg("env.obs_mode=planning", "reward.shaping=makespan", "network.prior=makespan")
+@pytest.mark.parametrize("gate", ["auto", "mean"])
+def test_residual_training_checkpoint_reloads_the_same_q(tmp_path, gate):
+    """A tiny run with the prior trains, and its checkpoint rebuilds the same residual Q; with
+    the paired gate (``auto`` here), best.pt keeps frame 0 unless a network beats it clearly."""
+    cfg = tiny_cfg("env.obs_mode=planning", "reward.shaping=makespan", "network.prior=makespan",
+                   f"checkpointing.best_gate={gate}")
     train(cfg, tmp_path)
     policy, train_cfg = load_policy(tmp_path / "checkpoints" / "final.pt")
     assert train_cfg.network.prior == "makespan"
@@ -145,8 +149,66 @@ def test_residual_training_checkpoint_reloads_the_same_q(tmp_path):
     assert rows[0]["frames"] == "0" and rows[0]["eval_return_mean"] != ""
     best = read_checkpoint(tmp_path / "checkpoints" / "best.pt")["counters"]
     evals = [float(r["eval_return_mean"]) for r in rows if r["eval_return_mean"]]
-    assert best["best_return"] == pytest.approx(max(evals), abs=1e-6)
     assert best["best_return"] >= float(rows[0]["eval_return_mean"]) - 1e-6
+    summary = json.loads((tmp_path / "eval_summary.json").read_text())
+    if gate == "mean":
+        assert best["best_return"] == pytest.approx(max(evals), abs=1e-6)
+        assert best["reference_returns"] is None and summary["best_gate"] == "mean"
+    else:  # the first validation's per-folder returns are the reference
+        assert summary["best_gate"] == "paired"
+        assert len(best["reference_returns"]) == cfg.train.eval_episodes
+        assert sum(best["reference_returns"]) / cfg.train.eval_episodes == pytest.approx(
+            float(rows[0]["eval_return_mean"]), abs=1e-4)
+        assert any(best["best_return"] == pytest.approx(e, abs=1e-6) for e in evals)
+
+
+def test_paired_gate_keeps_the_reference_unless_beaten_clearly(tmp_path, monkeypatch):
+    """``keep_if_best`` with per-folder returns: the first validation is the reference; a later
+    one with a higher mean replaces it only with a paired 95 % interval above 0."""
+    from hrc_torchrl.learn.checkpointer import Checkpointer, paired_gain_is_significant
+    from hrc_torchrl.learn.state import TrainState
+
+    saved = []
+    ckpt = Checkpointer.__new__(Checkpointer)
+    monkeypatch.setattr(ckpt, "save", lambda name, state, **kw: saved.append(state.frames),
+                        raising=False)
+    state = TrainState()
+    gen = torch.Generator().manual_seed(0)
+    ref = -6.0 + 0.3 * torch.randn(200, generator=gen, dtype=torch.float64)
+
+    def offer(frames, returns):
+        state.frames = frames
+        return ckpt.keep_if_best({"eval_return_mean": float(returns.mean())}, state,
+                                 returns=returns)
+
+    assert offer(0, ref) and saved == [0] and state.reference_returns == ref.tolist()
+    noise = 0.3 * torch.randn(200, generator=gen, dtype=torch.float64)
+    lucky = ref + noise - noise.mean() + 0.01  # a higher mean, well inside the noise
+    assert not paired_gain_is_significant(lucky - ref)
+    assert not offer(1, lucky) and saved == [0] and state.best_frames == 0
+    assert not offer(2, ref.clone())  # the rule's own actions: all differences 0
+    clear = ref + 0.05 + 0.01 * noise  # a small, consistent gain
+    assert paired_gain_is_significant(clear - ref)
+    assert offer(3, clear) and saved == [0, 3] and state.best_frames == 3
+    # later candidates must beat the best mean too, and still the reference clearly
+    assert not offer(4, ref + 0.04)
+    assert offer(5, ref + 0.06) and state.best_frames == 5
+    assert not paired_gain_is_significant(torch.tensor([1.0]))  # one folder: no interval
+    # without returns (checkpointing.best_gate=mean) the mean alone decides
+    state2 = TrainState()
+    assert ckpt.keep_if_best({"eval_return_mean": -6.0}, state2)
+    assert ckpt.keep_if_best({"eval_return_mean": -5.999}, state2)
+    assert state2.reference_returns is None
+
+
+def test_bad_best_gate_is_refused():
+    from hrc_torchrl.learn.settings import TrainSettings
+
+    with pytest.raises(ConfigError, match=r"checkpointing.best_gate: expected one of \['auto', "
+                                          r"'mean', 'paired'\], got 'best'"):
+        TrainSettings.from_cfg(tiny_cfg("checkpointing.best_gate=best"))
+    prior = TrainSettings.from_cfg(tiny_cfg("env.obs_mode=planning", "network.prior=makespan"))
+    assert prior.best_gate == "paired" and TrainSettings.from_cfg(tiny_cfg()).best_gate == "mean"
 
 
 def test_resume_of_a_checkpoint_from_before_network_prior():

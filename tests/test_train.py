@@ -370,7 +370,7 @@ def test_interrupted_run_resumes_and_ends_where_uninterrupted_would(tmp_path, mo
 
     import hrc_torchrl.learn.validator as validator
 
-    real_eval = validator.greedy_eval
+    real_eval = validator.greedy_episodes
     calls = {"n": 0}
 
     def interrupt_on_second_eval(*a, **kw):
@@ -379,10 +379,10 @@ def test_interrupted_run_resumes_and_ends_where_uninterrupted_would(tmp_path, mo
             raise KeyboardInterrupt
         return real_eval(*a, **kw)
 
-    monkeypatch.setattr(validator, "greedy_eval", interrupt_on_second_eval)
+    monkeypatch.setattr(validator, "greedy_episodes", interrupt_on_second_eval)
     with pytest.raises(SystemExit):
         train(tiny_cfg("train.episodes=96"), tmp_path / "cut")
-    monkeypatch.setattr(validator, "greedy_eval", real_eval)
+    monkeypatch.setattr(validator, "greedy_episodes", real_eval)
     ckpt = read_checkpoint(tmp_path / "cut")
     stopped_at = ckpt["counters"]["frames"]
     assert 0 < stopped_at < full["frames"]
@@ -409,14 +409,14 @@ def _record_greedy_evals(monkeypatch) -> list[tuple[int, dict]]:
     a copy of its weights)."""
     import hrc_torchrl.learn.validator as validator
 
-    real_eval, calls = validator.greedy_eval, []
+    real_eval, calls = validator.greedy_episodes, []
 
     def recording(actor, env, times, **kw):
         if times.shape[0] == VALIDATION_FOLDERS:
             calls.append((id(actor), {k: v.clone() for k, v in actor.state_dict().items()}))
         return real_eval(actor, env, times, **kw)
 
-    monkeypatch.setattr(validator, "greedy_eval", recording)
+    monkeypatch.setattr(validator, "greedy_episodes", recording)
     return calls
 
 
@@ -451,7 +451,7 @@ def test_weight_average_becomes_best_pt_when_it_validates_best(tmp_path, monkeyp
     import hrc_torchrl.learn.validator as validator
     from hrc_torchrl.learn.checkpoint import load_policy
 
-    real_eval, online, averages = validator.greedy_eval, {}, []
+    real_eval, online, averages = validator.greedy_episodes, {}, []
     onlines = []  # the online weights at each validation, up to best.pt's
 
     def average_always_wins(actor, env, times, **kw):
@@ -466,9 +466,12 @@ def test_weight_average_becomes_best_pt_when_it_validates_best(tmp_path, monkeyp
             return out
         averages.append(weights)
         # from the second fold on, when the mean of two snapshots differs from the online weights
-        return {**out, "eval_return_mean": 1e9} if len(averages) >= 2 else out
+        if len(averages) >= 2:
+            out = out.clone()
+            out["episode_return"].fill_(1e9)
+        return out
 
-    monkeypatch.setattr(validator, "greedy_eval", average_always_wins)
+    monkeypatch.setattr(validator, "greedy_episodes", average_always_wins)
     s = train(tiny_cfg("train.episodes=96", "train.weight_average_from=0.5"), tmp_path)
     assert s["best_is_weight_average"] is True
     assert s["checkpoint"] == str(tmp_path / "checkpoints/best.pt")  # what evaluate uses
@@ -491,7 +494,7 @@ def test_interrupted_weight_average_resumes_with_its_snapshots(tmp_path, monkeyp
     import hrc_torchrl.learn.validator as validator
 
     cfg = ("train.episodes=96", "train.weight_average_from=0.5")
-    real_eval, calls = validator.greedy_eval, {"n": 0}
+    real_eval, calls = validator.greedy_episodes, {"n": 0}
 
     def interrupt_late(*a, **kw):
         calls["n"] += 1
@@ -499,10 +502,10 @@ def test_interrupted_weight_average_resumes_with_its_snapshots(tmp_path, monkeyp
             raise KeyboardInterrupt
         return real_eval(*a, **kw)
 
-    monkeypatch.setattr(validator, "greedy_eval", interrupt_late)
+    monkeypatch.setattr(validator, "greedy_episodes", interrupt_late)
     with pytest.raises(SystemExit):
         train(tiny_cfg(*cfg), tmp_path / "cut")
-    monkeypatch.setattr(validator, "greedy_eval", real_eval)
+    monkeypatch.setattr(validator, "greedy_episodes", real_eval)
     cut = read_checkpoint(tmp_path / "cut")
     assert cut["weight_average"] is not None and cut["weight_average"]["n_averaged"] >= 1
     resumed = train(tiny_cfg(*cfg, f"resume={tmp_path / 'cut'}"), tmp_path / "elsewhere")

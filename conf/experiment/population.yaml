@@ -8,8 +8,10 @@
 # - potential-based reward shaping (reward.shaping=makespan; leaves the optimal policy unchanged);
 # - the residual Q-network on the rule the planning features encode (network.prior=makespan): the
 #   untrained greedy policy is dispatch_hedged, and best.pt is the validated best network, so
-#   the recipe never ends below that rule on the validation folders. A plain MLP on the same
-#   observation (measured on adaptive) trails dispatch (docs/populations.md §7): network.prior=none.
+#   the recipe never ends below that rule on the validation folders (a trained network replaces
+#   the rule only with a paired 95 % interval above 0: checkpointing.best_gate). A plain MLP on
+#   the same observation (measured on adaptive) trails dispatch (docs/populations.md §7):
+#   network.prior=none.
 # The scenario's own budget is kept (6000 folders: 1-2.5 min on the 2-core CPU). Not for
 # stress_fatigue: there the paper's learner does better (docs/populations.md §7).
 env:

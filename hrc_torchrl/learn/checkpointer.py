@@ -27,6 +27,21 @@ def seed_everything(seed: int) -> None:
     torch.manual_seed(seed)
 
 
+PAIRED_Z = 1.959964  # the two-sided 95 % normal quantile of the paired best.pt gate
+
+
+def paired_gain_is_significant(diff: torch.Tensor) -> bool:
+    """Whether per-folder return differences ``diff [n]`` (candidate minus reference, the same
+    validation folders) have a 95 % interval above 0: ``mean - z sd / sqrt(n) > 0`` (normal
+    approximation, ``z`` = :data:`PAIRED_Z`; fewer than 2 folders: False). A candidate that
+    takes the reference's action everywhere (all differences 0) is not significant."""
+    d = diff.double().flatten()
+    n = d.numel()
+    if n < 2:
+        return False
+    return bool(d.mean() - PAIRED_Z * d.std() / n ** 0.5 > 0)
+
+
 def rng_state(env) -> dict[str, Any]:
     return {"torch": torch.get_rng_state(), "env": env.rng.get_state(),
             "python": random.getstate(), "numpy": np.random.get_state()}
@@ -105,9 +120,23 @@ class Checkpointer:
         atomic_torch_save(snapshot, path)
         return path
 
-    def keep_if_best(self, result: dict[str, float], state: TrainState, policy=None) -> bool:
+    def keep_if_best(self, result: dict[str, float], state: TrainState, policy=None, *,
+                     returns: torch.Tensor | None = None) -> bool:
         """Write ``best.pt`` (with ``policy``, default the online network) if ``result``'s greedy
-        validation return beats the best so far (ties keep the earlier); update ``state``."""
+        validation return beats the best so far (ties keep the earlier); update ``state``.
+
+        ``returns [n]``: the per-folder validation returns, for the paired gate
+        (``checkpointing.best_gate=paired``): the first validation's become
+        ``state.reference_returns``; a later one is kept only if, in addition, its returns minus
+        the reference have a paired 95 % interval above 0 (:func:`paired_gain_is_significant`).
+        """
+        if returns is not None:
+            r = returns.detach().double().cpu().flatten()
+            if state.reference_returns is None:
+                state.reference_returns = r.tolist()
+            elif not paired_gain_is_significant(r - torch.tensor(state.reference_returns,
+                                                                   dtype=torch.float64)):
+                return False
         if result["eval_return_mean"] <= state.best_return:
             return False
         state.best_return = result["eval_return_mean"]

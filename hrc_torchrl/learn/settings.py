@@ -31,6 +31,7 @@ MAX_FRAMES_PER_ITEM = 10**8
 MAX_EPISODES = 10**7
 LOGGER_BACKENDS = ("wandb", "csv", "none")
 WANDB_MODES = ("offline", "online", "disabled")
+BEST_GATES = ("auto", "mean", "paired")  # checkpointing.best_gate
 
 
 @dataclass(frozen=True)
@@ -74,6 +75,7 @@ class TrainSettings:
     ckpt_every_frames: int
     save_buffer: bool
     keep_best: bool
+    best_gate: str                      # "mean" or "paired" (auto resolved)
     resume: str | None
     run_name: str
 
@@ -167,6 +169,10 @@ class TrainSettings:
         ckpt_every = integer("checkpointing.every_frames", 1)
         save_buffer = check_bool("checkpointing.save_buffer", get("checkpointing.save_buffer"))
         keep_best = check_bool("checkpointing.keep_best", get("checkpointing.keep_best"))
+        gate = OmegaConf.select(cfg, "checkpointing.best_gate", default="auto")  # older configs
+        best_gate = check_choice("checkpointing.best_gate", gate, BEST_GATES)
+        if best_gate == "auto":
+            best_gate = "paired" if prior == "makespan" else "mean"
         resume = get("resume")
         if resume is not None and not isinstance(resume, str):
             raise ConfigError(f"resume: expected a run directory or checkpoint path, got "
@@ -200,7 +206,8 @@ class TrainSettings:
             final_eval_episodes=final_eval_episodes, weight_average_from=avg_from,
             num_threads=num_threads, progress_bar=progress_bar, logger=logger,
             log_every_frames=log_every, ckpt_every_frames=ckpt_every, save_buffer=save_buffer,
-            keep_best=keep_best, resume=resume or None, run_name=str(get("run_name")))
+            keep_best=keep_best, best_gate=best_gate, resume=resume or None,
+            run_name=str(get("run_name")))
 
     def eps_anneal_folders(self, iterations: int) -> int:
         """Folders over which ε anneals: ``collector.eps_anneal_iterations``, capped at

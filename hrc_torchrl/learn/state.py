@@ -27,6 +27,9 @@ class TrainState:
     best_return: float = -math.inf  # best greedy validation return so far (best.pt)
     best_frames: int | None = None  # frames of best.pt
     best_is_average: bool = False   # best.pt holds the weight average, not the online network
+    # checkpointing.best_gate=paired: the first validation's per-folder returns, the reference
+    # a later best.pt must beat with a paired 95 % interval above 0 (None: not yet validated)
+    reference_returns: list[float] | None = None
 
     def as_dict(self) -> dict[str, Any]:
         return asdict(self)

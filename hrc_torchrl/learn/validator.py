@@ -26,12 +26,22 @@ from hrc_torchrl.sim.episodes import run_to_termination
 AVERAGE_PREFIX = "eval_avg_"
 
 
-def greedy_eval(actor, eval_env, times: torch.Tensor) -> dict[str, float]:
+def greedy_episodes(actor, eval_env, times: torch.Tensor):
     """The greedy ``actor`` on the folders ``times`` ``[N, iterations, T]`` (minutes), one
-    episode each on ``eval_env`` (``N`` parallel envs): means over the N episodes, p95 of the
-    total time (minutes), the share of decision steps above the stress threshold."""
+    episode each on ``eval_env`` (``N`` parallel envs): the episodes' statistics ``[N]``
+    (:func:`~hrc_torchrl.sim.episodes.run_to_termination`)."""
     eval_env.operator_model = OperatorTimeBank(eval_env.assembly, times, device=eval_env.device)
-    ep = run_to_termination(eval_env, actor)
+    return run_to_termination(eval_env, actor)
+
+
+def greedy_eval(actor, eval_env, times: torch.Tensor) -> dict[str, float]:
+    """:func:`greedy_episodes` summarised: means over the N episodes, p95 of the total time
+    (minutes), the share of decision steps above the stress threshold."""
+    return episode_metrics(greedy_episodes(actor, eval_env, times))
+
+
+def episode_metrics(ep) -> dict[str, float]:
+    """The ``eval_*`` metrics of the episodes' statistics ``ep [N]``."""
     tt = ep["total_time"].double()
     steps = ep["num_steps"].sum().clamp(min=1).double()
     return {
@@ -55,28 +65,39 @@ class Validator:
     folder bank; keeps ``best.pt`` through ``checkpointer`` when ``keep_best``.
 
     ``average_from_episodes``: the episode count from which the weight average folds in the
-    online weights (None: no averaging).
+    online weights (None: no averaging). ``paired_gate``: ``best.pt`` keeps the first
+    validation's network unless a later one beats it with a paired 95 % interval above 0 on
+    the same folders (``checkpointing.best_gate=paired``;
+    :meth:`~hrc_torchrl.learn.checkpointer.Checkpointer.keep_if_best`).
     """
 
     def __init__(self, actor, eval_env, times: torch.Tensor, checkpointer: Checkpointer, *,
                  keep_best: bool, weight_average: AveragedModel | None = None,
-                 average_from_episodes: float | None = None):
+                 average_from_episodes: float | None = None, paired_gate: bool = False):
         self.actor, self.env, self.times = actor, eval_env, times
         self.checkpointer, self.keep_best = checkpointer, keep_best
         self.weight_average, self.average_from = weight_average, average_from_episodes
+        self.paired_gate = bool(paired_gate)
 
     def __call__(self, state: TrainState) -> dict[str, float]:
         """One validation at ``state.frames``: the ``eval_*`` metrics (and ``eval_avg_*`` when
         the weight average was updated and validated)."""
-        result = greedy_eval(self.actor, self.env, self.times)
+        ep = greedy_episodes(self.actor, self.env, self.times)
+        result = episode_metrics(ep)
         state.last_eval_frames = state.frames
         if self.keep_best:
-            self.checkpointer.keep_if_best(result, state)
+            self.checkpointer.keep_if_best(result, state, returns=self._returns(ep))
         if self.weight_average is not None and state.frames > 0 and \
                 state.episodes >= self.average_from:
             self.weight_average.update_parameters(self.actor)  # avg <- avg + (w - avg) / (n + 1)
-            averaged = greedy_eval(self.weight_average.module, self.env, self.times)
+            avg_ep = greedy_episodes(self.weight_average.module, self.env, self.times)
+            averaged = episode_metrics(avg_ep)
             if self.keep_best:
-                self.checkpointer.keep_if_best(averaged, state, self.weight_average.module)
+                self.checkpointer.keep_if_best(averaged, state, self.weight_average.module,
+                                               returns=self._returns(avg_ep))
             result.update({AVERAGE_PREFIX + k[len("eval_"):]: v for k, v in averaged.items()})
         return result
+
+    def _returns(self, ep) -> torch.Tensor | None:
+        """The per-folder returns ``[N]`` for the paired gate (None without it)."""
+        return ep["episode_return"] if self.paired_gate else None
