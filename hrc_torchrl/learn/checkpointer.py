@@ -15,6 +15,7 @@ import numpy as np
 import torch
 from torchrl.data import TensorDictReplayBuffer
 
+from hrc_torchrl.evaluation.metrics import paired_difference
 from hrc_torchrl.learn.checkpoint import atomic_torch_save, read_checkpoint, validate_resume
 from hrc_torchrl.learn.state import TrainState
 
@@ -27,19 +28,16 @@ def seed_everything(seed: int) -> None:
     torch.manual_seed(seed)
 
 
-PAIRED_Z = 1.959964  # the two-sided 95 % normal quantile of the paired best.pt gate
-
-
 def paired_gain_is_significant(diff: torch.Tensor) -> bool:
     """Whether per-folder return differences ``diff [n]`` (candidate minus reference, the same
-    validation folders) have a 95 % interval above 0: ``mean - z sd / sqrt(n) > 0`` (normal
-    approximation, ``z`` = :data:`PAIRED_Z`; fewer than 2 folders: False). A candidate that
-    takes the reference's action everywhere (all differences 0) is not significant."""
-    d = diff.double().flatten()
-    n = d.numel()
-    if n < 2:
+    validation folders) have a 95 % interval above 0: the evaluation's paired bootstrap
+    interval (:func:`~hrc_torchrl.evaluation.metrics.paired_difference`; fewer than 2 folders:
+    False). A candidate that takes the reference's action everywhere (all differences 0) is
+    not significant."""
+    d = diff.detach().double().cpu().flatten().numpy()
+    if d.size < 2:
         return False
-    return bool(d.mean() - PAIRED_Z * d.std() / n ** 0.5 > 0)
+    return paired_difference(d, np.zeros_like(d))["ci_low"] > 0
 
 
 def rng_state(env) -> dict[str, Any]:
