@@ -12,12 +12,21 @@ choice beyond the rule's (``candidate_regret``, minutes: 0 where the estimate ca
 two apart, e.g. the order of an agent's own tasks), by deciding agent, and the tasks the network
 takes instead. A run directory reads ``checkpoints/<--checkpoint>`` (default ``final.pt``: the
 trained network; ``best.pt`` may be the untrained one).
+
+``--margins 0 0.02 0.1 ...`` (minutes) then asks whether the network's *confident* departures
+are better: for each margin δ, the greedy policy that keeps the rule's action unless the
+network values another valid one more than δ above it (``Q(s, a) - Q(s, rule) > δ``; δ = 0:
+the trained network's own greedy policy) runs on ``--episodes`` folders of the scenario
+(``--folder-seed``) against the rule on the same folders: the mean and p95 total time, the paired
+mean difference with its 95 % bootstrap interval (the evaluation's ``paired_difference``) and
+the share of decisions that depart from the rule.
 """
 
 from __future__ import annotations
 
 import argparse
 import collections
+import math
 from pathlib import Path
 
 import numpy as np
@@ -25,10 +34,68 @@ import torch
 from omegaconf import OmegaConf
 
 from hrc_torchrl.config import make_env_from_cfg
+from hrc_torchrl.evaluation.metrics import paired_difference
 from hrc_torchrl.learn.checkpoint import checkpoint_assembly, load_policy, read_checkpoint
 from hrc_torchrl.learn.dqn import ResidualQNet
+from hrc_torchrl.learn.validator import folder_bank, greedy_episodes
 
 TIE = 1e-6  # minutes: regrets closer than this are the estimate's ties
+
+
+def _residual(actor) -> ResidualQNet:
+    net = actor.module[0].module
+    if not isinstance(net, ResidualQNet):
+        raise SystemExit("error: the checkpoint's network has no rule to compare with: it needs "
+                         "network.prior=makespan")
+    return net
+
+
+class MarginPolicy:
+    """The rule's action unless ``net`` values another valid action more than ``margin``
+    minutes above it: reads ``observation`` ``[N, D]`` and ``action_mask`` ``[N, A]``, writes
+    ``action`` ``[N]``; counts ``decisions`` (live rows asked) and ``departures``.
+    ``margin=inf``: the rule itself."""
+
+    def __init__(self, net: ResidualQNet, margin: float):
+        self.net, self.margin = net, float(margin)
+        self.decisions = self.departures = 0
+
+    def __call__(self, td):
+        obs, mask = td["observation"], td["action_mask"]
+        lowest = torch.finfo(obs.dtype).min
+        prior = self.net.prior(obs)
+        rule = torch.where(mask, prior, lowest).argmax(-1)
+        q = torch.where(mask, self.net(obs), lowest)
+        gain = q.max(-1).values - q.gather(-1, rule.unsqueeze(-1)).squeeze(-1)
+        action = torch.where(gain > self.margin, q.argmax(-1), rule)
+        live = ~td["done"].squeeze(-1)
+        self.decisions += int(live.sum())
+        self.departures += int(((action != rule) & live).sum())
+        return td.set("action", action)
+
+
+def margin_table(actor, env_factory, times: torch.Tensor, margins) -> list[dict]:
+    """Each margin's :class:`MarginPolicy` and the rule (``margin=inf``) on the folders
+    ``times`` ``[E, iterations, T]``, each on a fresh env from ``env_factory()``: one row per
+    margin with ``margin``, ``mean``, ``p95`` (minutes), ``diff`` (the paired difference to
+    the rule: ``paired_difference``'s dict) and ``departures`` (share of decisions)."""
+    net = _residual(actor)
+
+    def run(margin):
+        pol = MarginPolicy(net, margin)
+        total = greedy_episodes(pol, env_factory(), times)["total_time"].double().numpy()
+        return total, pol.departures / max(pol.decisions, 1)
+
+    rule, _ = run(math.inf)
+    rows = []
+    for margin in margins:
+        total, share = run(margin)
+        rows.append({"margin": float(margin), "mean": float(total.mean()),
+                     "p95": float(np.percentile(total, 95)),
+                     "diff": paired_difference(total, rule), "departures": share})
+    rows.append({"margin": math.inf, "mean": float(rule.mean()),
+                 "p95": float(np.percentile(rule, 95)), "diff": None, "departures": 0.0})
+    return rows
 
 
 def compare(actor, env) -> dict:
@@ -37,10 +104,7 @@ def compare(actor, env) -> dict:
     ``margin`` (the estimate's regret of the network's choice minus the rule's, one per
     differing decision, minutes), ``agent`` (the deciding agent's index there) and ``task``
     (the network's action there)."""
-    net = actor.module[0].module
-    if not isinstance(net, ResidualQNet):
-        raise SystemExit("error: the checkpoint's network has no rule to compare with: it needs "
-                         "network.prior=makespan")
+    net = _residual(actor)
     regret_slice, agent_slice = env.obs_layout["candidate_regret"], env.obs_layout["agent"]
     td = env.reset()
     out = {"decisions": 0, "differ": 0, "margin": [], "agent": [], "task": []}
@@ -71,7 +135,15 @@ def main() -> None:
                     help="the file under <run>/checkpoints/ (for a run directory)")
     ap.add_argument("--episodes", type=int, default=256)
     ap.add_argument("--seed", type=int, default=11)
+    ap.add_argument("--margins", type=float, nargs="*", default=[],
+                    help="minutes (>= 0): also run the policy that departs from the rule only "
+                         "where the network's gain exceeds each margin, against the rule")
+    ap.add_argument("--folder-seed", type=int, default=10000,
+                    help="seeds the folders of the --margins comparison")
     args = ap.parse_args()
+    bad = [m for m in args.margins if not m >= 0]
+    if bad:
+        raise SystemExit(f"error: --margins: expected minutes >= 0, got {bad[0]!r}")
     path = Path(args.run)
     if path.is_dir():
         path = path / "checkpoints" / args.checkpoint
@@ -88,8 +160,26 @@ def main() -> None:
           f"episodes (seed {args.seed}) on the rule's actions")
     print(f"decisions {n}; the network's greedy action differs from the rule's at {k} "
           f"({100 * k / max(n, 1):.1f} %)")
-    if not k:
-        return
+    if k:
+        _print_departures(r, env)
+    if args.margins:
+        times = folder_bank(env, args.episodes, args.folder_seed)
+        rows = margin_table(actor, lambda: make_env_from_cfg(cfg, num_envs=args.episodes, seed=0),
+                            times, args.margins)
+        print(f"departing only above a margin, on {args.episodes} episodes (folder seed "
+              f"{args.folder_seed}), against the rule on the same folders:")
+        print("  margin (min) | mean | p95 | vs the rule: mean [95 % CI] | decisions departing")
+        for row in rows:
+            d = row["diff"]
+            vs = ("—" if d is None else
+                  f"{d['mean']:+.4f} [{d['ci_low']:+.4f}, {d['ci_high']:+.4f}]")
+            name = "the rule" if math.isinf(row["margin"]) else f"{row['margin']:g}"
+            print(f"  {name} | {row['mean']:.4f} | {row['p95']:.4f} | {vs} | "
+                  f"{100 * row['departures']:.1f} %")
+
+
+def _print_departures(r: dict, env) -> None:
+    k = r["differ"]
     m = np.asarray(r["margin"])
     ties = int((np.abs(m) <= TIE).sum())
     print(f"  at the estimate's ties (regret within {TIE:g} min of the rule's choice): {ties} "

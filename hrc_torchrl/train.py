@@ -368,7 +368,7 @@ def format_summary(summary: dict[str, Any], overrides: list[str] | None = None) 
         f"{asm['hash']})",
         f"checkpoint:    {ckpt.relative_to(run_dir) if ckpt.is_relative_to(run_dir) else ckpt}"
         f" ({which})",
-        f"greedy on {summary['episodes_evaluated']} evaluation folders (eval_seed "
+        f"greedy on {summary['episodes_evaluated']} evaluation episodes (eval_seed "
         f"{summary['eval_seed']}): total time mean {summary['eval_total_time_mean']:.3f} min, "
         f"p95 {summary['eval_total_time_p95']:.3f} min",
         f"vs the baselines: python -m hrc_torchrl.evaluate scenario={summary['scenario']} "

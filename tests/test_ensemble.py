@@ -28,6 +28,8 @@ from hrc_torchrl.train import train
 from tests.test_schedulers import tiny_policy
 from tests.test_train import tiny_cfg
 
+pytestmark = pytest.mark.slow  # scheduled first (tests/conftest.py)
+
 
 @pytest.fixture(scope="module")
 def runs(tmp_path_factory) -> dict[str, Path]:

@@ -23,6 +23,8 @@ from hrc_torchrl.config import compose_config
 from hrc_torchrl.errors import ConfigError
 from hrc_torchrl.evaluation import metrics
 
+pytestmark = pytest.mark.slow  # scheduled first (tests/conftest.py)
+
 REPO = Path(__file__).resolve().parents[1]
 
 

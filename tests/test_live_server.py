@@ -27,6 +27,8 @@ from hrc_torchrl.live.cell import HttpTransport, drive_episode
 from hrc_torchrl.live.session import LiveService
 from hrc_torchrl.live_sim import run as run_cell
 
+pytestmark = pytest.mark.slow  # scheduled first (tests/conftest.py)
+
 REPO = Path(__file__).resolve().parents[1]
 ENV = SUBPROCESS_ENV
 CHROMIUM = shutil.which("chromium") or ("/usr/bin/chromium" if Path("/usr/bin/chromium").is_file()

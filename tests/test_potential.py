@@ -176,6 +176,29 @@ def test_hedged_estimate_without_variance_is_the_certainty_equivalent_one():
         est.set_means(mu, torch.zeros_like(mu))
 
 
+@pytest.mark.parametrize("obs_mode", ["adaptive", "hedged"])
+def test_candidate_left_on_the_valid_entries_is_the_dense_one(obs_mode):
+    """``candidate_left(agent, valid)`` computes only the valid entries: bit for bit the dense
+    values there, ``inf`` elsewhere, at every decision of random shifts (both agents, the
+    boundaries, estimates that moved)."""
+    env = make_env("shift", num_envs=24, seed=4, obs_mode=obs_mode)
+    td = env.reset()
+    g = torch.Generator().manual_seed(3)
+    checked = 0
+    while not bool(td["done"].all()):
+        valid = td["action_mask"][:, 1:] & ~td["done"]
+        dense = env.estimate.candidate_left(env.agent)
+        sparse = env.estimate.candidate_left(env.agent, valid)
+        assert torch.equal(sparse[valid], dense[valid])
+        assert bool(torch.isinf(sparse[~valid]).all())
+        checked += int(valid.sum())
+        a = torch.multinomial(td["action_mask"].float(), 1, generator=g).squeeze(-1)
+        td = env.step(td.set("action", a))["next"]
+    assert checked > 24 * env.iterations * env.T  # several candidates per decision
+    none = torch.zeros(env.num_envs, env.T, dtype=torch.bool)
+    assert bool(torch.isinf(env.estimate.candidate_left(env.agent, none)).all())
+
+
 def test_hedged_observation_carries_the_hedged_regret():
     """``obs_mode=hedged`` is the adaptive layout with the planning fields on the hedged
     estimate; the two layouts agree everywhere else."""

@@ -12,8 +12,10 @@ import pytest
 
 from hrc_torchrl import reproduce
 
+pytestmark = pytest.mark.slow  # scheduled first (tests/conftest.py)
+
 TINY = ["train.episodes=16", "env.num_envs=8", "collector.frames_per_batch=64",
-        "collector.init_random_frames=64", "buffer.batch_size=32", "train.eval_every_frames=256",
+        "collector.init_random_frames=64", "buffer.batch_size=32", "train.eval_every_frames=1024",
         "train.eval_episodes=8", "train.final_eval_episodes=8", "checkpointing.every_frames=512"]
 
 

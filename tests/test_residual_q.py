@@ -13,6 +13,7 @@ from hrc_torchrl.config import make_env
 from hrc_torchrl.errors import ConfigError
 from hrc_torchrl.learn.checkpoint import load_policy, read_checkpoint
 from hrc_torchrl.learn.dqn import ResidualQNet, make_loss, make_qvalue_actor
+from hrc_torchrl.learn.settings import TrainSettings
 from hrc_torchrl.schedulers import DispatchScheduler
 from hrc_torchrl.train import train
 from tests.test_train import tiny_cfg
@@ -123,6 +124,58 @@ def test_residual_loss_gradients_reach_the_mlp_only(impl):
     for a, b in zip(losses[0][1], losses[1][1], strict=True):
         torch.testing.assert_close(b, a, rtol=1e-5, atol=1e-7)
     assert all(float(gr.abs().sum()) > 0 for gr in losses[1][1][-2:])
+
+
+def test_rule_bootstrap_targets_the_rules_next_action():
+    """loss.bootstrap=rule: the TD target is r + Q_target(s', the prior's masked argmax), the
+    rule's choice, not the online argmax; and it is refused where there is no rule."""
+    env = _planning_env("high_variance", "makespan")
+    torch.manual_seed(1)
+    actor = make_qvalue_actor(env.obs_dim, env.action_spec_unbatched, RESIDUAL, env=env)
+    with torch.no_grad():
+        for p in actor.parameters():
+            p.add_(0.3 * torch.randn_like(p))
+    cfg = {"gamma": 1.0, "double_dqn": True, "tau": 0.05, "loss_function": "l2", "impl": "fused"}
+    rule_loss, _ = make_loss(actor, {**cfg, "bootstrap": "rule"})
+    greedy_loss, _ = make_loss(actor, cfg)
+    g = torch.Generator().manual_seed(2)
+    B, A = 64, env.A
+    term = torch.zeros(B, 1, dtype=torch.bool)
+    nxt = torch.rand(B, env.obs_dim, generator=g)
+    mask = torch.rand(B, A, generator=g) < 0.6
+    mask[:, 1] = True
+    batch = TensorDict({
+        "observation": torch.rand(B, env.obs_dim, generator=g),
+        "action_mask": torch.ones(B, A, dtype=torch.bool),
+        "action": torch.randint(0, A, (B,), generator=g),
+        "next": {"observation": nxt, "action_mask": mask, "reward": torch.randn(B, 1, generator=g),
+                 "done": term, "terminated": term},
+    }, [B])
+    net = actor.module[0].module
+    with torch.no_grad():
+        low = torch.finfo(torch.float32).min
+        q_sa = net(batch["observation"]).gather(-1, batch["action"].view(B, 1)).squeeze(-1)
+        q_next = net(nxt)  # the target network equals the online one before any update
+        want = {}
+        for name, pick in (("rule", net.prior(nxt)), ("greedy", q_next)):
+            a = torch.where(mask, pick, low).argmax(-1, keepdim=True)
+            want[name] = batch["next", "reward"].view(B) + q_next.gather(-1, a).squeeze(-1)
+    assert not torch.equal(want["rule"], want["greedy"])  # the two targets differ here
+    for name, module in (("rule", rule_loss), ("greedy", greedy_loss)):
+        td = batch.clone()
+        loss = module(td)["loss"]
+        torch.testing.assert_close(loss, (q_sa - want[name]).pow(2).mean(), rtol=1e-5, atol=1e-6)
+    plain = make_qvalue_actor(env.obs_dim, env.action_spec_unbatched, {"num_cells": [8]})
+    with pytest.raises(ConfigError, match="network.prior=makespan"):
+        make_loss(plain, {**cfg, "bootstrap": "rule"})
+    with pytest.raises(ConfigError, match="loss.impl=fused"):
+        make_loss(actor, {**cfg, "impl": "torchrl", "bootstrap": "rule"})
+    with pytest.raises(ConfigError, match="loss.bootstrap"):
+        make_loss(actor, {**cfg, "bootstrap": "target"})
+    for bad, match in ((["loss.bootstrap=rule"], "network.prior=makespan"),
+                       (["loss.bootstrap=sarsa"], "loss.bootstrap")):
+        with pytest.raises(ConfigError, match=match):
+            TrainSettings.from_cfg(tiny_cfg(*bad))  # at start-up, before anything is written
 
 
 @pytest.mark.parametrize("gate", ["auto", "mean"])
@@ -302,10 +355,7 @@ def test_the_suggested_evaluation_carries_the_problem_overrides():
         "scenario.operator_model.sd_operator=0.2 assembly=a.yaml checkpoint=/r")
 
 
-def test_policy_vs_rule_benchmark_counts_where_the_network_departs():
-    """benchmarks/policy_vs_rule.py: the untrained residual never departs from its rule; one
-    whose output favours one task departs where that task is valid and not the rule's choice,
-    with the estimate's regret of that choice as the margin."""
+def _policy_vs_rule_benchmark():
     import importlib.util
     from pathlib import Path
 
@@ -313,6 +363,14 @@ def test_policy_vs_rule_benchmark_counts_where_the_network_departs():
     spec = importlib.util.spec_from_file_location("policy_vs_rule", path)
     bench = importlib.util.module_from_spec(spec)
     spec.loader.exec_module(bench)
+    return bench
+
+
+def test_policy_vs_rule_benchmark_counts_where_the_network_departs():
+    """benchmarks/policy_vs_rule.py: the untrained residual never departs from its rule; one
+    whose output favours one task departs where that task is valid and not the rule's choice,
+    with the estimate's regret of that choice as the margin."""
+    bench = _policy_vs_rule_benchmark()
     env = make_env("population", num_envs=16, seed=3, obs_mode="hedged")
     torch.manual_seed(0)
     actor = make_qvalue_actor(env.obs_dim, env.action_spec_unbatched, RESIDUAL, env=env)
@@ -327,3 +385,43 @@ def test_policy_vs_rule_benchmark_counts_where_the_network_departs():
     plain = make_qvalue_actor(env.obs_dim, env.action_spec_unbatched, {"num_cells": [8]})
     with pytest.raises(SystemExit, match="network.prior=makespan"):
         bench.compare(plain, env)
+
+
+def test_policy_vs_rule_margins_depart_only_above_the_margin():
+    """benchmarks/policy_vs_rule.py --margins: margin 0 is the network's own greedy policy; a
+    margin above the network's largest gain over the rule is the rule (no departure, the same
+    total times); the untrained residual departs nowhere."""
+    from hrc_torchrl.learn.validator import folder_bank, greedy_episodes
+
+    bench = _policy_vs_rule_benchmark()
+
+    def fresh():
+        return make_env("population", num_envs=16, seed=3, obs_mode="hedged")
+
+    times = folder_bank(fresh(), 16, 5)
+    torch.manual_seed(0)
+    actor = make_qvalue_actor(fresh().obs_dim, fresh().action_spec_unbatched, RESIDUAL, env=fresh())
+    untrained = bench.margin_table(actor, fresh, times, [0.0])
+    assert untrained[0]["departures"] == 0.0 and untrained[0]["diff"]["mean"] == 0.0
+    favoured = 1 + fresh().problem.assembly.common_tasks[0]
+    with torch.no_grad():
+        actor.module[0].module.mlp[-1].bias[favoured] = 1.0  # +1 min for that action
+    rows = bench.margin_table(actor, fresh, times, [0.0, 0.5, 2.0])
+    by = {row["margin"]: row for row in rows}
+    own = greedy_episodes(actor, fresh(), times)["total_time"].double()
+    assert by[0.0]["mean"] == pytest.approx(float(own.mean()), abs=1e-9)
+    assert by[0.0]["departures"] > 0 and by[0.5]["departures"] > 0  # gains of ~1 min
+    assert by[2.0]["departures"] == 0.0 and by[2.0]["diff"]["mean"] == 0.0
+    assert by[2.0]["mean"] == pytest.approx(by[float("inf")]["mean"], abs=1e-12)
+    assert by[float("inf")]["diff"] is None
+
+
+def test_policy_vs_rule_refuses_a_negative_margin(tmp_path):
+    import subprocess
+    import sys
+    from pathlib import Path
+
+    script = Path(__file__).resolve().parents[1] / "benchmarks" / "policy_vs_rule.py"
+    out = subprocess.run([sys.executable, str(script), str(tmp_path), "--margins", "0", "-0.5"],
+                         capture_output=True, text=True)
+    assert out.returncode != 0 and "--margins: expected minutes >= 0, got -0.5" in out.stderr

@@ -18,6 +18,8 @@ from omegaconf import OmegaConf
 
 from hrc_torchrl import compare
 
+pytestmark = pytest.mark.slow  # scheduled first (tests/conftest.py)
+
 REPO = Path(__file__).resolve().parents[1]
 TINY = [
     "train.episodes=32", "env.num_envs=8", "collector.frames_per_batch=64",

@@ -16,6 +16,8 @@ from hrc_torchrl.learn.checkpoint import CheckpointError, read_checkpoint
 from hrc_torchrl.learn.dqn import epsilon_at, make_loss, make_qvalue_actor
 from hrc_torchrl.train import train
 
+pytestmark = pytest.mark.slow  # scheduled first (tests/conftest.py)
+
 TINY = [
     "train.episodes=64", "env.num_envs=8", "collector.frames_per_batch=64",
     "collector.init_random_frames=128", "buffer.batch_size=32", "optim.updates_per_frame=0.25",

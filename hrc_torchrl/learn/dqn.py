@@ -45,6 +45,7 @@ PRIOR_OBS_MODES = ("planning", "adaptive", "hedged")
 PRIOR_RULES = {"planning": "dispatch", "adaptive": "dispatch_adaptive", "hedged": "dispatch_hedged"}
 LOSS_FUNCTIONS = ("l2", "l1", "smooth_l1")
 LOSS_IMPLS = ("fused", "torchrl")
+BOOTSTRAPS = ("greedy", "rule")  # the next action of the TD target (loss.bootstrap)
 
 
 class DuelingQNet(nn.Module):
@@ -235,13 +236,27 @@ class FusedDoubleDQNLoss(DQNLoss):
     updater). The network is the actor's module (MLP, :class:`DuelingQNet` or
     :class:`ResidualQNet`). Writes
     ``td_error`` = (Q - target)^2 ``[B, 1]`` like DQNLoss, for prioritized replay.
+
+    ``bootstrap="rule"`` (a :class:`ResidualQNet` only) takes ``a*`` = the rule's choice at
+    ``s'``, the prior's masked argmax, instead of the online argmax: the network then learns the
+    rule's own Q (``Q^rule(s, a)``: take ``a``, then follow the rule), with no max over noisy
+    estimates in the target, and its greedy policy is one step of policy improvement on the rule
+    (the rollout policy, learnt instead of simulated). Stock ``DQNLoss`` has no such target.
     """
 
-    def __init__(self, actor: QValueActor, *, gamma: float, loss_function: str = "l2"):
+    def __init__(self, actor: QValueActor, *, gamma: float, loss_function: str = "l2",
+                 bootstrap: str = "greedy"):
         super().__init__(actor, loss_function=loss_function, delay_value=True, double_dqn=True)
         self.make_value_estimator(gamma=gamma)
         self.gamma = float(gamma)
         net = actor.module[0].module
+        if bootstrap not in BOOTSTRAPS:
+            raise ConfigError(f"loss.bootstrap: expected one of {list(BOOTSTRAPS)}, got "
+                              f"{bootstrap!r}")
+        if bootstrap == "rule" and not isinstance(net, ResidualQNet):
+            raise ConfigError("loss.bootstrap=rule bootstraps on the rule's next action: it "
+                              "needs network.prior=makespan")
+        self.bootstrap = bootstrap
         # the network's parameter names -> their nested keys in (target_)value_network_params
         by_ptr = {v.data_ptr(): k for k, v in
                   self.value_network_params.items(include_nested=True, leaves_only=True)}
@@ -257,7 +272,7 @@ class FusedDoubleDQNLoss(DQNLoss):
         q_sa = q_all[:B].gather(-1, action).squeeze(-1)
         with torch.no_grad():
             mask = tensordict.get(("next", "action_mask"))
-            q_next = q_all[B:].detach()
+            q_next = self._net.prior(nxt) if self.bootstrap == "rule" else q_all[B:].detach()
             q_next = torch.where(mask, q_next, torch.finfo(q_next.dtype).min)
             best = q_next.argmax(-1, keepdim=True)
             tp = self.target_value_network_params
@@ -292,7 +307,8 @@ class ForeachSoftUpdate(SoftUpdate):
 
 def make_loss(actor: QValueActor, loss_cfg: Mapping[str, Any]) -> tuple[DQNLoss, SoftUpdate]:
     """The loss module and its soft target updater (``loss`` config block). ``impl=fused`` applies
-    to Double DQN; with ``double_dqn=false`` TorchRL's ``DQNLoss`` / ``SoftUpdate`` are used."""
+    to Double DQN; with ``double_dqn=false`` TorchRL's ``DQNLoss`` / ``SoftUpdate`` are used.
+    ``bootstrap=rule`` (see :class:`FusedDoubleDQNLoss`) needs the fused Double DQN loss."""
     fn = loss_cfg.get("loss_function", "l2")
     if fn not in LOSS_FUNCTIONS:
         raise ConfigError(f"loss.loss_function: expected one of {list(LOSS_FUNCTIONS)}, got {fn!r}")
@@ -301,8 +317,13 @@ def make_loss(actor: QValueActor, loss_cfg: Mapping[str, Any]) -> tuple[DQNLoss,
         raise ConfigError(f"loss.impl: expected one of {list(LOSS_IMPLS)}, got {impl!r}")
     gamma, tau = float(loss_cfg.get("gamma", 1.0)), float(loss_cfg.get("tau", 1e-3))
     double = bool(loss_cfg.get("double_dqn", True))
+    bootstrap = loss_cfg.get("bootstrap", "greedy")
+    if bootstrap != "greedy" and not (impl == "fused" and double):
+        raise ConfigError(f"loss.bootstrap={bootstrap!r} is a target of the fused Double DQN "
+                          f"loss: it needs loss.impl=fused and loss.double_dqn=true, got "
+                          f"loss.impl={impl!r}, loss.double_dqn={double!r}")
     if impl == "fused" and double:
-        loss = FusedDoubleDQNLoss(actor, gamma=gamma, loss_function=fn)
+        loss = FusedDoubleDQNLoss(actor, gamma=gamma, loss_function=fn, bootstrap=bootstrap)
         return loss, ForeachSoftUpdate(loss, tau=tau)
     loss = DQNLoss(actor, loss_function=fn, delay_value=True, double_dqn=double)
     loss.make_value_estimator(gamma=gamma)

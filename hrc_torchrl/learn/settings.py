@@ -84,6 +84,7 @@ class TrainSettings:
         """Validate and read every training key of ``cfg``; see the module docstring."""
         from hrc_torchrl.learn.dqn import (
             ACTIVATIONS,
+            BOOTSTRAPS,
             LOSS_FUNCTIONS,
             LOSS_IMPLS,
             PRIOR_OBS_MODES,
@@ -113,6 +114,8 @@ class TrainSettings:
         loss_function = check_choice("loss.loss_function", get("loss.loss_function"),
                                      LOSS_FUNCTIONS)
         impl = check_choice("loss.impl", get("loss.impl"), LOSS_IMPLS)
+        bootstrap = check_choice("loss.bootstrap", OmegaConf.select(cfg, "loss.bootstrap",
+                                                                    default="greedy"), BOOTSTRAPS)
         cells = get("network.num_cells")
         if (not OmegaConf.is_list(cells) and not isinstance(cells, list)) or not cells or any(
                 not isinstance(c, int) or isinstance(c, bool) or not 1 <= c <= 65536
@@ -122,6 +125,13 @@ class TrainSettings:
         activation = check_choice("network.activation", get("network.activation"), ACTIVATIONS)
         prior = check_choice("network.prior", get("network.prior"), PRIORS)
         dueling = check_bool("network.dueling", get("network.dueling"))
+        if bootstrap == "rule" and prior != "makespan":
+            raise ConfigError(f"loss.bootstrap=rule bootstraps on the rule's next action: it "
+                              f"needs network.prior=makespan, got network.prior={prior!r}")
+        if bootstrap == "rule" and not (impl == "fused" and double_dqn):
+            raise ConfigError(f"loss.bootstrap=rule is a target of the fused Double DQN loss: "
+                              f"it needs loss.impl=fused and loss.double_dqn=true, got "
+                              f"loss.impl={impl!r}, loss.double_dqn={double_dqn!r}")
         network: dict[str, Any] = {"num_cells": list(cells), "activation": activation,
                                    "prior": prior, "dueling": dueling}
         if prior == "makespan":
@@ -199,7 +209,7 @@ class TrainSettings:
             eps_anneal_fraction=anneal_fraction, buffer_size=size, batch_size=batch,
             network=network,
             loss={"gamma": gamma, "tau": tau, "double_dqn": double_dqn,
-                  "loss_function": loss_function, "impl": impl},
+                  "loss_function": loss_function, "impl": impl, "bootstrap": bootstrap},
             lr=lr, lr_end=lr_end, max_grad_norm=max_grad_norm,
             updates_per_frame=updates_per_frame, episodes=episodes,
             eval_every_frames=eval_every, eval_episodes=eval_episodes, eval_seed=eval_seed,

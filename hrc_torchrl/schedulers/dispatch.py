@@ -94,7 +94,7 @@ class DispatchScheduler(Scheduler):
         """est(j) for every action [N, A] (minutes left after assigning j; inf where invalid or
         rest): :meth:`~hrc_torchrl.sim.makespan_estimate.MakespanPotential.candidate_left`."""
         mask = td["action_mask"]
-        est = self.estimate.candidate_left(td["agent"])
+        est = self.estimate.candidate_left(td["agent"], mask[:, 1:])
         scores = torch.full(mask.shape, math.inf, dtype=torch.float64, device=mask.device)
         scores[:, 1:] = torch.where(mask[:, 1:], est, torch.full_like(est, math.inf))
         return scores

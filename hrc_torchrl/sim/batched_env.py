@@ -573,8 +573,9 @@ class HRCSchedulingEnv(EnvBase):
                       (self.iter_index.to(f32) / self.iterations).unsqueeze(-1),
                       _as_f32(self.at_boundary).unsqueeze(-1)]
         if self.obs_mode in ("planning", *ADAPTIVE_OBS_MODES):
-            regret = self.estimate.candidate_left(self.agent) - self._left.unsqueeze(-1)
-            regret = torch.where(self.mask[:, 1:], regret, torch.zeros_like(regret))
+            valid = self.mask[:, 1:]
+            regret = self.estimate.candidate_left(self.agent, valid) - self._left.unsqueeze(-1)
+            regret = torch.where(valid, regret, torch.zeros_like(regret))
             parts += [regret.to(f32), self._left.to(f32).unsqueeze(-1)]
         if self.pace is not None:
             mean, var = self.pace.theta()

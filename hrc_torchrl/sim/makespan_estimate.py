@@ -121,9 +121,12 @@ class MakespanPotential:
         return torch.where(state["terminated"], torch.zeros_like(left),
                            left + to_start * self.fresh_iteration)
 
-    def candidate_left(self, agent: torch.Tensor) -> torch.Tensor:
+    def candidate_left(self, agent: torch.Tensor, valid: torch.Tensor | None = None
+                       ) -> torch.Tensor:
         """Estimated minutes left ``[N, T]`` (float64) if ``agent [N]`` (idle, being decided for)
-        starts task ``j`` now, for every ``j`` (meaningful where the assignment is valid).
+        starts task ``j`` now, for every ``j`` (meaningful where the assignment is valid;
+        ``valid [N, T]``, if given, says where that is, and other entries may then be anything:
+        :class:`PerEnvMakespanPotential` computes only the valid ones).
 
         The deciding agent's free time becomes ``now + d_j`` (its own duration of ``j``: the
         cobot's time or the operator's expectation); ``j`` leaves the remaining work (exclusive
@@ -275,7 +278,14 @@ class PerEnvMakespanPotential(MakespanPotential):
         free = torch.where(agent == COBOT, fo, fc)
         return self._left_from(free, free)
 
-    def candidate_left(self, agent: torch.Tensor) -> torch.Tensor:
+    def candidate_left(self, agent: torch.Tensor, valid: torch.Tensor | None = None
+                       ) -> torch.Tensor:
+        """As :meth:`MakespanPotential.candidate_left`, per env's operator estimate (hedged where
+        set). ``valid [N, T]`` (bool, optional): compute only those entries, the others are
+        ``inf`` (the same values where valid: about a third of the work where a third of the
+        tasks is valid, the typical case)."""
+        if valid is not None:
+            return self._candidate_left_at(agent, valid)
         env, state = self.env, self.env.state
         N = env.num_envs
         t = state["clock"].double().view(N, 1)
@@ -296,3 +306,30 @@ class PerEnvMakespanPotential(MakespanPotential):
         end = self._split(commit_c, commit_o, rc, self.mu_common.unsqueeze(1), *hedge)
         to_start = (env.iterations - 1 - state["iter_index"]).double().view(N, 1)
         return end - t + to_start * self.fresh_n.view(N, 1)
+
+    def _candidate_left_at(self, agent: torch.Tensor, valid: torch.Tensor) -> torch.Tensor:
+        """:meth:`candidate_left` on the ``M`` valid entries only (``[M]`` rows instead of
+        ``[N, T]``, the same formulas), scattered into ``[N, T]`` filled with ``inf``."""
+        env, state = self.env, self.env.state
+        N = env.num_envs
+        row, j = valid.nonzero(as_tuple=True)  # [M] env and task of each valid entry
+        t = state["clock"].double()[row]
+        fc, fo = self.free_times()
+        rem = (~state["done"] & ~state["in_progress"]).double()  # [N, T]
+        lc = (rem @ self.excl_c)[row]
+        lo = (rem * self.excl_o_n).sum(-1)[row]
+        is_cobot = (agent == COBOT)[row]
+        commit_c = torch.where(is_cobot, t + self.cob[j] - self.excl_c[j] + lc, fc[row] + lc)
+        commit_o = torch.where(is_cobot, fo[row] + lo,
+                               t + self.mu_n[row, j] - self.excl_o_n[row, j] + lo)
+        rc = rem[row][:, self.common_idx] * self._not_self[j]  # [M, k] left after j
+        hedge = ()
+        if self.hedged:
+            vo = (rem * self.excl_var_n).sum(-1)[row]
+            commit_v = torch.where(is_cobot, vo, vo + self.var_n[row, j] - self.excl_var_n[row, j])
+            hedge = (commit_v, self.var_common[row], t, self.shared[row])
+        end = self._split(commit_c, commit_o, rc, self.mu_common[row], *hedge)
+        to_start = (env.iterations - 1 - state["iter_index"]).double()[row]
+        out = torch.full((N, env.T), torch.inf, dtype=torch.float64, device=valid.device)
+        out[row, j] = end - t + to_start * self.fresh_n[row]
+        return out
