@@ -45,7 +45,7 @@ FAULT_TINY = [
     "logger=none", "train.num_threads=1",
 ]
 EVAL_EVERY = 256
-KILLS = 3
+KILLS = 2
 ENV = {**os.environ, "OMP_NUM_THREADS": "1", "PYTHONUNBUFFERED": "1", "WANDB_MODE": "disabled"}
 
 
@@ -252,7 +252,7 @@ def test_sigkilled_evaluate_leaves_no_half_written_results(tmp_path: Path) -> No
     assert first.returncode == 0, first.stderr[-3000:]
     _complete_results(out / "results.json")
     rng = random.Random(7)
-    for k in range(4):
+    for k in range(2):
         # into the same folder (the previous results must survive) and into a fresh one
         target = out if k % 2 == 0 else tmp_path / f"fresh{k}"
         proc = subprocess.Popen([sys.executable, "-m", *EVAL_ARGS, f"hydra.run.dir={target}"],

@@ -493,8 +493,8 @@ def _run_cli(module: str, tmp: Path, *overrides: str) -> subprocess.CompletedPro
         capture_output=True, text=True, timeout=120, cwd=tmp.parent, env=env)
 
 
-CLI_CASES = [("optim.lr=-1", "optim.lr"),
-             ("scenario.operator_model.sigma=-1", "operator_model.sigma"),
+# (optim.lr=-1 through the CLI: tests/test_train.py::test_cli_refuses_typos_...)
+CLI_CASES = [("scenario.operator_model.sigma=-1", "operator_model.sigma"),
              ("scenario=stress scenario.stress.eta=2", "scenario.stress.eta")]
 
 

@@ -88,15 +88,21 @@ def test_residual_needs_the_planning_observation():
         make_qvalue_actor(env.obs_dim, env.action_spec_unbatched, {"prior": "heuristic"})
 
 
-@pytest.mark.parametrize("impl", ["fused", "torchrl"])
-def test_residual_loss_gradients_reach_the_mlp_only(impl):
-    """Both loss implementations train the residual MLP (the prior has no parameters) and agree."""
+def _perturbed_residual(scale: float):
+    """A residual actor on a planning env, its weights moved off zero by ``scale`` (seeded)."""
     env = _planning_env("high_variance", "makespan")
     torch.manual_seed(1)
     actor = make_qvalue_actor(env.obs_dim, env.action_spec_unbatched, RESIDUAL, env=env)
     with torch.no_grad():
         for p in actor.parameters():
-            p.add_(0.1 * torch.randn_like(p))
+            p.add_(scale * torch.randn_like(p))
+    return env, actor
+
+
+@pytest.mark.parametrize("impl", ["fused", "torchrl"])
+def test_residual_loss_gradients_reach_the_mlp_only(impl):
+    """Both loss implementations train the residual MLP (the prior has no parameters) and agree."""
+    env, actor = _perturbed_residual(0.1)
     names = [n for n, _ in actor.named_parameters()]
     assert names and all(".mlp." in n for n in names)
     cfg = {"gamma": 1.0, "double_dqn": True, "tau": 0.05, "loss_function": "l2"}
@@ -129,12 +135,7 @@ def test_residual_loss_gradients_reach_the_mlp_only(impl):
 def test_rule_bootstrap_targets_the_rules_next_action():
     """loss.bootstrap=rule: the TD target is r + Q_target(s', the prior's masked argmax), the
     rule's choice, not the online argmax; and it is refused where there is no rule."""
-    env = _planning_env("high_variance", "makespan")
-    torch.manual_seed(1)
-    actor = make_qvalue_actor(env.obs_dim, env.action_spec_unbatched, RESIDUAL, env=env)
-    with torch.no_grad():
-        for p in actor.parameters():
-            p.add_(0.3 * torch.randn_like(p))
+    env, actor = _perturbed_residual(0.3)
     cfg = {"gamma": 1.0, "double_dqn": True, "tau": 0.05, "loss_function": "l2", "impl": "fused"}
     rule_loss, _ = make_loss(actor, {**cfg, "bootstrap": "rule"})
     greedy_loss, _ = make_loss(actor, cfg)

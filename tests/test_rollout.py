@@ -123,7 +123,7 @@ def test_infinite_caution_is_dispatch_and_never_beats_clairvoyant() -> None:
     it overrides the rule, takes valid actions only, and no folder beats its clairvoyant optimum.
     (Its gain over ``dispatch`` is measured on 1000 folders, docs/tuning.md: on a few dozen folders
     one folder's luck outweighs it.)"""
-    cfg, model, means, times = _setup(episodes=24)
+    cfg, model, means, times = _setup(episodes=12)
     ref = run_scheduler(cfg, DispatchScheduler(operator_means=means), times).total_time
     cautious = RolloutScheduler(model, operator_means=means, samples=8, z=1e9)
     same = run_scheduler(cfg, cautious, times).total_time

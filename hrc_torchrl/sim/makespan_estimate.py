@@ -312,7 +312,8 @@ class PerEnvMakespanPotential(MakespanPotential):
         ``[N, T]``, the same formulas), scattered into ``[N, T]`` filled with ``inf``."""
         env, state = self.env, self.env.state
         N = env.num_envs
-        row, j = valid.nonzero(as_tuple=True)  # [M] env and task of each valid entry
+        # [M] env and task of each valid entry (on CUDA a host sync, as the env's action check)
+        row, j = valid.nonzero(as_tuple=True)
         t = state["clock"].double()[row]
         fc, fo = self.free_times()
         rem = (~state["done"] & ~state["in_progress"]).double()  # [N, T]
