@@ -15,7 +15,7 @@ from hrc_torchrl.problem.assembly import Assembly
 from hrc_torchrl.problem.operator_models import GaussianTimeModel
 from hrc_torchrl.problem.problem import Problem
 from hrc_torchrl.sim import HRCSchedulingEnv, RewardConfig
-from hrc_torchrl.sim.makespan_estimate import MakespanPotential
+from hrc_torchrl.sim.makespan_estimate import MakespanPotential, PerEnvMakespanPotential
 
 
 def brute_force_left(cob, mu, excl_c, excl_o, common, free_c, free_o, now):
@@ -177,20 +177,25 @@ def test_hedged_estimate_without_variance_is_the_certainty_equivalent_one():
 
 
 @pytest.mark.parametrize("obs_mode", ["adaptive", "hedged"])
-def test_candidate_left_on_the_valid_entries_is_the_dense_one(obs_mode):
-    """``candidate_left(agent, valid)`` computes only the valid entries: bit for bit the dense
-    values there, ``inf`` elsewhere, at every decision of random shifts (both agents, the
-    boundaries, estimates that moved)."""
+def test_candidate_left_on_the_valid_entries_is_the_full_one(obs_mode):
+    """``candidate_left(agent, valid)`` computes only the valid entries: bit for bit the values
+    of every entry computed at once, ``inf`` elsewhere, at every decision of random shifts (both
+    agents, the boundaries, estimates that moved); and, certainty-equivalent with every env on
+    the population's means, it is :class:`MakespanPotential`'s dense formula."""
     env = make_env("shift", num_envs=24, seed=4, obs_mode=obs_mode)
+    means = env.estimate.mu.tolist()
+    shared, per_env = MakespanPotential(env, means), PerEnvMakespanPotential(env, means)
     td = env.reset()
     g = torch.Generator().manual_seed(3)
     checked = 0
     while not bool(td["done"].all()):
         valid = td["action_mask"][:, 1:] & ~td["done"]
-        dense = env.estimate.candidate_left(env.agent)
+        full = env.estimate.candidate_left(env.agent)
         sparse = env.estimate.candidate_left(env.agent, valid)
-        assert torch.equal(sparse[valid], dense[valid])
+        assert torch.equal(sparse[valid], full[valid]) and bool(torch.isfinite(full).all())
         assert bool(torch.isinf(sparse[~valid]).all())
+        torch.testing.assert_close(per_env.candidate_left(env.agent, valid)[valid],
+                                   shared.candidate_left(env.agent)[valid], rtol=0, atol=1e-9)
         checked += int(valid.sum())
         a = torch.multinomial(td["action_mask"].float(), 1, generator=g).squeeze(-1)
         td = env.step(td.set("action", a))["next"]

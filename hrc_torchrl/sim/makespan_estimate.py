@@ -281,37 +281,13 @@ class PerEnvMakespanPotential(MakespanPotential):
     def candidate_left(self, agent: torch.Tensor, valid: torch.Tensor | None = None
                        ) -> torch.Tensor:
         """As :meth:`MakespanPotential.candidate_left`, per env's operator estimate (hedged where
-        set). ``valid [N, T]`` (bool, optional): compute only those entries, the others are
-        ``inf`` (the same values where valid: about a third of the work where a third of the
-        tasks is valid, the typical case)."""
-        if valid is not None:
-            return self._candidate_left_at(agent, valid)
+        set), computed on the ``M`` entries of ``valid [N, T]`` only (bool; default every entry)
+        as ``[M]`` rows, the others ``inf``: about a third of the work where a third of the tasks
+        is valid, the typical case."""
         env, state = self.env, self.env.state
         N = env.num_envs
-        t = state["clock"].double().view(N, 1)
-        fc, fo = self.free_times()
-        rem = (~state["done"] & ~state["in_progress"]).double()  # [N, T]
-        lc = (rem @ self.excl_c).view(N, 1)
-        lo = (rem * self.excl_o_n).sum(-1).view(N, 1)
-        is_cobot = (agent == COBOT).view(N, 1)
-        commit_c = torch.where(is_cobot, t + self.cob - self.excl_c + lc, fc.view(N, 1) + lc)
-        commit_o = torch.where(is_cobot, fo.view(N, 1) + lo, t + self.mu_n - self.excl_o_n + lo)
-        rc = rem[:, self.common_idx].unsqueeze(1) * self._not_self  # [N, T, k]
-        hedge = ()
-        if self.hedged:  # the operator's committed variance after assigning j, [N, T]
-            vo = (rem * self.excl_var_n).sum(-1).view(N, 1)
-            commit_v = torch.where(is_cobot, vo.expand(N, env.T), vo + self.var_n - self.excl_var_n)
-            hedge = (commit_v, self.var_common.unsqueeze(1), t.expand(N, env.T),
-                     self.shared.view(N, 1).expand(N, env.T))
-        end = self._split(commit_c, commit_o, rc, self.mu_common.unsqueeze(1), *hedge)
-        to_start = (env.iterations - 1 - state["iter_index"]).double().view(N, 1)
-        return end - t + to_start * self.fresh_n.view(N, 1)
-
-    def _candidate_left_at(self, agent: torch.Tensor, valid: torch.Tensor) -> torch.Tensor:
-        """:meth:`candidate_left` on the ``M`` valid entries only (``[M]`` rows instead of
-        ``[N, T]``, the same formulas), scattered into ``[N, T]`` filled with ``inf``."""
-        env, state = self.env, self.env.state
-        N = env.num_envs
+        if valid is None:
+            valid = torch.ones(N, env.T, dtype=torch.bool, device=state["clock"].device)
         # [M] env and task of each valid entry (on CUDA a host sync, as the env's action check)
         row, j = valid.nonzero(as_tuple=True)
         t = state["clock"].double()[row]
