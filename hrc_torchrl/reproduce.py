@@ -478,6 +478,9 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--work", type=Path, default=Path("outputs/reproduce"))
     p.add_argument("--out", type=Path, default=Path("docs"))
     p.add_argument("--jobs", type=int, default=1, help="parallel training jobs (joblib)")
+    p.add_argument("--ablations", nargs="+", choices=list(ABLATIONS), default=list(ABLATIONS),
+                   metavar="NAME", help=f"which ablations to run (default: all of "
+                   f"{', '.join(ABLATIONS)})")
     p.add_argument("--no-ablations", action="store_true")
     p.add_argument("--no-tuned", action="store_true", help="skip the +experiment=tuned runs")
     p.add_argument("--train-override", action="append", default=[],
@@ -495,7 +498,8 @@ def main(argv: list[str] | None = None) -> int:
     wall: dict[str, float] = {}
     t0 = time.perf_counter()
     scen = [s for s in ABLATION_SCENARIOS if s in args.scenarios]
-    ablation_dirs = {name: scen for name in ABLATIONS} if scen and not args.no_ablations else {}
+    ablation_dirs = {name: scen for name in ABLATIONS if name in args.ablations} \
+        if scen and not args.no_ablations else {}
     tuned_scens = scen if not args.no_tuned else []
     summary_path = work / "reproduce_summary.json"
     if args.skip_train:

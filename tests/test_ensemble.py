@@ -159,6 +159,19 @@ def _cli(run_dir: Path, *overrides: str):
                           capture_output=True, text=True, cwd=REPO, timeout=180, env=env)
 
 
+def _cli_batch(*runs: tuple[Path, list[str]]):
+    """``_cli(run_dir, *overrides)`` for each of ``runs``, in one interpreter
+    (tests/cli_batch.py)."""
+    import os
+
+    from cli_batch import run_cli_batch
+
+    env = {**os.environ, "OMP_NUM_THREADS": "1", "HYDRA_FULL_ERROR": "0"}
+    return run_cli_batch("hrc_torchrl.evaluate",
+                         [["logger=none", "episodes=4", *o, f"hydra.run.dir={d}"]
+                          for d, o in runs], cwd=REPO, env=env)
+
+
 def _refused(proc, run_dir: Path) -> str:
     assert proc.returncode == 2, proc.stderr[-2000:]
     lines = proc.stderr.strip().splitlines()
@@ -173,23 +186,26 @@ def test_checkpoint_of_another_assembly_or_obs_mode_is_refused_at_start_up(runs,
     from hrc_torchrl.problem.assembly import load_assembly
 
     folder, other = load_assembly("folder").identity, load_assembly(str(six)).identity
-    # the run's checkpoints predate the assembly entries: the assembly comes from its config
-    line = _refused(_cli(tmp_path / "a", f"checkpoint={runs['s0']}", f"assembly={six}"),
-                    tmp_path / "a")
-    assert f"trained on assembly 'folder' (hash {folder['hash']}, 20 tasks)" in line
-    assert f"uses 'six' (hash {other['hash']}, 6 tasks); pass assembly=folder" in line
-    # the checkpoint's own entries win over its config
+    # a checkpoint whose own entries name another assembly than its config's
     ckpt = read_checkpoint(runs["s0"], prefer=("best.pt",))
     ckpt["assembly"] = load_assembly(str(six)).to_dict()
     ckpt["assembly_identity"], ckpt["scenario"] = other, "high_variance"
     tagged = tmp_path / "tagged" / "best.pt"
     atomic_torch_save(ckpt, tagged)
-    line = _refused(_cli(tmp_path / "b", f"checkpoint={tagged}"), tmp_path / "b")
+    dirs = [tmp_path / k for k in "abc"]
+    a, b, c = _cli_batch((dirs[0], [f"checkpoint={runs['s0']}", f"assembly={six}"]),
+                         (dirs[1], [f"checkpoint={tagged}"]),
+                         (dirs[2], [f"checkpoint={runs['s0']}", "env.obs_mode=extended"]))
+    # the run's checkpoints predate the assembly entries: the assembly comes from its config
+    line = _refused(a, dirs[0])
+    assert f"trained on assembly 'folder' (hash {folder['hash']}, 20 tasks)" in line
+    assert f"uses 'six' (hash {other['hash']}, 6 tasks); pass assembly=folder" in line
+    # the checkpoint's own entries win over its config
+    line = _refused(b, dirs[1])
     assert f"trained on assembly 'six' (hash {other['hash']}, 6 tasks)" in line
     assert f"this evaluation uses 'folder' (hash {folder['hash']}" in line
     # env.obs_mode must be the checkpoint's (rl runs with it)
-    line = _refused(_cli(tmp_path / "c", f"checkpoint={runs['s0']}", "env.obs_mode=extended"),
-                    tmp_path / "c")
+    line = _refused(c, dirs[2])
     assert "env.obs_mode=extended but checkpoint" in line and "obs_mode=paper" in line
 
 
@@ -253,12 +269,13 @@ def test_extended_checkpoint_runs_rl_in_its_obs_mode(tmp_path) -> None:
 def test_waiting_checkpoint_is_evaluated_with_waiting_only(runs, tmp_path) -> None:
     """A policy trained with the wait action is refused where waiting is off (it would run with
     its wait masked), and a paper-MDP policy where waiting is on; one line, nothing written."""
-    line = _refused(_cli(tmp_path / "a", f"checkpoint={runs['s0']}", "env.waiting=true"),
-                    tmp_path / "a")
-    assert "was trained with env.waiting=false" in line and "pass env.waiting=false" in line
     run = tmp_path / "train_wait"
     train(tiny_cfg("env.waiting=true", "train.episodes=32"), run)
-    line = _refused(_cli(tmp_path / "b", f"checkpoint={run}"), tmp_path / "b")
+    a, b = _cli_batch((tmp_path / "a", [f"checkpoint={runs['s0']}", "env.waiting=true"]),
+                      (tmp_path / "b", [f"checkpoint={run}"]))
+    line = _refused(a, tmp_path / "a")
+    assert "was trained with env.waiting=false" in line and "pass env.waiting=false" in line
+    line = _refused(b, tmp_path / "b")
     assert "was trained with env.waiting=true" in line and "pass env.waiting=true" in line
     cfg = compose_config(["episodes=6", "logger=none", "output.figures=false",
                           "schedulers=[static,rl]", "bootstrap.resamples=50", "env.waiting=true",

@@ -293,14 +293,6 @@ def test_evaluate_stress_with_policy(tmp_path: Path) -> None:
     assert "iter_time_15" in header and "iter_stress_15" in header
 
 
-def test_checkpoint_cli_missing_file(tmp_path: Path) -> None:
-    proc = subprocess.run(
-        [sys.executable, "-m", "hrc_torchrl.evaluate", f"checkpoint={tmp_path}/missing.pt",
-         f"hydra.run.dir={tmp_path}/run"], capture_output=True, text=True, cwd=REPO, timeout=120)
-    assert proc.returncode == 2
-    assert "error: checkpoint: file or run directory not found" in proc.stderr
-
-
 def test_dispatch_greedy_is_the_greedy_rule_beside_replanning(tmp_path: Path) -> None:
     """``dispatch_greedy`` is DispatchScheduler(rule="greedy") on the scenario's expected times,
     in the same table as ``dispatch``."""
@@ -345,22 +337,33 @@ def test_results_and_table_name_the_assembly_actually_used(tmp_path: Path) -> No
     assert f"high_variance on assembly six (6 tasks, hash {ident['hash']})" in header
 
 
-def _cli(tmp_path: Path, *overrides: str) -> subprocess.CompletedProcess:
-    env = {**os.environ, "OMP_NUM_THREADS": "1", "HYDRA_FULL_ERROR": "0"}
-    return subprocess.run([sys.executable, "-m", "hrc_torchrl.evaluate", "logger=none",
-                           *overrides, f"hydra.run.dir={tmp_path}"],
-                          capture_output=True, text=True, cwd=REPO, timeout=120, env=env)
-
-
-@pytest.mark.parametrize("override, match", [
+REFUSED = [
     ("+scheduler.dispatch.rulez=greedy", "unknown key 'scheduler.dispatch.rulez'"),
     ("+episode=3", "unknown key 'episode'"),
     ("episodes=0", "episodes: expected an integer"),
     ("scheduler.dispatch.rule=fifo", "scheduler.dispatch.rule"),
-])
-def test_refused_cli_runs_leave_nothing_behind(tmp_path: Path, override: str, match: str) -> None:
-    run = tmp_path / "run"
-    proc = _cli(run, override)
+    ("checkpoint=missing.pt", "checkpoint: file or run directory not found"),
+]
+
+
+@pytest.fixture(scope="module")
+def refused_runs(tmp_path_factory) -> dict[str, tuple[subprocess.CompletedProcess, Path]]:
+    """``python -m hrc_torchrl.evaluate logger=none <override>`` for each of ``REFUSED``, in one
+    interpreter (tests/cli_batch.py); each run in its own (absent) run directory."""
+    from cli_batch import run_cli_batch
+
+    root = tmp_path_factory.mktemp("refused")
+    dirs = [root / f"run{k}" for k in range(len(REFUSED))]
+    env = {**os.environ, "OMP_NUM_THREADS": "1", "HYDRA_FULL_ERROR": "0"}
+    procs = run_cli_batch("hrc_torchrl.evaluate",
+                          [["logger=none", o, f"hydra.run.dir={d}"]
+                           for (o, _), d in zip(REFUSED, dirs, strict=True)], cwd=root, env=env)
+    return {o: (p, d) for (o, _), p, d in zip(REFUSED, procs, dirs, strict=True)}
+
+
+@pytest.mark.parametrize("override, match", REFUSED)
+def test_refused_cli_runs_leave_nothing_behind(refused_runs, override: str, match: str) -> None:
+    proc, run = refused_runs[override]
     assert proc.returncode == 2, proc.stderr[-2000:]
     err = proc.stderr.strip().splitlines()
     assert len(err) == 1 and err[0].startswith("error: ") and match in err[0], proc.stderr

@@ -35,20 +35,25 @@ def _cli(module: str, *args: str, timeout: int = 240) -> subprocess.CompletedPro
 
 @pytest.fixture(scope="module")
 def run_dir(tmp_path_factory) -> Path:
+    from hrc_torchrl.train import train
+
     run = tmp_path_factory.mktemp("export") / "run"
-    proc = _cli("hrc_torchrl.train", *TINY_TRAIN, f"hydra.run.dir={run}")
-    assert proc.returncode == 0, proc.stderr[-3000:]
+    train(compose_config(TINY_TRAIN), run)  # the CLI's training, without its interpreter start
     assert (run / "checkpoints" / "best.pt").is_file()
     return run
 
 
 @pytest.fixture(scope="module")
 def exported(run_dir) -> dict[str, tuple[Path, str]]:
-    """Both formats written by the command line: format -> (model file, stdout)."""
+    """Both formats written by the command line (in one interpreter, tests/cli_batch.py):
+    format -> (model file, stdout)."""
+    from cli_batch import run_cli_batch
+
+    procs = run_cli_batch("hrc_torchrl.export",
+                          [[f"checkpoint={run_dir}", f"format={fmt}", "latency_calls=1000"]
+                           for fmt in ex.FORMATS], cwd=REPO, env=ENV, timeout=240)
     out = {}
-    for fmt in ex.FORMATS:
-        proc = _cli("hrc_torchrl.export", f"checkpoint={run_dir}", f"format={fmt}",
-                    "latency_calls=1000")
+    for fmt, proc in zip(ex.FORMATS, procs, strict=True):
         assert proc.returncode == 0, proc.stderr[-3000:]
         out[fmt] = (run_dir / "export" / f"policy{ex.FORMATS[fmt]}", proc.stdout)
     return out

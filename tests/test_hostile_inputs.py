@@ -500,11 +500,32 @@ CLI_CASES = [("scenario.operator_model.sigma=-1", "operator_model.sigma"),
 
 @pytest.fixture(scope="module")
 def cli_results(tmp_path_factory) -> list[tuple[str, str, subprocess.CompletedProcess, Path]]:
-    out = []
-    for overrides, key in CLI_CASES:
-        run = tmp_path_factory.mktemp("cli") / "run"
-        out.append((overrides, key, _run_cli("hrc_torchrl.train", run, *overrides.split()), run))
-    return out
+    """Each of ``CLI_CASES`` through ``python -m hrc_torchrl.train`` in one interpreter
+    (tests/cli_batch.py), and the first of them again in a process of its own."""
+    from cli_batch import run_cli_batch
+
+    root = tmp_path_factory.mktemp("cli")
+    runs = [root / f"run{k}" for k in range(len(CLI_CASES))]
+    env = {**os.environ, "OMP_NUM_THREADS": "1", "WANDB_MODE": "disabled",
+           "HYDRA_FULL_ERROR": "0"}
+    procs = run_cli_batch("hrc_torchrl.train",
+                          [[*o.split(), f"hydra.run.dir={r}", "logger=none"]
+                           for (o, _), r in zip(CLI_CASES, runs, strict=True)],
+                          cwd=root, env=env, timeout=240)
+    out = [(o, key, p, r) for (o, key), p, r in zip(CLI_CASES, procs, runs, strict=True)]
+    own = root / "own" / "run"
+    own.parent.mkdir()
+    first, key = CLI_CASES[0]
+    return [*out, (first, key, _run_cli("hrc_torchrl.train", own, *first.split()), own)]
+
+
+def test_cli_batch_gives_what_a_real_process_gives(cli_results) -> None:
+    """tests/cli_batch.py's run of a command line is the real process's: exit status, stdout,
+    stderr."""
+    batched, real = cli_results[0], cli_results[-1]
+    assert batched[0] == real[0]
+    assert (batched[2].returncode, batched[2].stdout, batched[2].stderr) == \
+        (real[2].returncode, real[2].stdout, real[2].stderr)
 
 
 def test_cli_bad_override_exits_nonzero_naming_the_key_and_writes_nothing(cli_results) -> None:

@@ -37,11 +37,12 @@ CHROMIUM = shutil.which("chromium") or ("/usr/bin/chromium" if Path("/usr/bin/ch
 
 @pytest.fixture(scope="module")
 def run_dir(tmp_path_factory) -> Path:
+    from hrc_torchrl.config import compose_config
+    from hrc_torchrl.train import train
+
     run = tmp_path_factory.mktemp("live") / "run"
-    proc = subprocess.run([sys.executable, "-m", "hrc_torchrl.train", *TINY_TRAIN,
-                           f"hydra.run.dir={run}"], capture_output=True, text=True, cwd=REPO,
-                          env=ENV, timeout=300)
-    assert proc.returncode == 0, proc.stderr[-3000:]
+    train(compose_config(TINY_TRAIN), run)  # the CLI's training, without its interpreter start
+    assert (run / "checkpoints" / "best.pt").is_file()
     return run
 
 

@@ -6,7 +6,6 @@ import json
 import math
 import os
 import subprocess
-import sys
 from pathlib import Path
 
 import numpy as np
@@ -128,42 +127,75 @@ def test_shipped_example_replays_with_imputation(folder_assembly) -> None:
     assert r10.num_episodes == 12 and r10.left_out == 0
 
 
-def _evaluate(tmp_path: Path, *args: str):
-    cmd = [sys.executable, "-m", "hrc_torchrl.evaluate", "logger=none", "output.figures=false",
-           f"hydra.run.dir={tmp_path / 'run'}", *args]
-    return subprocess.run(cmd, cwd=ROOT, capture_output=True, text=True, timeout=600,
-                          env={**os.environ, "PYTHONPATH": str(ROOT)})
+IMPUTATIONS = ("mean", "draw")
 
 
-@pytest.mark.parametrize("imputation", ["mean", "draw"])
-def test_cli_replay_runs_every_scheduler_on_the_recorded_folders(tmp_path: Path,
+@pytest.fixture(scope="module")
+def replays(tmp_path_factory) -> dict[str, tuple[subprocess.CompletedProcess, Path]]:
+    """``python -m hrc_torchrl.evaluate ... replay=<example>`` with each imputation, in one
+    interpreter (tests/cli_batch.py): imputation -> (result, run dir)."""
+    from cli_batch import run_cli_batch
+
+    root = tmp_path_factory.mktemp("replay")
+    runs = [root / m / "run" for m in IMPUTATIONS]
+    procs = run_cli_batch(
+        "hrc_torchrl.evaluate",
+        [["logger=none", "output.figures=false", f"hydra.run.dir={run}", "scenario=population",
+          f"replay={EXAMPLE}", "schedulers=[static,dispatch,dispatch_adaptive,clairvoyant]",
+          "paired_with=[dispatch,dispatch_adaptive]", f"replay_imputation={m}"]
+         for m, run in zip(IMPUTATIONS, runs, strict=True)],
+        cwd=ROOT, env={**os.environ, "PYTHONPATH": str(ROOT)})
+    return {m: (p, run) for m, p, run in zip(IMPUTATIONS, procs, runs, strict=True)}
+
+
+@pytest.mark.parametrize("imputation", IMPUTATIONS)
+def test_cli_replay_runs_every_scheduler_on_the_recorded_folders(replays,
                                                                  imputation: str) -> None:
-    p = _evaluate(tmp_path, "scenario=population", f"replay={EXAMPLE}",
-                  "schedulers=[static,dispatch,dispatch_adaptive,clairvoyant]",
-                  "paired_with=[dispatch,dispatch_adaptive]", f"replay_imputation={imputation}")
+    p, run = replays[imputation]
     assert p.returncode == 0, p.stderr
-    res = json.loads((tmp_path / "run" / "results.json").read_text())
+    res = json.loads((run / "results.json").read_text())
     rep = res["meta"]["replay"]
     assert rep["episodes"] == 120 and rep["imputed"] == 173 and rep["entries"] == 120 * 13
     assert rep["imputation_mode"] == imputation
     assert res["stats"]["dispatch"]["total_time"]["n"] == 120
     assert "vs_dispatch_adaptive" in res["stats"]["dispatch"]
     assert f"173 of 1560 operator entries imputed ({imputation}: own 173," in p.stdout
-    episodes = (tmp_path / "run" / "episodes.csv").read_text().splitlines()
+    episodes = (run / "episodes.csv").read_text().splitlines()
     assert len(episodes) == 1 + 4 * 120
 
 
-@pytest.mark.parametrize("content, needle", [
+BAD_FILES = [
     ("operator,folder,task,duration_min\na,0,99,1.0\n", "unknown task id 99"),
     ("operator,folder,task,duration_min\na,0,1,-1.0\n", "column duration_min"),
     (None, "file not found"),
-])
-def test_cli_bad_replay_file_exit_2_nothing_written(tmp_path: Path, content, needle) -> None:
-    path = tmp_path / "bad.csv"
-    if content is not None:
-        path.write_text(content)
-    p = _evaluate(tmp_path, "scenario=population", f"replay={path}")
-    assert p.returncode == 2
+]
+
+
+@pytest.fixture(scope="module")
+def bad_replays(tmp_path_factory) -> list[tuple[subprocess.CompletedProcess, Path]]:
+    """``python -m hrc_torchrl.evaluate ... replay=<file>`` for each of ``BAD_FILES`` (``None``:
+    a file that does not exist), in one interpreter (tests/cli_batch.py); (result, run dir)."""
+    from cli_batch import run_cli_batch
+
+    root = tmp_path_factory.mktemp("bad_replay")
+    argvs, runs = [], []
+    for k, (content, _) in enumerate(BAD_FILES):
+        path = root / f"bad{k}.csv"
+        if content is not None:
+            path.write_text(content)
+        runs.append(root / f"run{k}")
+        argvs.append(["logger=none", "output.figures=false", f"hydra.run.dir={runs[-1]}",
+                      "scenario=population", f"replay={path}"])
+    procs = run_cli_batch("hrc_torchrl.evaluate", argvs, cwd=ROOT,
+                          env={**os.environ, "PYTHONPATH": str(ROOT)})
+    return list(zip(procs, runs, strict=True))
+
+
+@pytest.mark.parametrize("case", range(len(BAD_FILES)), ids=[n for _, n in BAD_FILES])
+def test_cli_bad_replay_file_exit_2_nothing_written(bad_replays, case: int) -> None:
+    p, run = bad_replays[case]
+    needle = BAD_FILES[case][1]
+    assert p.returncode == 2, p.stderr[-2000:]
     lines = [ln for ln in p.stderr.splitlines() if ln.strip()]
     assert len(lines) == 1 and lines[0].startswith("error: replay:") and needle in lines[0]
-    assert not (tmp_path / "run").exists()
+    assert not run.exists()

@@ -397,17 +397,22 @@ def _evaluations(work: Path, names: list[str]) -> dict[str, list[dict]]:
 
 def test_reproduce_tiny(tmp_path):
     args = ["--seeds", "0", "--scenarios", "high_variance", "stress", "--eval-episodes", "12",
-            "--work", str(tmp_path / "work"), "--out", str(tmp_path / "docs")]
+            "--ablations", "reward_shaping", "--work", str(tmp_path / "work"),
+            "--out", str(tmp_path / "docs")]
     for o in TINY:
         args += ["--train-override", o]
     assert reproduce.main(args) == 0
     report = (tmp_path / "docs" / "results.md").read_text()
     assert "python -m hrc_torchrl.reproduce" in report
     for needle in ("## high_variance", "## stress", "(2) high_variance", "(4) Stress",
-                   "## Ablations", "obs_extended", "reward_task_duration", "reward_shaping",
-                   "## Tuned RL", "### high_variance", "vs dispatch: paired RL − dispatch",
+                   "## Ablations", "| reward_shaping |", "## Tuned RL", "### high_variance",
+                   "vs dispatch: paired RL − dispatch",
                    "vs dispatch_greedy: paired RL − dispatch_greedy"):
         assert needle in report, needle
+    # only the ablation asked for (--ablations) was trained and reported
+    assert "obs_extended" not in report and "reward_task_duration" not in report
+    assert sorted(p.name for p in (tmp_path / "work").glob("ablation_*")) == [
+        "ablation_reward_shaping"]
     # every verdict shows what the evaluation's results.json says, yes or no
     verdicts = reproduce.paper_verdicts(_evaluations(tmp_path / "work",
                                                      ["high_variance", "stress"]))
@@ -453,3 +458,14 @@ def test_reproduce_tiny_two_seeds_reports_the_seed_ensemble(tmp_path):
     assert res["meta"]["checkpoint"] == members
     assert res["meta"]["schedulers"] == ["static", "static_saa", "dispatch", "dispatch_greedy",
                                          "rl"]
+
+
+@pytest.mark.parametrize(("argv", "fragment"), [
+    (["--ablations", "obs_paper"], "--ablations: invalid choice: 'obs_paper'"),
+    (["--scenarios", "nope"], "--scenarios: unknown ['nope']"),
+])
+def test_bad_selection_is_refused_before_anything_runs(tmp_path, capsys, argv, fragment):
+    with pytest.raises(SystemExit) as info:
+        reproduce.main([*argv, "--work", str(tmp_path / "work"), "--out", str(tmp_path / "d")])
+    assert info.value.code == 2 and fragment in capsys.readouterr().err
+    assert not (tmp_path / "work").exists() and not (tmp_path / "d").exists()

@@ -417,12 +417,10 @@ def test_policy_vs_rule_margins_depart_only_above_the_margin():
     assert by[float("inf")]["diff"] is None
 
 
-def test_policy_vs_rule_refuses_a_negative_margin(tmp_path):
-    import subprocess
-    import sys
-    from pathlib import Path
-
-    script = Path(__file__).resolve().parents[1] / "benchmarks" / "policy_vs_rule.py"
-    out = subprocess.run([sys.executable, str(script), str(tmp_path), "--margins", "0", "-0.5"],
-                         capture_output=True, text=True)
-    assert out.returncode != 0 and "--margins: expected minutes >= 0, got -0.5" in out.stderr
+def test_policy_vs_rule_refuses_a_negative_margin(tmp_path, monkeypatch):
+    bench = _policy_vs_rule_benchmark()
+    monkeypatch.setattr("sys.argv", ["policy_vs_rule.py", str(tmp_path), "--margins", "0",
+                                     "-0.5"])
+    with pytest.raises(SystemExit) as info:
+        bench.main()  # before any checkpoint is looked for
+    assert info.value.code == "error: --margins: expected minutes >= 0, got -0.5"

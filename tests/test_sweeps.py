@@ -1,6 +1,6 @@
 """Real Hydra multiruns of ``python -m hrc_torchrl.train -m`` with the project's launcher and
-sweeper configs (``conf/hydra/``): joblib, submitit's local executor, Optuna, and W&B offline with
-one run per job. Each job trains for a few hundred frames."""
+sweeper configs (``conf/hydra/``): joblib, submitit's local executor, and Optuna, whose trials
+run in one process, each with its own offline W&B run. Each job trains for a few hundred frames."""
 
 from __future__ import annotations
 
@@ -78,11 +78,24 @@ def test_submitit_local_launcher_runs_two_seeds(tmp_path: Path) -> None:
     assert len(results) == 2
 
 
-def test_optuna_sweeper_reports_best_value(tmp_path: Path) -> None:
+def check_wandb_run(job_dir: Path, seed: int) -> str:
+    """The job's one offline W&B run, named after its seed and holding its final metrics;
+    returns the run's id."""
+    runs = list((job_dir / "wandb").glob("offline-run-*"))
+    assert len(runs) == 1, runs
+    record = b"".join(p.read_bytes() for p in runs[0].glob("run-*.wandb"))
+    assert f"high_variance-ddqn-s{seed}-".encode() in record  # the run name carries the seed
+    assert b"eval_total_time_mean" in record
+    return runs[0].name.rsplit("-", 1)[-1]
+
+
+def test_optuna_sweeper_reports_best_value_with_one_wandb_run_per_trial(tmp_path: Path) -> None:
+    """Optuna's trials run one after the other in one process (the basic launcher): each gets
+    its own offline W&B run."""
     pytest.importorskip("hydra_plugins.hydra_optuna_sweeper",
                         reason="hydra-optuna-sweeper is not installed")
     proc = multirun(tmp_path, "hydra/sweeper=optuna_ddqn", "hydra.sweeper.n_trials=2",
-                    "logger=none")
+                    "logger=wandb")
     best = yaml.safe_load((tmp_path / "optimization_results.yaml").read_text())
     trials = sorted(tmp_path.glob("[0-9]*-high_variance-folder-s0"))
     assert len(trials) == 2
@@ -94,18 +107,4 @@ def test_optuna_sweeper_reports_best_value(tmp_path: Path) -> None:
     assert re.search(r"Best value: [0-9.]+", proc.stdout + proc.stderr)
     lrs = {OmegaConf.load(t / "config.yaml").optim.lr for t in trials}
     assert len(lrs) == 2 and all(1e-4 <= lr <= 3e-3 for lr in lrs)
-
-
-def test_wandb_offline_one_run_per_job(tmp_path: Path) -> None:
-    multirun(tmp_path, "logger=wandb", "seed=0,1")
-    ids = set()
-    for seed in (0, 1):
-        job = tmp_path / f"{seed}-high_variance-folder-s{seed}"
-        check_job(job, seed)
-        runs = list((job / "wandb").glob("offline-run-*"))
-        assert len(runs) == 1, runs
-        ids.add(runs[0].name.rsplit("-", 1)[-1])
-        record = b"".join(p.read_bytes() for p in runs[0].glob("run-*.wandb"))
-        assert f"high_variance-ddqn-s{seed}-".encode() in record  # the run name carries the seed
-        assert b"eval_total_time_mean" in record
-    assert len(ids) == 2
+    assert len({check_wandb_run(t, 0) for t in trials}) == 2

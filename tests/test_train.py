@@ -336,22 +336,21 @@ def test_cli_refuses_typos_leaves_nothing_behind_and_ends_with_a_summary(tmp_pat
     import subprocess
     import sys
 
+    from cli_batch import run_cli_batch
+
     env = {**os.environ, "WANDB_MODE": "disabled", "OMP_NUM_THREADS": "1"}
     tiny = [o for o in TINY if o != "train.progress_bar=false"]
-
-    def cli(*args):
-        return subprocess.run([sys.executable, "-m", "hrc_torchrl.train", *tiny, *args],
-                              cwd=tmp_path, env=env, capture_output=True, text=True, timeout=300)
-
-    # an appended typo: rc 2, one line naming it, no run directory
-    bad = cli("+optim.lrr=0.01")
-    assert bad.returncode == 2, bad.stderr[-2000:]
-    assert bad.stderr.strip().splitlines() == [bad.stderr.strip()] and "optim.lrr" in bad.stderr
-    assert not (tmp_path / "outputs").exists()
-    bad = cli("optim.lr=-1", "hydra.run.dir=refused")
-    assert bad.returncode == 2 and not (tmp_path / "refused").exists()
+    # two refusals and a run in one interpreter (tests/cli_batch.py), the resume in its own
+    typo, bad_lr, ok = run_cli_batch(
+        "hrc_torchrl.train", [[*tiny, "+optim.lrr=0.01"], [*tiny, "optim.lr=-1",
+                                                           "hydra.run.dir=refused"],
+                              [*tiny, "train.episodes=16"]], cwd=tmp_path, env=env)
+    # an appended typo: rc 2, one line naming it, no run directory (the run's is the only one)
+    assert typo.returncode == 2, typo.stderr[-2000:]
+    assert typo.stderr.strip().splitlines() == [typo.stderr.strip()]
+    assert "optim.lrr" in typo.stderr
+    assert bad_lr.returncode == 2 and not (tmp_path / "refused").exists()
     # a run: a human-readable ending, no ANSI escapes, no empty log file, the assembly in the name
-    ok = cli("train.episodes=16")
     assert ok.returncode == 0, ok.stderr[-2000:]
     (run,) = (tmp_path / "outputs/train/high_variance").iterdir()
     assert run.name.endswith("-folder-s0")
@@ -360,7 +359,9 @@ def test_cli_refuses_typos_leaves_nothing_behind_and_ends_with_a_summary(tmp_pat
     assert "\x1b[" not in ok.stdout + ok.stderr and "{" not in ok.stdout
     assert not list(run.glob("*.log"))
     # a resume continues in the original directory and leaves no new one
-    again = cli("train.episodes=32", f"resume={run}")
+    again = subprocess.run([sys.executable, "-m", "hrc_torchrl.train", *tiny, "train.episodes=32",
+                            f"resume={run}"], cwd=tmp_path, env=env, capture_output=True,
+                           text=True, timeout=300)
     assert again.returncode == 0, again.stderr[-2000:]
     assert list((tmp_path / "outputs/train/high_variance").iterdir()) == [run]
     assert f"run directory: {run}" in again.stdout

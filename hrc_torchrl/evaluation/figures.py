@@ -12,17 +12,27 @@ import io
 import os
 from collections.abc import Mapping, Sequence
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import numpy as np
-from matplotlib.backends.backend_agg import FigureCanvasAgg
-from matplotlib.figure import Figure
 
 from hrc_torchrl.files import write_bytes
+
+if TYPE_CHECKING:  # imported where a figure is drawn: matplotlib takes ~0.9 s to import
+    from matplotlib.figure import Figure
 
 _COLOURS = {"cobot": "#4C72B0", "operator": "#DD8452", "rest": "#8C8C8C"}
 
 
+def _figure(**kw) -> Figure:
+    from matplotlib.figure import Figure
+
+    return Figure(**kw)
+
+
 def save_figure(fig: Figure, path: str | os.PathLike, dpi: int = 150) -> Path:
+    from matplotlib.backends.backend_agg import FigureCanvasAgg
+
     FigureCanvasAgg(fig)
     buf = io.BytesIO()
     fig.savefig(buf, format="png", dpi=dpi, bbox_inches="tight")
@@ -34,7 +44,7 @@ def boxplot_total_time(values: Mapping[str, np.ndarray], path: str | os.PathLike
                        reference: float | None = None) -> Path:
     """One box per scheduler (whiskers at 1.5·IQR, fliers drawn, mean as a triangle)."""
     names = list(values)
-    fig = Figure(figsize=(max(5.0, 1.1 * len(names) + 2.0), 4.0))
+    fig = _figure(figsize=(max(5.0, 1.1 * len(names) + 2.0), 4.0))
     ax = fig.add_subplot()
     ax.boxplot([np.asarray(values[n], dtype=float) for n in names], tick_labels=names,
                whis=1.5, showmeans=True, flierprops={"markersize": 3, "alpha": 0.5})
@@ -53,7 +63,7 @@ def iteration_profile_plot(profiles: Mapping[str, Mapping[str, Sequence[float]]]
                            path: str | os.PathLike, *, ylabel: str, title: str = "",
                            threshold: float | None = None) -> Path:
     """Median (line) and interquartile band per iteration, one colour per scheduler."""
-    fig = Figure(figsize=(7.0, 4.0))
+    fig = _figure(figsize=(7.0, 4.0))
     ax = fig.add_subplot()
     for name, prof in profiles.items():
         med = np.asarray(prof["median"])
@@ -76,7 +86,7 @@ def gantt_chart(schedule: Sequence[Mapping], path: str | os.PathLike, *, title: 
     rows = [r for r in schedule if max_iterations is None or r["iteration"] < max_iterations]
     lanes = ["cobot", "operator"] + (["rest"] if any(r["agent"] == "rest" for r in rows) else [])
     end = max((r["end"] for r in rows), default=1.0)
-    fig = Figure(figsize=(min(24.0, max(8.0, 1.2 * end)), 0.8 * len(lanes) + 1.2))
+    fig = _figure(figsize=(min(24.0, max(8.0, 1.2 * end)), 0.8 * len(lanes) + 1.2))
     ax = fig.add_subplot()
     common = set(common_ids)
     for r in rows:

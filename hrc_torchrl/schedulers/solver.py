@@ -23,11 +23,14 @@ import itertools
 import math
 from collections.abc import Iterator, Sequence
 from dataclasses import dataclass
+from typing import TYPE_CHECKING
 
 import numpy as np
-from ortools.sat.python import cp_model
 
 from hrc_torchrl.problem.assembly import AGENT_NAMES, COBOT, OPERATOR, Assembly
+
+if TYPE_CHECKING:  # imported where a model is built: OR-Tools takes ~0.4 s to import
+    from ortools.sat.python import cp_model
 
 MAX_ENUM_COMMON = 20  # clairvoyant fast path: enumerate 2^k allocations up to this many common tasks
 MAX_BRUTE_TASKS = 7
@@ -227,6 +230,8 @@ def _build_model(assembly: Assembly, dur_int: list[list[int | None]]
     Returns ``(model, starts, presence)`` with ``presence[agent][i]`` a literal, True/False
     constant, for "agent does task i".
     """
+    from ortools.sat.python import cp_model
+
     n = assembly.num_tasks
     # Doing every task serially with its slower allowed agent is always feasible.
     horizon = sum(max(d[i] for d in dur_int if d[i] is not None) for i in range(n))
@@ -284,6 +289,8 @@ def solve_schedule(assembly: Assembly, operator_times: Sequence[float] | np.ndar
     dur_int = [[None if math.isnan(x) else round(x / resolution) for x in row]
                for row in dur.tolist()]
     model, starts, presence = _build_model(assembly, dur_int)
+
+    from ortools.sat.python import cp_model
 
     solver = cp_model.CpSolver()
     solver.parameters.max_time_in_seconds = float(time_limit_s)
