@@ -11,8 +11,9 @@ the captured stderr and gives 1, as the interpreter would). Each result is a
 
 What one interpreter shares between the runs (the imported modules, torch's thread count,
 the warning registry, the logging set-up Hydra replaces at each run) is why this is for
-refusals and short runs whose outcome does not depend on it; the real process, exit status
-from the operating system included, is tested beside it
+refusals and short runs whose outcome does not depend on it. Output written straight to file
+descriptors 1 and 2 (by C++ code, say) bypasses the capture and is not in the results. The
+real process, exit status from the operating system included, is tested beside it
 (``tests/test_hostile_inputs.py::test_cli_batch_gives_what_a_real_process_gives``).
 """
 

@@ -9,9 +9,6 @@ that ``static``, ``dispatch`` and a short real training run reach the optimum.
 from __future__ import annotations
 
 import json
-import os
-import subprocess
-import sys
 from pathlib import Path
 
 import pytest
@@ -221,17 +218,17 @@ def test_dispatch_and_static_reach_the_optimum() -> None:
 def test_trained_policy_reaches_the_optimum(tmp_path: Path) -> None:
     """A real (short) training run with the wait action on wait_example: the greedy policy's
     makespan is the optimum 1.5 min (the best never-idle schedule is 1.8)."""
+    from hrc_torchrl.config import compose_config
+    from hrc_torchrl.train import train
+
     run = tmp_path / "run"
-    env = {**os.environ, "WANDB_MODE": "offline", "WANDB_SILENT": "true",
-           "PYTHONPATH": str(ROOT)}
-    cmd = [sys.executable, "-m", "hrc_torchrl.train", f"assembly={WAIT_YAML}",
-           "scenario=low_variance", "scenario.operator_model.sigma=0.0", "env.waiting=true",
-           "env.obs_mode=extended", "train.episodes=1500", "loss.tau=0.01",
-           "train.eval_every_frames=500",
-           "train.eval_episodes=8", "train.final_eval_episodes=8", "logger=csv",
-           "train.progress_bar=false", f"hydra.run.dir={run}"]
-    proc = subprocess.run(cmd, cwd=ROOT, env=env, capture_output=True, text=True, timeout=300)
-    assert proc.returncode == 0, proc.stderr[-2000:]
+    cfg = compose_config([f"assembly={WAIT_YAML}", "scenario=low_variance",
+                          "scenario.operator_model.sigma=0.0", "env.waiting=true",
+                          "env.obs_mode=extended", "train.episodes=1500", "loss.tau=0.01",
+                          "train.eval_every_frames=500", "train.eval_episodes=8",
+                          "train.final_eval_episodes=8", "logger=csv",
+                          "train.progress_bar=false"])
+    train(cfg, run)
     summary = json.loads((run / "eval_summary.json").read_text())
     assert summary["eval_total_time_mean"] == pytest.approx(1.5, abs=1e-5)
 
