@@ -22,11 +22,3 @@ def _single_thread():
     torch.set_num_threads(1)
     yield
     torch.set_num_threads(n)
-
-
-def pytest_collection_modifyitems(items: list[pytest.Item]) -> None:
-    """Run the modules marked ``slow`` (``pytestmark = pytest.mark.slow``: the long end-to-end
-    ones) first, each module's tests in their own order. With ``.ci/run``'s ``-n 2 --dist
-    loadfile`` each module runs whole on one worker, in this order as workers free up, so the
-    long modules no longer come last, by name, with the other worker idle."""
-    items.sort(key=lambda item: item.get_closest_marker("slow") is None)  # stable

@@ -28,7 +28,7 @@ from hrc_torchrl.train import train
 from tests.test_schedulers import tiny_policy
 from tests.test_train import tiny_cfg
 
-pytestmark = pytest.mark.slow  # scheduled first (tests/conftest.py)
+pytestmark = pytest.mark.slow  # long end-to-end runs (pyproject.toml's markers)
 
 
 @pytest.fixture(scope="module")

@@ -23,7 +23,7 @@ from hrc_torchrl.config import compose_config
 from hrc_torchrl.errors import ConfigError
 from hrc_torchrl.evaluation import metrics
 
-pytestmark = pytest.mark.slow  # scheduled first (tests/conftest.py)
+pytestmark = pytest.mark.slow  # long end-to-end runs (pyproject.toml's markers)
 
 REPO = Path(__file__).resolve().parents[1]
 

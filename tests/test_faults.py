@@ -33,7 +33,7 @@ from hrc_torchrl.config import compose_config
 from hrc_torchrl.learn.checkpoint import CheckpointError, read_checkpoint
 from hrc_torchrl.train import train
 
-pytestmark = pytest.mark.slow  # scheduled first (tests/conftest.py)
+pytestmark = pytest.mark.slow  # long end-to-end runs (pyproject.toml's markers)
 
 # tiny training (tests/test_train.py's TINY, longer, with a small replay buffer so that the
 # frequent checkpoints stay small): 200 episodes = 4096 frames, a checkpoint every 256 frames

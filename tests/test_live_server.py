@@ -27,7 +27,7 @@ from hrc_torchrl.live.cell import HttpTransport, drive_episode
 from hrc_torchrl.live.session import LiveService
 from hrc_torchrl.live_sim import run as run_cell
 
-pytestmark = pytest.mark.slow  # scheduled first (tests/conftest.py)
+pytestmark = pytest.mark.slow  # long end-to-end runs (pyproject.toml's markers)
 
 REPO = Path(__file__).resolve().parents[1]
 ENV = SUBPROCESS_ENV

@@ -12,7 +12,7 @@ import pytest
 
 from hrc_torchrl import reproduce
 
-pytestmark = pytest.mark.slow  # scheduled first (tests/conftest.py)
+pytestmark = pytest.mark.slow  # long end-to-end runs (pyproject.toml's markers)
 
 TINY = ["train.episodes=16", "env.num_envs=8", "collector.frames_per_batch=64",
         "collector.init_random_frames=64", "buffer.batch_size=32", "train.eval_every_frames=1024",

@@ -18,7 +18,7 @@ from omegaconf import OmegaConf
 
 from hrc_torchrl import compare
 
-pytestmark = pytest.mark.slow  # scheduled first (tests/conftest.py)
+pytestmark = pytest.mark.slow  # long end-to-end runs (pyproject.toml's markers)
 
 REPO = Path(__file__).resolve().parents[1]
 TINY = [

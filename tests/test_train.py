@@ -16,7 +16,7 @@ from hrc_torchrl.learn.checkpoint import CheckpointError, read_checkpoint
 from hrc_torchrl.learn.dqn import epsilon_at, make_loss, make_qvalue_actor
 from hrc_torchrl.train import train
 
-pytestmark = pytest.mark.slow  # scheduled first (tests/conftest.py)
+pytestmark = pytest.mark.slow  # long end-to-end runs (pyproject.toml's markers)
 
 TINY = [
     "train.episodes=64", "env.num_envs=8", "collector.frames_per_batch=64",
