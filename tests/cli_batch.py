@@ -2,11 +2,12 @@
 
 ``python -m hrc_torchrl.<cli> ...`` spends most of a refused run's seconds importing torch,
 tensordict and torchrl. :func:`run_cli_batch` starts one child process (``python
-tests/cli_batch.py``) that imports the entry point once and then, for each command line in
-turn, does what ``python -m`` would: ``sys.argv`` set to it, Hydra's global state cleared, the
-module's ``main()`` called, its stdout and stderr captured, and its exit status taken from
-``SystemExit`` (a normal return is 0; an uncaught exception is printed with its traceback to
-the captured stderr and gives 1, as the interpreter would). Each result is a
+tests/cli_batch.py``) that imports the entry point once (torch and the rest with it) and
+then, for each command line in turn, does what ``python -m`` does: Hydra's global state
+cleared, ``sys.argv`` set to the command line, the module run afresh as ``__main__``
+(``runpy.run_module``), its stdout and stderr captured, and its exit status taken from
+``SystemExit`` (a normal end is 0; an uncaught exception is printed with its traceback to the
+captured stderr and gives 1, as the interpreter would). Each result is a
 ``subprocess.CompletedProcess``, so a test reads it as it would a real process's.
 
 What one interpreter shares between the runs (the imported modules, torch's thread count,
