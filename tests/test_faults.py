@@ -288,16 +288,18 @@ def test_evaluate_killed_in_the_middle_of_writing_results(tmp_path: Path) -> Non
         runpy.run_module("hrc_torchrl.evaluate", run_name="__main__", alter_sys=True)
     """)
     out = tmp_path / "eval"
-    args = [*EVAL_ARGS[1:], "episodes=40", "output.figures=false", f"hydra.run.dir={out}"]
+    overrides = [*EVAL_ARGS[1:], "episodes=40", "output.figures=false"]
+    args = [*overrides, f"hydra.run.dir={out}"]
     proc = subprocess.run([sys.executable, "-c", script, *args], env=ENV, capture_output=True,
                           text=True, timeout=300)
     assert proc.returncode == -signal.SIGKILL, proc.stderr[-3000:]
     assert not (out / "results.json").exists()
     assert (out / "episodes.csv").is_file()  # written before results.json, complete
-    # with a previous complete results.json in place, it survives the killed rewrite
-    ok = subprocess.run([sys.executable, "-m", "hrc_torchrl.evaluate", *args], env=ENV,
-                        capture_output=True, text=True, timeout=300)
-    assert ok.returncode == 0, ok.stderr[-3000:]
+    # with a previous complete results.json in place (the same evaluation, in this process),
+    # it survives the killed rewrite
+    from hrc_torchrl.evaluate import evaluate
+
+    evaluate(compose_config(overrides, config_name="evaluate"), out, log=lambda s: None)
     before = (out / "results.json").read_bytes()
     proc = subprocess.run([sys.executable, "-c", script, *args], env=ENV, capture_output=True,
                           text=True, timeout=300)
