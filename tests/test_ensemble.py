@@ -149,19 +149,13 @@ REPO = Path(__file__).resolve().parents[1]
 
 
 def _cli(run_dir: Path, *overrides: str):
-    import os
-    import subprocess
-    import sys
-
-    env = {**os.environ, "OMP_NUM_THREADS": "1", "HYDRA_FULL_ERROR": "0"}
-    return subprocess.run([sys.executable, "-m", "hrc_torchrl.evaluate", "logger=none",
-                           "episodes=4", *overrides, f"hydra.run.dir={run_dir}"],
-                          capture_output=True, text=True, cwd=REPO, timeout=180, env=env)
+    """``python -m hrc_torchrl.evaluate logger=none episodes=4 <overrides>`` into ``run_dir``."""
+    return _cli_batch((run_dir, list(overrides)))[0]
 
 
 def _cli_batch(*runs: tuple[Path, list[str]]):
-    """``_cli(run_dir, *overrides)`` for each of ``runs``, in one interpreter
-    (tests/cli_batch.py)."""
+    """``_cli(run_dir, *overrides)`` for each ``(run_dir, overrides)`` of ``runs``, in one
+    interpreter (tests/cli_batch.py)."""
     import os
 
     from cli_batch import run_cli_batch

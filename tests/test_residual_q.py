@@ -174,7 +174,9 @@ def test_rule_bootstrap_targets_the_rules_next_action():
     with pytest.raises(ConfigError, match="loss.bootstrap"):
         make_loss(actor, {**cfg, "bootstrap": "target"})
     for bad, match in ((["loss.bootstrap=rule"], "network.prior=makespan"),
-                       (["loss.bootstrap=sarsa"], "loss.bootstrap")):
+                       (["loss.bootstrap=sarsa"], "loss.bootstrap"),
+                       (["loss.bootstrap=rule", "network.prior=makespan", "env.obs_mode=planning",
+                         "loss.impl=torchrl"], "loss.impl=fused")):
         with pytest.raises(ConfigError, match=match):
             TrainSettings.from_cfg(tiny_cfg(*bad))  # at start-up, before anything is written
 

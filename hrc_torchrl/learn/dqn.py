@@ -305,6 +305,17 @@ class ForeachSoftUpdate(SoftUpdate):
         torch._foreach_lerp_(pairs[1], pairs[0], 1.0 - self.eps)
 
 
+def check_bootstrap(bootstrap: str, *, impl: str, double_dqn: bool) -> str:
+    """``loss.bootstrap`` against the loss it needs: ``rule`` is a target of the fused Double DQN
+    loss only (its network check, ``network.prior=makespan``, is :class:`FusedDoubleDQNLoss`'s
+    and, at start-up, :class:`~hrc_torchrl.learn.settings.TrainSettings`'). Returns it."""
+    if bootstrap != "greedy" and not (impl == "fused" and double_dqn):
+        raise ConfigError(f"loss.bootstrap={bootstrap!r} is a target of the fused Double DQN "
+                          f"loss: it needs loss.impl=fused and loss.double_dqn=true, got "
+                          f"loss.impl={impl!r}, loss.double_dqn={double_dqn!r}")
+    return bootstrap
+
+
 def make_loss(actor: QValueActor, loss_cfg: Mapping[str, Any]) -> tuple[DQNLoss, SoftUpdate]:
     """The loss module and its soft target updater (``loss`` config block). ``impl=fused`` applies
     to Double DQN; with ``double_dqn=false`` TorchRL's ``DQNLoss`` / ``SoftUpdate`` are used.
@@ -317,11 +328,7 @@ def make_loss(actor: QValueActor, loss_cfg: Mapping[str, Any]) -> tuple[DQNLoss,
         raise ConfigError(f"loss.impl: expected one of {list(LOSS_IMPLS)}, got {impl!r}")
     gamma, tau = float(loss_cfg.get("gamma", 1.0)), float(loss_cfg.get("tau", 1e-3))
     double = bool(loss_cfg.get("double_dqn", True))
-    bootstrap = loss_cfg.get("bootstrap", "greedy")
-    if bootstrap != "greedy" and not (impl == "fused" and double):
-        raise ConfigError(f"loss.bootstrap={bootstrap!r} is a target of the fused Double DQN "
-                          f"loss: it needs loss.impl=fused and loss.double_dqn=true, got "
-                          f"loss.impl={impl!r}, loss.double_dqn={double!r}")
+    bootstrap = check_bootstrap(loss_cfg.get("bootstrap", "greedy"), impl=impl, double_dqn=double)
     if impl == "fused" and double:
         loss = FusedDoubleDQNLoss(actor, gamma=gamma, loss_function=fn, bootstrap=bootstrap)
         return loss, ForeachSoftUpdate(loss, tau=tau)

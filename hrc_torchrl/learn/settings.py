@@ -89,6 +89,7 @@ class TrainSettings:
             LOSS_IMPLS,
             PRIOR_OBS_MODES,
             PRIORS,
+            check_bootstrap,
         )
 
         def get(key: str) -> Any:
@@ -128,10 +129,7 @@ class TrainSettings:
         if bootstrap == "rule" and prior != "makespan":
             raise ConfigError(f"loss.bootstrap=rule bootstraps on the rule's next action: it "
                               f"needs network.prior=makespan, got network.prior={prior!r}")
-        if bootstrap == "rule" and not (impl == "fused" and double_dqn):
-            raise ConfigError(f"loss.bootstrap=rule is a target of the fused Double DQN loss: "
-                              f"it needs loss.impl=fused and loss.double_dqn=true, got "
-                              f"loss.impl={impl!r}, loss.double_dqn={double_dqn!r}")
+        check_bootstrap(bootstrap, impl=impl, double_dqn=double_dqn)
         network: dict[str, Any] = {"num_cells": list(cells), "activation": activation,
                                    "prior": prior, "dueling": dueling}
         if prior == "makespan":
