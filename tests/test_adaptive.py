@@ -392,7 +392,9 @@ def test_existing_rules_and_bounds_run_on_the_new_scenarios(scenario, folder_ass
     times = sample_folders(problem, 6, 3)
     ran = []
     for name in registry.SCHEDULER_NAMES:
-        if name in ("rl", "rollout") or registry.not_applicable(name, problem, False):
+        # the look-aheads are tested in test_rollout.py (they simulate thousands of futures)
+        if name in ("rl", "rollout", "rollout_hedged") or registry.not_applicable(name, problem,
+                                                                                  False):
             continue
         obj, _ = registry.build(name, inputs)
         if registry.get(name).kind == "bound":

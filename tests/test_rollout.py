@@ -225,3 +225,139 @@ def test_evaluate_runs_rollout_and_validates_its_config(tmp_path: Path) -> None:
                          config_name="evaluate")
     evaluate(cfg, tmp_path / "stress", log=notes.append)
     assert any("skipping rollout" in n and "setup 1" in n for n in notes)
+    cfg = compose_config([*base, "episodes=6", "scenario=population",
+                          "schedulers=[dispatch_hedged,rollout_hedged]",
+                          "paired_with=[dispatch_hedged]", "scheduler.rollout.samples=4"],
+                         config_name="evaluate")
+    info = evaluate(cfg, tmp_path / "population", log=lambda s: None)["stats"]["rollout_hedged"]
+    assert info["base"] == "dispatch_hedged" and info["samples"] == 4 and info["rollouts"] > 0
+    assert "vs_dispatch_hedged" in info
+
+
+# ---- rollout_hedged: the look-ahead over dispatch_hedged, the future from its pace posterior --
+def _hedged_setup(episodes: int, samples: int, z: float = 2.0, *extra: str):
+    from omegaconf import OmegaConf
+
+    from hrc_torchrl.schedulers import registry
+    from hrc_torchrl.schedulers.solver import nominal_schedule
+
+    cfg = compose_config(["scenario=population", f"scheduler.rollout.samples={samples}",
+                          f"scheduler.rollout.z={z}", *extra], config_name="evaluate")
+    problem = problem_from_cfg(cfg)
+    inputs = registry.BuildInputs(problem, nominal_schedule(problem.assembly),
+                                  registry.check_settings(OmegaConf.to_container(cfg.scheduler)))
+    return problem, inputs, registry, sample_folders(problem, episodes, int(cfg.eval_seed))
+
+
+def test_posterior_level_draws_have_the_estimate_s_moments() -> None:
+    """``PaceEstimate.sample_task_levels``: after some completions, 100 000 draws of each
+    task's level have the posterior's mean and variance (``task_theta``), the levels of two
+    tasks are correlated (the shared pace), and tasks the operator cannot do are NaN."""
+    from hrc_torchrl.problem.pace import PaceEstimate, PacePrior
+
+    problem, *_ = _hedged_setup(1, 2)
+    prior = PacePrior.from_model(problem.operator_model, 1)
+    est = PaceEstimate(prior, num_envs=3)
+    op = torch.isfinite(prior.base)
+    k0, k1 = torch.nonzero(op)[:2, 0].tolist()
+    est.observe(torch.tensor([True, True, False]), torch.tensor([k0, k1, 0]),
+                torch.tensor([0.5, 2.0, 1.0], dtype=torch.float64))
+    draws = est.sample_task_levels(torch.tensor([0, 1, 2]), 100_000, torch.Generator().manual_seed(0))
+    mean, var = est.task_theta()
+    assert draws.shape == (3, 100_000, problem.assembly.num_tasks)
+    assert torch.isnan(draws[:, :, ~op]).all() and torch.isfinite(draws[:, :, op]).all()
+    assert torch.allclose(draws[:, :, op].mean(1), mean[:, op], atol=0.002)
+    assert torch.allclose(draws[:, :, op].var(1), var[:, op], rtol=0.02)
+    assert float(torch.corrcoef(draws[2, :, [k0, k1]].T)[0, 1]) > 0.5
+
+
+def test_rollout_hedged_continuations_replay_dispatch_hedged_exactly() -> None:
+    """At every decision of a ``dispatch_hedged`` run, a continuation of the look-ahead fed the
+    folder's own hidden draws (its posterior copied, its completion tracker primed with the
+    action) ends every folder at the same minute as the run itself."""
+    problem, inputs, registry, times = _hedged_setup(16, 2)
+    ref = torch.as_tensor(run_scheduler(problem, registry.build("dispatch_hedged", inputs)[0],
+                                        times).total_time)
+    r = registry.build("rollout_hedged", inputs)[0]
+    env = make_eval_env(problem, r, times)
+    td = env.reset()
+    r.reset(env)
+    steps = 0
+    while not bool(env.terminated.all()):
+        base = r.base.act(td)
+        rows = (~env.terminated).nonzero().squeeze(-1)
+        hidden = env.state["hidden"]
+        future = hidden["op_times"][rows, 0].unsqueeze(1).expand(-1, 2, -1)
+        end = hidden["busy_end"][rows]
+        total = r._simulate(rows, torch.arange(rows.numel()), base[rows] - 1, future,
+                            end[:, 0], end[:, OPERATOR].unsqueeze(1).expand(-1, 2))
+        assert torch.allclose(total[:, 0], ref[rows], atol=1e-5) and (total[:, 1] == total[:, 0]).all()
+        td = env.step(_action_td(base, env))["next"]
+        steps += 1
+    assert steps >= env.T
+
+
+def test_rollout_hedged_future_is_conditioned_on_the_task_in_progress() -> None:
+    """The drawn durations of the operator's task in progress exceed its elapsed minutes (but
+    for the counted draws that found none within ``max_tries`` and end now), and the draws
+    kept are of a slower operator (the levels are redrawn with the task, not only its noise):
+    their mean level is above the posterior's."""
+    problem, inputs, registry, times = _hedged_setup(1, 4000)
+    r = registry.build("rollout_hedged", inputs)[0]
+    env = make_eval_env(problem, r, times)
+    env.reset()
+    r.reset(env)
+    k = int(torch.nonzero(torch.isfinite(r.base.pace.prior.base))[0, 0])
+    elapsed = torch.tensor([float(r.base.pace.expected()[0, k]) * 1.3])
+    r.gen = torch.Generator().manual_seed(1)
+    future, d = r._posterior_future(torch.tensor([0]), torch.tensor([k]), elapsed)
+    ends_now = d == elapsed
+    assert future.shape == (1, 4000, env.T) and ((d > elapsed) | ends_now).all()
+    assert int(ends_now.sum()) == r.counts["conditional_fallbacks"] < 10
+    assert torch.equal(d[~ends_now], future[:, :, k][~ends_now])
+    log_ratio = torch.log(future[0, :, k]).mean() - r.base.pace.prior.base[k]
+    prior_level = float(r.base.pace.theta()[0][0])
+    assert float(log_ratio) > prior_level + 0.1  # the noise and the level are both shifted up
+    idle, _ = r._posterior_future(torch.tensor([0]), torch.tensor([-1]), elapsed)
+    assert (idle[0, :, k] <= elapsed).any()  # idle: nothing to condition on
+
+
+def test_rollout_hedged_gate_validity_and_what_it_never_reads() -> None:
+    """With a gate no gain passes, ``rollout_hedged`` is exactly ``dispatch_hedged``; with the
+    default gate it overrides the rule, takes valid actions only, no folder beats its
+    clairvoyant optimum, and scrambling the folders' hidden draws changes none of its first
+    decisions. Interruptions and shifts are refused by name."""
+    problem, inputs, registry, times = _hedged_setup(8, 8, 1e9)
+    ref = run_scheduler(problem, registry.build("dispatch_hedged", inputs)[0], times).total_time
+    cautious = registry.build("rollout_hedged", inputs)[0]
+    assert cautious.name == "rollout_hedged"
+    assert (run_scheduler(problem, cautious, times).total_time == ref).all()
+    assert cautious.counts["looked_ahead"] > 0 and cautious.counts["switched"] == 0
+    r = registry.build("rollout_hedged", inputs)[0]
+    r.z = 0.0
+    ours = run_scheduler(problem, r, times, check_actions=True).total_time
+    assert r.counts["switched"] > 0 and (ours != ref).any()
+    assert (ours >= run_bound(problem, Clairvoyant(), times).total_time - 1e-4).all()
+    env = make_eval_env(problem, r, times)
+    td = env.reset()
+    r.reset(env)
+    for _ in range(3):
+        td = env.step(_action_td(r.act(td), env))["next"]
+    base = r.base.act(td)
+    cand = env.mask[:, 1:] & r.base.common
+    rows = torch.arange(env.num_envs)
+
+    def looked_ahead() -> torch.Tensor:
+        r.gen.manual_seed(r.seed)
+        return r._q_values(rows, cand)
+
+    q = looked_ahead()
+    assert (q[cand] > 0).all() and bool((env.busy[:, OPERATOR] >= 0).any())
+    env.op_times.uniform_(0.1, 3.0)
+    env.busy_end[env.busy[:, OPERATOR] >= 0, OPERATOR] += 5.0
+    assert torch.equal(looked_ahead(), q)
+    assert torch.equal(r.base.act(td), base)  # nor does the rule it looks ahead over
+    interrupted, *_ = _hedged_setup(1, 2, 2.0, "scenario.operator_model.interruption_rate=0.03")
+    assert "interruption" in registry.not_applicable("rollout_hedged", interrupted, False)
+    shift = problem_from_cfg(compose_config(["scenario=shift"], config_name="evaluate"))
+    assert "setup 1" in registry.not_applicable("rollout_hedged", shift, False)

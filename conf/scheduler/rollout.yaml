@@ -1,4 +1,5 @@
-# rollout: a look-ahead over the replan rule (hrc_torchrl/schedulers/lookahead.py)
+# rollout / rollout_hedged: a look-ahead over the replan rule / over dispatch_hedged
+# (hrc_torchrl/schedulers/lookahead.py)
 samples: 64           # simulated futures per state, shared by its candidates (>= 2)
 z: 2.0                # override the rule only where the paired gain exceeds z standard errors
 seed: 50000           # the look-ahead's own generator (re-seeded for every chunk of max_envs)

@@ -3,7 +3,8 @@
 
 - :mod:`.static` -- ``static``, ``static_rest`` (open-loop nominal optimum) and ``static_saa``;
 - :mod:`.dispatch` -- ``dispatch`` (online re-planning on expected times) and ``dispatch_greedy``;
-- :mod:`.lookahead` -- ``rollout``: ``dispatch`` with a one-step Monte Carlo look-ahead;
+- :mod:`.lookahead` -- ``rollout`` / ``rollout_hedged``: ``dispatch`` / ``dispatch_hedged`` with a
+  one-step Monte Carlo look-ahead;
 - :mod:`.random_valid` -- ``random``; :mod:`.policy` -- ``rl`` (any TorchRL policy module);
 - :mod:`.bounds` -- ``clairvoyant``: not a policy, the per-folder optimum with the times known;
 - :mod:`.solver` -- CP-SAT / enumeration schedules of an assembly;

@@ -28,6 +28,22 @@ Cost: each look-ahead decision simulates ``candidates * K`` continuations of up 
 each step running the rule (``[M, T, 2^k]`` for ``k`` common tasks), in chunks of ``max_envs``
 simulated envs. 40-50 min for 1000 folders with ``K = 64`` on the 2-core CPU machine, so it is
 not in the evaluation's default scheduler list. Setup 1 only (one folder per episode).
+
+``rollout_hedged`` is the same look-ahead over ``dispatch_hedged``
+(:class:`~hrc_torchrl.schedulers.adaptive.AdaptiveDispatchScheduler`, ``hedge=True``) with the
+future drawn from what that rule believes about *this* operator: each of the ``K`` futures of a
+state first draws the operator's task levels ``u + v + w_k + l_i`` from the rule's online pace
+posterior (:meth:`~hrc_torchrl.problem.pace.PaceEstimate.sample_task_levels`, from the tasks it
+saw end so far), then the task-level noise of the estimate's model. Where the operator is on a
+task, a draw is kept only if that task runs past its elapsed minutes, and is redrawn whole
+otherwise (levels too: a task still running makes a slower operator likelier). Every
+continuation runs ``dispatch_hedged`` from a copy of the posterior, updated at its simulated
+completions as the rule would be. On a population scenario these are draws from the posterior
+predictive up to the estimate's own approximations (the learning offset at its mean over the
+operators' experience; a completion known only to an interval entered at its conditional mean),
+so ``rollout_hedged`` is one step of policy improvement over ``dispatch_hedged``: a measured
+lower bound on what an online scheduler can gain over that rule. Models with interruptions are
+not supported (the estimate moment-matches them; these draws would not).
 """
 
 from __future__ import annotations
@@ -38,10 +54,13 @@ from collections.abc import Sequence
 import torch
 from tensordict import TensorDict, TensorDictBase
 
+from hrc_torchrl.errors import MAX_MINUTES, MIN_MINUTES
 from hrc_torchrl.problem.assembly import COBOT, OPERATOR
 from hrc_torchrl.problem.operator_models import OperatorTimeModel
+from hrc_torchrl.problem.pace import PaceEstimate, PacePrior
 from hrc_torchrl.problem.problem import Problem
 from hrc_torchrl.schedulers import DispatchScheduler, Scheduler
+from hrc_torchrl.schedulers.adaptive import AdaptiveDispatchScheduler, CompletionTracker
 from hrc_torchrl.sim import HRCSchedulingEnv
 from hrc_torchrl.sim.episodes import run_to_termination
 
@@ -52,6 +71,9 @@ class RolloutScheduler(Scheduler):
     Args:
         operator_model: the scenario's operator time model (the distribution, not the draws).
         operator_means: expected operator durations ``[T]`` for the base rule (as ``dispatch``).
+        prior: None: ``rollout``, over ``dispatch``, the future drawn from ``operator_model``.
+            A :class:`~hrc_torchrl.problem.pace.PacePrior`: ``rollout_hedged``, over
+            ``dispatch_hedged`` on that prior, the future drawn from its pace posterior.
         samples: ``K``, simulated futures per state (>= 2: the gate needs a standard error).
         z: replace the rule's action only where the paired mean gain exceeds ``z`` standard
             errors (>= 0).
@@ -64,7 +86,8 @@ class RolloutScheduler(Scheduler):
     name = "rollout"
 
     def __init__(self, operator_model: OperatorTimeModel, *,
-                 operator_means: Sequence[float] | None = None, samples: int = 64,
+                 operator_means: Sequence[float] | None = None, prior: PacePrior | None = None,
+                 samples: int = 64,
                  z: float = 2.0, seed: int = 50_000, max_envs: int = 16384, max_tries: int = 128):
         for key, v, low in (("samples", samples, 2), ("max_envs", max_envs, samples),
                             ("max_tries", max_tries, 1), ("seed", seed, 0)):
@@ -74,6 +97,9 @@ class RolloutScheduler(Scheduler):
             raise ValueError(f"rollout.z: expected a finite number >= 0, got {z!r}")
         self.model = operator_model
         self.operator_means = None if operator_means is None else list(operator_means)
+        self.prior = prior
+        if prior is not None:
+            self.name = "rollout_hedged"
         self.samples, self.z, self.seed = samples, float(z), int(seed)
         self.max_envs, self.max_tries = max_envs, max_tries
         #: totals over every reset: live decisions, decisions looked ahead, rule overridden,
@@ -83,14 +109,24 @@ class RolloutScheduler(Scheduler):
 
     def reset(self, env) -> None:
         if env.iterations != 1:
-            raise ValueError(f"rollout: setup 1 only (one folder per episode), the env has "
+            raise ValueError(f"{self.name}: setup 1 only (one folder per episode), the env has "
                              f"{env.iterations} iterations")
+        if self.prior is not None and (self.prior.delay > 0 or self.prior.outlier_rate > 0):
+            raise ValueError(f"{self.name}: operator models with interruptions are not "
+                             f"supported (the prior's mean delay is {self.prior.delay:g} min, "
+                             f"its outlier rate {self.prior.outlier_rate:g}; expected 0)")
         super().reset(env)
         self.model.to(env.device)  # its draws go into env tensors
-        self.base = DispatchScheduler(operator_means=self.operator_means, name="dispatch")
+        self.base = self._base_rule()
         self.base.reset(env)
         self.gen = torch.Generator(device=env.device).manual_seed(self.seed)
         self._sims: dict[int, tuple[HRCSchedulingEnv, DispatchScheduler]] = {}
+
+    def _base_rule(self) -> DispatchScheduler:
+        if self.prior is None:
+            return DispatchScheduler(operator_means=self.operator_means, name="dispatch")
+        return AdaptiveDispatchScheduler(self.prior, hedge=True, operator_means=self.operator_means,
+                                         name="dispatch_hedged")
 
     def run_info(self) -> dict:
         return {"samples": self.samples, "z": self.z, **self.counts}
@@ -120,6 +156,8 @@ class RolloutScheduler(Scheduler):
         action[rows] = torch.where(switch, pick, base[rows])
         self.counts["looked_ahead"] += n
         self.counts["switched"] += int(switch.sum())
+        if self.prior is not None:  # the hedged rule's tracker: the action taken, not its own
+            self.base.tracker.record(td["agent"], action)
         return action
 
     def _q_values(self, rows: torch.Tensor, cand: torch.Tensor) -> torch.Tensor:
@@ -128,17 +166,21 @@ class RolloutScheduler(Scheduler):
         env, K = self.env, self.samples
         state = env.state.exclude("hidden", "log")[rows]  # what a controller knows
         n = rows.numel()
-        future = self.model.sample((n, K), self.gen)  # [n, K, T] unstarted tasks' durations
         busy_c, busy_o = state["busy"][:, COBOT], state["busy"][:, OPERATOR]
         start = state["busy_start"]
+        elapsed = state["clock"] - start[:, OPERATOR]
+        working = busy_o >= 0
         end_c = torch.where(busy_c >= 0, start[:, COBOT] + env.cobot_time[busy_c.clamp(min=0)],
                             torch.full_like(start[:, COBOT], math.inf))
         end_o = torch.full((n, K), math.inf, dtype=start.dtype, device=start.device)
-        working = busy_o >= 0
-        if bool(working.any()):
-            elapsed = state["clock"] - start[:, OPERATOR]
-            d = self._in_progress_draws(busy_o[working], elapsed[working])
-            end_o[working] = start[working, OPERATOR].unsqueeze(-1) + d
+        if self.prior is None:  # [n, K, T] unstarted tasks' durations; n * K operators
+            future = self.model.sample((n * K,), self.gen).view(n, K, -1)
+            if bool(working.any()):
+                d = self._in_progress_draws(busy_o[working], elapsed[working])
+                end_o[working] = start[working, OPERATOR].unsqueeze(-1) + d
+        else:
+            future, d = self._posterior_future(rows, busy_o, elapsed)
+            end_o[working] = start[working, OPERATOR].unsqueeze(-1) + d[working]
         pe, pa = cand.nonzero(as_tuple=True)  # (state, task) pairs
         q = torch.zeros(n, env.T, K, dtype=torch.float64, device=start.device)
         per = max(1, self.max_envs // K)
@@ -166,6 +208,43 @@ class RolloutScheduler(Scheduler):
         self.counts["conditional_fallbacks"] += int(todo.sum())
         return out
 
+    def _posterior_future(self, rows: torch.Tensor, task: torch.Tensor, elapsed: torch.Tensor
+                          ) -> tuple[torch.Tensor, torch.Tensor]:
+        """``K`` futures of the envs ``rows [n]`` drawn from the hedged rule's posterior
+        predictive: each draw's task levels from the pace posterior, then every task's noise.
+        Where the operator is on task ``task [n]`` (``-1``: idle) for ``elapsed [n]`` minutes,
+        a draw is kept only if that task's duration exceeds them, and redrawn whole otherwise
+        (its levels too: a task still running says the operator may be slower), up to
+        ``max_tries``; past those it ends now (counted in ``conditional_fallbacks``).
+        Returns the durations ``[n, K, T]`` and the task in progress's ``[n, K]`` (float32
+        minutes; the latter meaningless where idle)."""
+        pace, K = self.base.pace, self.samples
+        base, sd = pace.prior.base, pace.prior.log_var.sqrt()  # on the env's device
+        n, k = rows.numel(), task.clamp(min=0)
+
+        def draw(r: torch.Tensor, samples: int) -> torch.Tensor:  # [m, samples, T] float32
+            level = pace.sample_task_levels(r, samples, self.gen)  # [m, samples, T]
+            z = torch.randn(level.shape, generator=self.gen, device=level.device,
+                            dtype=level.dtype)  # NaN where the operator cannot work, as models
+            d = torch.exp(base + level + sd * z).clamp(min=MIN_MINUTES, max=MAX_MINUTES)
+            return d.to(torch.float32)
+
+        future = draw(rows, K)
+        now = elapsed.to(future.dtype).unsqueeze(-1).expand(n, K)
+        todo = (task >= 0).unsqueeze(-1) & (future.gather(2, k.view(n, 1, 1).expand(n, K, 1))
+                                            .squeeze(-1) <= now)
+        for _ in range(self.max_tries):
+            ti, tk = todo.nonzero(as_tuple=True)
+            if ti.numel() == 0:
+                break
+            d = draw(rows[ti], 1)[:, 0]  # [m, T]
+            ok = d.gather(1, k[ti].unsqueeze(-1)).squeeze(-1) > now[ti, tk]
+            future[ti[ok], tk[ok]] = d[ok]
+            todo[ti[ok], tk[ok]] = False
+        self.counts["conditional_fallbacks"] += int(todo.sum())
+        current = future.gather(2, k.view(n, 1, 1).expand(n, K, 1)).squeeze(-1)
+        return future, torch.where(todo, now, current)
+
     def _simulate(self, src: torch.Tensor, pos: torch.Tensor, action: torch.Tensor,
                   future: torch.Tensor, end_c: torch.Tensor, end_o: torch.Tensor) -> torch.Tensor:
         """Total times ``[p, K]`` of starting task ``action [p]`` in env ``src [p]`` of the
@@ -182,6 +261,12 @@ class RolloutScheduler(Scheduler):
         hidden["busy_end"][:, OPERATOR] = end_o[pos, k]
         td = TensorDict({"action": action.repeat_interleave(K) + 1}, batch_size=[p * K],
                         device=sim.device)
+        if self.prior is not None:  # the hedged rule goes on from what the real one knows
+            copy = src.repeat_interleave(K)
+            for name in PaceEstimate.FIELDS:
+                getattr(rule.pace, name).copy_(getattr(self.base.pace, name)[copy])
+            rule.tracker = CompletionTracker(sim)
+            rule.tracker.record(sim.state["agent"], td["action"])
         td = sim.step(td)["next"]
 
         def policy(t: TensorDictBase) -> TensorDictBase:
@@ -197,7 +282,7 @@ class RolloutScheduler(Scheduler):
             problem = Problem(env.assembly, self.model, iterations=1, stress=env.stress_cfg,
                               waiting=env.wait_enabled)
             sim = HRCSchedulingEnv(problem, num_envs=size, device=env.device, seed=0)
-            rule = DispatchScheduler(operator_means=self.operator_means, name="dispatch")
+            rule = self._base_rule()
             rule.reset(sim)
             self._sims[size] = (sim, rule)
         return self._sims[size]

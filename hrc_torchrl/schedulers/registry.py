@@ -85,6 +85,15 @@ def _setup1_only(what: str) -> Callable[[Problem, bool], str | None]:
     return check
 
 
+def _rollout_hedged_applies(problem: Problem, has_policy: bool) -> str | None:
+    if problem.iterations != 1:
+        return "rollout_hedged simulates one folder per episode (setup 1) only"
+    if float(getattr(problem.operator_model, "interruption_rate", 0.0)) > 0:
+        return ("rollout_hedged does not draw interruptions (the operator model's "
+                "interruption_rate is > 0)")
+    return None
+
+
 def _needs_rest(problem: Problem, has_policy: bool) -> str | None:
     s = problem.stress
     rest = s.enabled and s.allow_rest and s.max_consecutive_rests > 0
@@ -181,16 +190,24 @@ def _rollout_kwargs(settings: Mapping[str, Mapping[str, Any]]) -> dict:
     return {k: r[k] for k in ("samples", "z", "seed", "max_envs", "max_tries") if k in r}
 
 
-def _rollout(inputs: BuildInputs) -> Built:
-    from hrc_torchrl.schedulers.lookahead import RolloutScheduler
+def _rollout(hedged: bool) -> Callable[[BuildInputs], Built]:
+    """``rollout`` (over ``dispatch``, the future from the operator model) or ``rollout_hedged``
+    (over ``dispatch_hedged``, the future from its pace posterior)."""
+    def build(inputs: BuildInputs) -> Built:
+        from hrc_torchrl.schedulers.lookahead import RolloutScheduler
 
-    # the look-ahead's base is the replan rule, whatever scheduler.dispatch.rule says; it moves
-    # its model to the env's device, so it gets its own (shallow) copy of the problem's
-    sched = RolloutScheduler(copy.copy(inputs.problem.operator_model),
-                             operator_means=dispatch_means(inputs),
-                             **_rollout_kwargs(inputs.settings))
-    return sched, {"base": "dispatch (replan)",
-                   "expected_times": inputs.settings["dispatch"]["expected_times"]}
+        # the look-ahead's base is the replan rule, whatever scheduler.dispatch.rule says; it
+        # moves its model to the env's device, so it gets its own (shallow) copy of the problem's
+        sched = RolloutScheduler(copy.copy(inputs.problem.operator_model),
+                                 operator_means=dispatch_means(inputs),
+                                 prior=pace_prior(inputs) if hedged else None,
+                                 **_rollout_kwargs(inputs.settings))
+        if hedged:
+            return sched, {"base": "dispatch_hedged",
+                           "future": "drawn from the online pace posterior"}
+        return sched, {"base": "dispatch (replan)",
+                       "expected_times": inputs.settings["dispatch"]["expected_times"]}
+    return build
 
 
 def _random(inputs: BuildInputs) -> Built:
@@ -218,8 +235,10 @@ _SPECS = (
                   settings=("dispatch",)),
     SchedulerSpec("dispatch_rest_ahead", _dispatch_rest_ahead,
                   _needs_rest_named("dispatch_rest_ahead"), settings=("dispatch",)),
-    SchedulerSpec("rollout", _rollout,
+    SchedulerSpec("rollout", _rollout(False),
                   _setup1_only("rollout simulates one folder per episode (setup 1) only"),
+                  settings=("rollout", "dispatch")),
+    SchedulerSpec("rollout_hedged", _rollout(True), _rollout_hedged_applies,
                   settings=("rollout", "dispatch")),
     SchedulerSpec("random", _random, _always, settings=("random",)),
     SchedulerSpec("rl", _rl, _needs_policy),
@@ -272,7 +291,7 @@ def check_settings(settings: Mapping[str, Mapping[str, Any]], names=SCHEDULER_NA
     check_int("scheduler.random.seed", out["random"].get("seed"))
     check_number("scheduler.clairvoyant.time_limit_s", out["clairvoyant"].get("time_limit_s"),
                  positive=True)
-    if "rollout" in names:
+    if "rollout" in names or "rollout_hedged" in names:
         from hrc_torchrl.schedulers.lookahead import RolloutScheduler
 
         try:
