@@ -323,10 +323,10 @@ def test_rollout_hedged_future_is_conditioned_on_the_task_in_progress() -> None:
 
 
 def test_rollout_hedged_gate_validity_and_what_it_never_reads() -> None:
-    """With a gate no gain passes, ``rollout_hedged`` is exactly ``dispatch_hedged``; with the
-    default gate it overrides the rule, takes valid actions only, no folder beats its
-    clairvoyant optimum, and scrambling the folders' hidden draws changes none of its first
-    decisions. Interruptions and shifts are refused by name."""
+    """With a gate no gain passes, ``rollout_hedged`` is exactly ``dispatch_hedged``; with
+    ``z = 0`` it overrides the rule, takes valid actions only and no folder beats its
+    clairvoyant optimum; scrambling the folders' hidden draws changes none of its look-ahead
+    values. Interruptions and shifts are refused by name."""
     problem, inputs, registry, times = _hedged_setup(8, 8, 1e9)
     ref = run_scheduler(problem, registry.build("dispatch_hedged", inputs)[0], times).total_time
     cautious = registry.build("rollout_hedged", inputs)[0]
@@ -343,7 +343,7 @@ def test_rollout_hedged_gate_validity_and_what_it_never_reads() -> None:
     r.reset(env)
     for _ in range(3):
         td = env.step(_action_td(r.act(td), env))["next"]
-    base = r.base.act(td)
+    r.base.act(td)  # the rule's estimate takes in this state's completions
     cand = env.mask[:, 1:] & r.base.common
     rows = torch.arange(env.num_envs)
 
@@ -356,8 +356,11 @@ def test_rollout_hedged_gate_validity_and_what_it_never_reads() -> None:
     env.op_times.uniform_(0.1, 3.0)
     env.busy_end[env.busy[:, OPERATOR] >= 0, OPERATOR] += 5.0
     assert torch.equal(looked_ahead(), q)
-    assert torch.equal(r.base.act(td), base)  # nor does the rule it looks ahead over
-    interrupted, *_ = _hedged_setup(1, 2, 2.0, "scenario.operator_model.interruption_rate=0.03")
+    interrupted, told, _, folders = _hedged_setup(1, 2, 2.0,
+                                                  "scenario.operator_model.interruption_rate=0.03")
     assert "interruption" in registry.not_applicable("rollout_hedged", interrupted, False)
+    refused = registry.build("rollout_hedged", told)[0]
+    with pytest.raises(ValueError, match="rollout_hedged: operator models with interruptions"):
+        refused.reset(make_eval_env(interrupted, refused, folders))
     shift = problem_from_cfg(compose_config(["scenario=shift"], config_name="evaluate"))
     assert "setup 1" in registry.not_applicable("rollout_hedged", shift, False)

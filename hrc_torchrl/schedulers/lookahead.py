@@ -43,7 +43,9 @@ predictive up to the estimate's own approximations (the learning offset at its m
 operators' experience; a completion known only to an interval entered at its conditional mean),
 so ``rollout_hedged`` is one step of policy improvement over ``dispatch_hedged``: a measured
 lower bound on what an online scheduler can gain over that rule. Models with interruptions are
-not supported (the estimate moment-matches them; these draws would not).
+not supported (the estimate moment-matches them; these draws would not). Each of its
+continuation steps runs the hedged estimate: 74 min for 1000 folders with ``K = 64`` on one
+thread of the 2-core CPU machine.
 """
 
 from __future__ import annotations
