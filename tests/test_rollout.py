@@ -310,7 +310,7 @@ def test_rollout_hedged_future_is_conditioned_on_the_task_in_progress() -> None:
     k = int(torch.nonzero(torch.isfinite(r.base.pace.prior.base))[0, 0])
     elapsed = torch.tensor([float(r.base.pace.expected()[0, k]) * 1.3])
     r.gen = torch.Generator().manual_seed(1)
-    future, d = r._posterior_future(torch.tensor([0]), torch.tensor([k]), elapsed)
+    future, d = r._futures(torch.tensor([0]), torch.tensor([k]), elapsed)
     ends_now = d == elapsed
     assert future.shape == (1, 4000, env.T) and ((d > elapsed) | ends_now).all()
     assert int(ends_now.sum()) == r.counts["conditional_fallbacks"] < 10
@@ -318,7 +318,7 @@ def test_rollout_hedged_future_is_conditioned_on_the_task_in_progress() -> None:
     log_ratio = torch.log(future[0, :, k]).mean() - r.base.pace.prior.base[k]
     prior_level = float(r.base.pace.theta()[0][0])
     assert float(log_ratio) > prior_level + 0.1  # the noise and the level are both shifted up
-    idle, _ = r._posterior_future(torch.tensor([0]), torch.tensor([-1]), elapsed)
+    idle, _ = r._futures(torch.tensor([0]), torch.tensor([-1]), elapsed)
     assert (idle[0, :, k] <= elapsed).any()  # idle: nothing to condition on
 
 

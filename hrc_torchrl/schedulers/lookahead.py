@@ -73,9 +73,6 @@ class RolloutScheduler(Scheduler):
     Args:
         operator_model: the scenario's operator time model (the distribution, not the draws).
         operator_means: expected operator durations ``[T]`` for the base rule (as ``dispatch``).
-        prior: None: ``rollout``, over ``dispatch``, the future drawn from ``operator_model``.
-            A :class:`~hrc_torchrl.problem.pace.PacePrior`: ``rollout_hedged``, over
-            ``dispatch_hedged`` on that prior, the future drawn from its pace posterior.
         samples: ``K``, simulated futures per state (>= 2: the gate needs a standard error).
         z: replace the rule's action only where the paired mean gain exceeds ``z`` standard
             errors (>= 0).
@@ -88,8 +85,7 @@ class RolloutScheduler(Scheduler):
     name = "rollout"
 
     def __init__(self, operator_model: OperatorTimeModel, *,
-                 operator_means: Sequence[float] | None = None, prior: PacePrior | None = None,
-                 samples: int = 64,
+                 operator_means: Sequence[float] | None = None, samples: int = 64,
                  z: float = 2.0, seed: int = 50_000, max_envs: int = 16384, max_tries: int = 128):
         for key, v, low in (("samples", samples, 2), ("max_envs", max_envs, samples),
                             ("max_tries", max_tries, 1), ("seed", seed, 0)):
@@ -99,9 +95,6 @@ class RolloutScheduler(Scheduler):
             raise ValueError(f"rollout.z: expected a finite number >= 0, got {z!r}")
         self.model = operator_model
         self.operator_means = None if operator_means is None else list(operator_means)
-        self.prior = prior
-        if prior is not None:
-            self.name = "rollout_hedged"
         self.samples, self.z, self.seed = samples, float(z), int(seed)
         self.max_envs, self.max_tries = max_envs, max_tries
         #: totals over every reset: live decisions, decisions looked ahead, rule overridden,
@@ -113,10 +106,6 @@ class RolloutScheduler(Scheduler):
         if env.iterations != 1:
             raise ValueError(f"{self.name}: setup 1 only (one folder per episode), the env has "
                              f"{env.iterations} iterations")
-        if self.prior is not None and (self.prior.delay > 0 or self.prior.outlier_rate > 0):
-            raise ValueError(f"{self.name}: operator models with interruptions are not "
-                             f"supported (the prior's mean delay is {self.prior.delay:g} min, "
-                             f"its outlier rate {self.prior.outlier_rate:g}; expected 0)")
         super().reset(env)
         self.model.to(env.device)  # its draws go into env tensors
         self.base = self._base_rule()
@@ -125,10 +114,8 @@ class RolloutScheduler(Scheduler):
         self._sims: dict[int, tuple[HRCSchedulingEnv, DispatchScheduler]] = {}
 
     def _base_rule(self) -> DispatchScheduler:
-        if self.prior is None:
-            return DispatchScheduler(operator_means=self.operator_means, name="dispatch")
-        return AdaptiveDispatchScheduler(self.prior, hedge=True, operator_means=self.operator_means,
-                                         name="dispatch_hedged")
+        """The rule looked ahead over, for the scheduled env and for each simulation env."""
+        return DispatchScheduler(operator_means=self.operator_means, name="dispatch")
 
     def run_info(self) -> dict:
         return {"samples": self.samples, "z": self.z, **self.counts}
@@ -158,8 +145,6 @@ class RolloutScheduler(Scheduler):
         action[rows] = torch.where(switch, pick, base[rows])
         self.counts["looked_ahead"] += n
         self.counts["switched"] += int(switch.sum())
-        if self.prior is not None:  # the hedged rule's tracker: the action taken, not its own
-            self.base.tracker.record(td["agent"], action)
         return action
 
     def _q_values(self, rows: torch.Tensor, cand: torch.Tensor) -> torch.Tensor:
@@ -175,14 +160,8 @@ class RolloutScheduler(Scheduler):
         end_c = torch.where(busy_c >= 0, start[:, COBOT] + env.cobot_time[busy_c.clamp(min=0)],
                             torch.full_like(start[:, COBOT], math.inf))
         end_o = torch.full((n, K), math.inf, dtype=start.dtype, device=start.device)
-        if self.prior is None:  # [n, K, T] unstarted tasks' durations; n * K operators
-            future = self.model.sample((n * K,), self.gen).view(n, K, -1)
-            if bool(working.any()):
-                d = self._in_progress_draws(busy_o[working], elapsed[working])
-                end_o[working] = start[working, OPERATOR].unsqueeze(-1) + d
-        else:
-            future, d = self._posterior_future(rows, busy_o, elapsed)
-            end_o[working] = start[working, OPERATOR].unsqueeze(-1) + d[working]
+        future, d = self._futures(rows, busy_o, elapsed)
+        end_o[working] = start[working, OPERATOR].unsqueeze(-1) + d[working]
         pe, pa = cand.nonzero(as_tuple=True)  # (state, task) pairs
         q = torch.zeros(n, env.T, K, dtype=torch.float64, device=start.device)
         per = max(1, self.max_envs // K)
@@ -191,6 +170,20 @@ class RolloutScheduler(Scheduler):
             q[e, a] = self._simulate(rows[e], e, a, future, end_c, end_o)
         self.counts["rollouts"] += pe.numel() * K
         return q
+
+    def _futures(self, rows: torch.Tensor, task: torch.Tensor, elapsed: torch.Tensor
+                 ) -> tuple[torch.Tensor, torch.Tensor]:
+        """``K`` futures of the envs ``rows [n]`` whose operator is on task ``task [n]`` (``-1``:
+        idle) for ``elapsed [n]`` minutes: the unstarted tasks' durations ``[n, K, T]`` (here
+        ``n * K`` draws of the operator model) and the task in progress's ``[n, K]`` (float32
+        minutes, meaningless where idle; :meth:`_in_progress_draws`)."""
+        n, K = rows.numel(), self.samples
+        future = self.model.sample((n * K,), self.gen).view(n, K, -1)
+        d = torch.zeros(n, K, dtype=elapsed.dtype, device=elapsed.device)
+        working = task >= 0
+        if bool(working.any()):
+            d[working] = self._in_progress_draws(task[working], elapsed[working])
+        return future, d
 
     def _in_progress_draws(self, task: torch.Tensor, elapsed: torch.Tensor) -> torch.Tensor:
         """``[m, K]`` durations of the operator's tasks in progress ``task [m]`` drawn from the
@@ -210,8 +203,78 @@ class RolloutScheduler(Scheduler):
         self.counts["conditional_fallbacks"] += int(todo.sum())
         return out
 
-    def _posterior_future(self, rows: torch.Tensor, task: torch.Tensor, elapsed: torch.Tensor
-                          ) -> tuple[torch.Tensor, torch.Tensor]:
+    def _simulate(self, src: torch.Tensor, pos: torch.Tensor, action: torch.Tensor,
+                  future: torch.Tensor, end_c: torch.Tensor, end_o: torch.Tensor) -> torch.Tensor:
+        """Total times ``[p, K]`` of starting task ``action [p]`` in env ``src [p]`` of the
+        scheduled batch (state ``pos [p]`` of the look-ahead), then following the rule."""
+        K, p = self.samples, action.numel()
+        sim, rule = self._sim(p * K)
+        # the observable state only; the hidden durations are this look-ahead's own draws
+        sim.state.update_(self.env.state.exclude("hidden", "log")[src.repeat_interleave(K)])
+        pos = pos.repeat_interleave(K)
+        k = torch.arange(K, device=pos.device).repeat(p)
+        hidden = sim.state["hidden"]
+        hidden["op_times"][:, 0] = future[pos, k]
+        hidden["busy_end"][:, COBOT] = end_c[pos]
+        hidden["busy_end"][:, OPERATOR] = end_o[pos, k]
+        td = TensorDict({"action": action.repeat_interleave(K) + 1}, batch_size=[p * K],
+                        device=sim.device)
+        self._start_continuations(rule, sim, src.repeat_interleave(K), td["action"])
+        td = sim.step(td)["next"]
+
+        def policy(t: TensorDictBase) -> TensorDictBase:
+            return t.set("action", rule.act(t))
+
+        ep = run_to_termination(sim, policy, td=td)
+        return ep["total_time"].double().view(p, K)
+
+    def _start_continuations(self, rule: DispatchScheduler, sim: HRCSchedulingEnv,
+                             src: torch.Tensor, action: torch.Tensor) -> None:
+        """Before the first step of the continuations in ``sim`` (copies of the scheduled envs
+        ``src``, about to take ``action``): ``dispatch`` keeps no state between decisions."""
+
+    def _sim(self, size: int) -> tuple[HRCSchedulingEnv, DispatchScheduler]:
+        """A simulation env of ``size`` envs (cached per size) and the rule bound to it."""
+        if size not in self._sims:
+            env = self.env
+            problem = Problem(env.assembly, self.model, iterations=1, stress=env.stress_cfg,
+                              waiting=env.wait_enabled)
+            sim = HRCSchedulingEnv(problem, num_envs=size, device=env.device, seed=0)
+            rule = self._base_rule()
+            rule.reset(sim)
+            self._sims[size] = (sim, rule)
+        return self._sims[size]
+
+
+class HedgedRolloutScheduler(RolloutScheduler):
+    """``rollout_hedged``: the look-ahead over ``dispatch_hedged`` on ``prior``, its futures
+    drawn from that rule's pace posterior (see the module docstring). The other arguments are
+    :class:`RolloutScheduler`'s."""
+
+    name = "rollout_hedged"
+
+    def __init__(self, operator_model: OperatorTimeModel, prior: PacePrior, **kwargs):
+        super().__init__(operator_model, **kwargs)
+        self.prior = prior
+
+    def reset(self, env) -> None:
+        if self.prior.delay > 0 or self.prior.outlier_rate > 0:
+            raise ValueError(f"{self.name}: operator models with interruptions are not "
+                             f"supported (the prior's mean delay is {self.prior.delay:g} min, "
+                             f"its outlier rate {self.prior.outlier_rate:g}; expected 0)")
+        super().reset(env)
+
+    def _base_rule(self) -> AdaptiveDispatchScheduler:
+        return AdaptiveDispatchScheduler(self.prior, hedge=True, operator_means=self.operator_means,
+                                         name="dispatch_hedged")
+
+    def act(self, td: TensorDictBase) -> torch.Tensor:
+        action = super().act(td)
+        self.base.tracker.record(td["agent"], action)  # the action taken, not the rule's own
+        return action
+
+    def _futures(self, rows: torch.Tensor, task: torch.Tensor, elapsed: torch.Tensor
+                 ) -> tuple[torch.Tensor, torch.Tensor]:
         """``K`` futures of the envs ``rows [n]`` drawn from the hedged rule's posterior
         predictive: each draw's task levels from the pace posterior, then every task's noise.
         Where the operator is on task ``task [n]`` (``-1``: idle) for ``elapsed [n]`` minutes,
@@ -247,44 +310,11 @@ class RolloutScheduler(Scheduler):
         current = future.gather(2, k.view(n, 1, 1).expand(n, K, 1)).squeeze(-1)
         return future, torch.where(todo, now, current)
 
-    def _simulate(self, src: torch.Tensor, pos: torch.Tensor, action: torch.Tensor,
-                  future: torch.Tensor, end_c: torch.Tensor, end_o: torch.Tensor) -> torch.Tensor:
-        """Total times ``[p, K]`` of starting task ``action [p]`` in env ``src [p]`` of the
-        scheduled batch (state ``pos [p]`` of the look-ahead), then following the rule."""
-        K, p = self.samples, action.numel()
-        sim, rule = self._sim(p * K)
-        # the observable state only; the hidden durations are this look-ahead's own draws
-        sim.state.update_(self.env.state.exclude("hidden", "log")[src.repeat_interleave(K)])
-        pos = pos.repeat_interleave(K)
-        k = torch.arange(K, device=pos.device).repeat(p)
-        hidden = sim.state["hidden"]
-        hidden["op_times"][:, 0] = future[pos, k]
-        hidden["busy_end"][:, COBOT] = end_c[pos]
-        hidden["busy_end"][:, OPERATOR] = end_o[pos, k]
-        td = TensorDict({"action": action.repeat_interleave(K) + 1}, batch_size=[p * K],
-                        device=sim.device)
-        if self.prior is not None:  # the hedged rule goes on from what the real one knows
-            copy = src.repeat_interleave(K)
-            for name in PaceEstimate.FIELDS:
-                getattr(rule.pace, name).copy_(getattr(self.base.pace, name)[copy])
-            rule.tracker = CompletionTracker(sim)
-            rule.tracker.record(sim.state["agent"], td["action"])
-        td = sim.step(td)["next"]
-
-        def policy(t: TensorDictBase) -> TensorDictBase:
-            return t.set("action", rule.act(t))
-
-        ep = run_to_termination(sim, policy, td=td)
-        return ep["total_time"].double().view(p, K)
-
-    def _sim(self, size: int) -> tuple[HRCSchedulingEnv, DispatchScheduler]:
-        """A simulation env of ``size`` envs (cached per size) and the rule bound to it."""
-        if size not in self._sims:
-            env = self.env
-            problem = Problem(env.assembly, self.model, iterations=1, stress=env.stress_cfg,
-                              waiting=env.wait_enabled)
-            sim = HRCSchedulingEnv(problem, num_envs=size, device=env.device, seed=0)
-            rule = self._base_rule()
-            rule.reset(sim)
-            self._sims[size] = (sim, rule)
-        return self._sims[size]
+    def _start_continuations(self, rule: AdaptiveDispatchScheduler, sim: HRCSchedulingEnv,
+                             src: torch.Tensor, action: torch.Tensor) -> None:
+        """The simulated rule goes on from what the real one knows: its posterior, and a
+        completion tracker that has seen ``action`` taken."""
+        for name in PaceEstimate.FIELDS:
+            getattr(rule.pace, name).copy_(getattr(self.base.pace, name)[src])
+        rule.tracker = CompletionTracker(sim)
+        rule.tracker.record(sim.state["agent"], action)

@@ -86,8 +86,9 @@ def _setup1_only(what: str) -> Callable[[Problem, bool], str | None]:
 
 
 def _rollout_hedged_applies(problem: Problem, has_policy: bool) -> str | None:
-    if problem.iterations != 1:
-        return "rollout_hedged simulates one folder per episode (setup 1) only"
+    setup1 = _setup1_only("rollout_hedged simulates one folder per episode (setup 1) only")
+    if (why := setup1(problem, has_policy)) is not None:
+        return why
     if float(getattr(problem.operator_model, "interruption_rate", 0.0)) > 0:
         return ("rollout_hedged does not draw interruptions (the operator model's "
                 "interruption_rate is > 0)")
@@ -194,19 +195,18 @@ def _rollout(hedged: bool) -> Callable[[BuildInputs], Built]:
     """``rollout`` (over ``dispatch``, the future from the operator model) or ``rollout_hedged``
     (over ``dispatch_hedged``, the future from its pace posterior)."""
     def build(inputs: BuildInputs) -> Built:
-        from hrc_torchrl.schedulers.lookahead import RolloutScheduler
+        from hrc_torchrl.schedulers.lookahead import HedgedRolloutScheduler, RolloutScheduler
 
         # the look-ahead's base is the replan rule, whatever scheduler.dispatch.rule says; it
         # moves its model to the env's device, so it gets its own (shallow) copy of the problem's
-        sched = RolloutScheduler(copy.copy(inputs.problem.operator_model),
-                                 operator_means=dispatch_means(inputs),
-                                 prior=pace_prior(inputs) if hedged else None,
-                                 **_rollout_kwargs(inputs.settings))
+        model = copy.copy(inputs.problem.operator_model)
+        kwargs = {"operator_means": dispatch_means(inputs), **_rollout_kwargs(inputs.settings)}
         if hedged:
-            return sched, {"base": "dispatch_hedged",
-                           "future": "drawn from the online pace posterior"}
-        return sched, {"base": "dispatch (replan)",
-                       "expected_times": inputs.settings["dispatch"]["expected_times"]}
+            return (HedgedRolloutScheduler(model, pace_prior(inputs), **kwargs),
+                    {"base": "dispatch_hedged", "future": "drawn from the online pace posterior"})
+        return RolloutScheduler(model, **kwargs), {
+            "base": "dispatch (replan)",
+            "expected_times": inputs.settings["dispatch"]["expected_times"]}
     return build
 
 
