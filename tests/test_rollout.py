@@ -24,7 +24,7 @@ from hrc_torchrl.problem.problem import Problem
 from hrc_torchrl.schedulers import Clairvoyant, DispatchScheduler
 from hrc_torchrl.schedulers.lookahead import RolloutScheduler
 from hrc_torchrl.sim import HRCSchedulingEnv
-from hrc_torchrl.sim.episodes import run_to_termination
+from hrc_torchrl.sim.episodes import run_to_folder_end, run_to_termination
 
 
 def _setup(scenario: str = "high_variance", episodes: int = 24):
@@ -116,6 +116,29 @@ def test_rollout_never_reads_the_sampled_durations() -> None:
     env.busy_end[busy, OPERATOR] += 5.0
     r.reset(env)  # re-seeds the look-ahead's generator
     assert torch.equal(r.act(td), first)
+
+
+def test_rollout_futures_on_a_population_are_independent_operators() -> None:
+    """On a population model each of a state's ``K`` futures is a folder of its own operator
+    (the population's spread of paces), not ``K`` folders of one operator (the spread of one
+    operator's days only: about 0.008 here against 0.020)."""
+    problem, model, means, times = _setup("population", episodes=2)
+    r = RolloutScheduler(model, operator_means=means, samples=4000, max_envs=4000)
+    env = make_eval_env(problem, r, times)
+    env.reset()
+    r.reset(env)
+    future, _ = r._futures(torch.tensor([0, 1]), torch.tensor([-1, -1]), torch.zeros(2))
+    op = torch.isfinite(future[0, 0])
+
+    def pace_spread(draws: torch.Tensor) -> float:  # variance of each draw's mean log duration
+        return float(torch.log(draws[:, op]).mean(1).var())
+
+    gen = torch.Generator().manual_seed(0)
+    population = pace_spread(model.sample((4000,), gen))
+    one_operator = pace_spread(model.sample((1, 4000), gen)[0])
+    assert one_operator < 0.6 * population
+    for state in future:
+        assert abs(pace_spread(state) - population) < 0.15 * population
 
 
 def test_infinite_caution_is_dispatch_and_never_beats_clairvoyant() -> None:
@@ -235,13 +258,14 @@ def test_evaluate_runs_rollout_and_validates_its_config(tmp_path: Path) -> None:
 
 
 # ---- rollout_hedged: the look-ahead over dispatch_hedged, the future from its pace posterior --
-def _hedged_setup(episodes: int, samples: int, z: float = 2.0, *extra: str):
+def _hedged_setup(episodes: int, samples: int, z: float = 2.0, *extra: str,
+                  scenario: str = "population"):
     from omegaconf import OmegaConf
 
     from hrc_torchrl.schedulers import registry
     from hrc_torchrl.schedulers.solver import nominal_schedule
 
-    cfg = compose_config(["scenario=population", f"scheduler.rollout.samples={samples}",
+    cfg = compose_config([f"scenario={scenario}", f"scheduler.rollout.samples={samples}",
                           f"scheduler.rollout.z={z}", *extra], config_name="evaluate")
     problem = problem_from_cfg(cfg)
     inputs = registry.BuildInputs(problem, nominal_schedule(problem.assembly),
@@ -271,13 +295,19 @@ def test_posterior_level_draws_have_the_estimate_s_moments() -> None:
     assert float(torch.corrcoef(draws[2, :, [k0, k1]].T)[0, 1]) > 0.5
 
 
-def test_rollout_hedged_continuations_replay_dispatch_hedged_exactly() -> None:
+@pytest.mark.parametrize(("scenario", "episodes", "folders"),
+                         [("population", 16, 1), ("shift", 2, 3)])
+def test_rollout_hedged_continuations_replay_dispatch_hedged_exactly(scenario, episodes,
+                                                                     folders) -> None:
     """At every decision of a ``dispatch_hedged`` run, a continuation of the look-ahead fed the
     folder's own hidden draws (its posterior copied, its completion tracker primed with the
-    action) ends every folder at the same minute as the run itself."""
-    problem, inputs, registry, times = _hedged_setup(16, 2)
-    ref = torch.as_tensor(run_scheduler(problem, registry.build("dispatch_hedged", inputs)[0],
-                                        times).total_time)
+    action) ends the folder at the same minute as the run itself. In a shift that is the
+    folder the decision is in, with the posterior carried over from the folders before."""
+    problem, inputs, registry, times = _hedged_setup(
+        episodes, 2, 2.0, f"scenario.iterations={folders}", scenario=scenario)
+    run = run_scheduler(problem, registry.build("dispatch_hedged", inputs)[0], times)
+    folder_end = torch.as_tensor(run.iteration_times).cumsum(1)  # [E, I] the clock at each end
+    assert torch.allclose(folder_end[:, -1], torch.as_tensor(run.total_time), atol=1e-4)
     r = registry.build("rollout_hedged", inputs)[0]
     env = make_eval_env(problem, r, times)
     td = env.reset()
@@ -286,15 +316,17 @@ def test_rollout_hedged_continuations_replay_dispatch_hedged_exactly() -> None:
     while not bool(env.terminated.all()):
         base = r.base.act(td)
         rows = (~env.terminated).nonzero().squeeze(-1)
+        it = env.state["iter_index"][rows]
         hidden = env.state["hidden"]
-        future = hidden["op_times"][rows, 0].unsqueeze(1).expand(-1, 2, -1)
+        future = hidden["op_times"][rows, it].unsqueeze(1).expand(-1, 2, -1)
         end = hidden["busy_end"][rows]
-        total = r._simulate(rows, torch.arange(rows.numel()), base[rows] - 1, future,
+        clock = r._simulate(rows, torch.arange(rows.numel()), base[rows] - 1, future,
                             end[:, 0], end[:, OPERATOR].unsqueeze(1).expand(-1, 2))
-        assert torch.allclose(total[:, 0], ref[rows], atol=1e-5) and (total[:, 1] == total[:, 0]).all()
+        assert torch.allclose(clock[:, 0], folder_end[rows, it].to(clock.dtype), atol=1e-4)
+        assert (clock[:, 1] == clock[:, 0]).all()
         td = env.step(_action_td(base, env))["next"]
         steps += 1
-    assert steps >= env.T
+    assert steps >= env.T * env.iterations
 
 
 def test_rollout_hedged_future_is_conditioned_on_the_task_in_progress() -> None:
@@ -326,7 +358,7 @@ def test_rollout_hedged_gate_validity_and_what_it_never_reads() -> None:
     """With a gate no gain passes, ``rollout_hedged`` is exactly ``dispatch_hedged``; with
     ``z = 0`` it overrides the rule, takes valid actions only and no folder beats its
     clairvoyant optimum; scrambling the folders' hidden draws changes none of its look-ahead
-    values. Interruptions and shifts are refused by name."""
+    values. Interruptions and the stress setup are refused by name."""
     problem, inputs, registry, times = _hedged_setup(8, 8, 1e9)
     ref = run_scheduler(problem, registry.build("dispatch_hedged", inputs)[0], times).total_time
     cautious = registry.build("rollout_hedged", inputs)[0]
@@ -334,7 +366,7 @@ def test_rollout_hedged_gate_validity_and_what_it_never_reads() -> None:
     assert (run_scheduler(problem, cautious, times).total_time == ref).all()
     assert cautious.counts["looked_ahead"] > 0 and cautious.counts["switched"] == 0
     r = registry.build("rollout_hedged", inputs)[0]
-    r.z = 0.0
+    r.z, r.samples = 0.0, 2
     ours = run_scheduler(problem, r, times, check_actions=True).total_time
     assert r.counts["switched"] > 0 and (ours != ref).any()
     assert (ours >= run_bound(problem, Clairvoyant(), times).total_time - 1e-4).all()
@@ -362,5 +394,33 @@ def test_rollout_hedged_gate_validity_and_what_it_never_reads() -> None:
     refused = registry.build("rollout_hedged", told)[0]
     with pytest.raises(ValueError, match="rollout_hedged: operator models with interruptions"):
         refused.reset(make_eval_env(interrupted, refused, folders))
-    shift = problem_from_cfg(compose_config(["scenario=shift"], config_name="evaluate"))
-    assert "setup 1" in registry.not_applicable("rollout_hedged", shift, False)
+    stress, told, _, folders = _hedged_setup(1, 2, 2.0, scenario="stress_fatigue")
+    assert "stress setup" in registry.not_applicable("rollout_hedged", stress, False)
+    refused = registry.build("rollout_hedged", told)[0]
+    stress_env = make_eval_env(stress, refused, folders)
+    with pytest.raises(ValueError, match="rollout_hedged: the stress setup is not supported"):
+        refused.reset(stress_env)
+    with pytest.raises(ValueError, match="rests between folders are not supported"):
+        run_to_folder_end(stress_env, lambda t: t, stress_env.reset())
+
+
+def test_rollout_hedged_in_a_shift_is_valid_and_gated() -> None:
+    """In a shift (one operator, here 3 folders, the posterior carried across them) an
+    impassable gate is exactly ``dispatch_hedged``; ``z = 0`` overrides it in later folders
+    too, with valid actions only, and no folder ends before its clairvoyant optimum."""
+    problem, inputs, registry, times = _hedged_setup(2, 8, 1e9, "scenario.iterations=3",
+                                                     scenario="shift")
+    assert registry.not_applicable("rollout_hedged", problem, False) is None
+    ref = run_scheduler(problem, registry.build("dispatch_hedged", inputs)[0], times)
+    cautious = registry.build("rollout_hedged", inputs)[0]
+    assert (run_scheduler(problem, cautious, times).total_time == ref.total_time).all()
+    assert cautious.counts["looked_ahead"] > 0 and cautious.counts["switched"] == 0
+    r = registry.build("rollout_hedged", inputs)[0]
+    r.z, r.samples = 0.0, 2
+    ours = run_scheduler(problem, r, times, check_actions=True)
+    assert r.counts["switched"] > 0
+    changed = ours.iteration_times != ref.iteration_times  # [E, I]
+    assert changed[:, 1:].any()  # not only in the first folder
+    E, folders, T = times.shape
+    per_folder, _ = Clairvoyant().solve(problem.assembly, times.reshape(E * folders, 1, T))
+    assert (ours.iteration_times.reshape(-1) >= per_folder - 1e-4).all()

@@ -27,7 +27,8 @@ therefore a measured lower bound on how much an online scheduler can gain over `
 Cost: each look-ahead decision simulates ``candidates * K`` continuations of up to ``T`` steps,
 each step running the rule (``[M, T, 2^k]`` for ``k`` common tasks), in chunks of ``max_envs``
 simulated envs. 40-50 min for 1000 folders with ``K = 64`` on the 2-core CPU machine, so it is
-not in the evaluation's default scheduler list. Setup 1 only (one folder per episode).
+not in the evaluation's default scheduler list. ``rollout`` is for setup 1 only (one folder per
+episode).
 
 ``rollout_hedged`` is the same look-ahead over ``dispatch_hedged``
 (:class:`~hrc_torchrl.schedulers.adaptive.AdaptiveDispatchScheduler`, ``hedge=True``) with the
@@ -46,6 +47,16 @@ lower bound on what an online scheduler can gain over that rule. Models with int
 not supported (the estimate moment-matches them; these draws would not). Each of its
 continuation steps runs the hedged estimate: 74 min for 1000 folders with ``K = 64`` on one
 thread of the 2-core CPU machine.
+
+``rollout_hedged`` also runs on episodes of several folders of one operator (``shift``; not the
+stress setup, whose rests and stress costs come after a folder's end): the posterior is the
+rule's, carried across the folders so far, and each continuation ends when the folder of the
+decision ends (:func:`~hrc_torchrl.sim.episodes.run_to_folder_end`), scoring a candidate by
+that folder's end. In a shift that horizon leaves out what a candidate changes for the later
+folders (what the estimate will have learnt from it), so there the look-ahead is an online
+scheduler but no longer an exact policy-improvement step over the whole shift: a gain it
+measures over ``dispatch_hedged`` is still a lower bound on the headroom, and finding none says
+nothing about the value of that information.
 """
 
 from __future__ import annotations
@@ -64,7 +75,7 @@ from hrc_torchrl.problem.problem import Problem
 from hrc_torchrl.schedulers import DispatchScheduler, Scheduler
 from hrc_torchrl.schedulers.adaptive import AdaptiveDispatchScheduler, CompletionTracker
 from hrc_torchrl.sim import HRCSchedulingEnv
-from hrc_torchrl.sim.episodes import run_to_termination
+from hrc_torchrl.sim.episodes import run_to_folder_end
 
 
 class RolloutScheduler(Scheduler):
@@ -103,15 +114,19 @@ class RolloutScheduler(Scheduler):
                                      "conditional_fallbacks"), 0)
 
     def reset(self, env) -> None:
-        if env.iterations != 1:
-            raise ValueError(f"{self.name}: setup 1 only (one folder per episode), the env has "
-                             f"{env.iterations} iterations")
+        self._check_env(env)
         super().reset(env)
         self.model.to(env.device)  # its draws go into env tensors
         self.base = self._base_rule()
         self.base.reset(env)
         self.gen = torch.Generator(device=env.device).manual_seed(self.seed)
         self._sims: dict[int, tuple[HRCSchedulingEnv, DispatchScheduler]] = {}
+
+    def _check_env(self, env) -> None:
+        """Refuse an env this look-ahead does not simulate: ``rollout`` is for setup 1 only."""
+        if env.iterations != 1:
+            raise ValueError(f"{self.name}: setup 1 only (one folder per episode), the env has "
+                             f"{env.iterations} iterations")
 
     def _base_rule(self) -> DispatchScheduler:
         """The rule looked ahead over, for the scheduled env and for each simulation env."""
@@ -148,8 +163,9 @@ class RolloutScheduler(Scheduler):
         return action
 
     def _q_values(self, rows: torch.Tensor, cand: torch.Tensor) -> torch.Tensor:
-        """Total times ``[n, T, K]`` (float64, minutes; 0 where ``cand [n, T]`` is False) of
-        every candidate of the states ``rows [n]`` under ``K`` shared future draws."""
+        """The clock when the current folder ends ``[n, T, K]`` (float64, minutes; 0 where
+        ``cand [n, T]`` is False; in setup 1 the episode's total time) for every candidate of
+        the states ``rows [n]`` under ``K`` shared future draws."""
         env, K = self.env, self.samples
         state = env.state.exclude("hidden", "log")[rows]  # what a controller knows
         n = rows.numel()
@@ -205,8 +221,9 @@ class RolloutScheduler(Scheduler):
 
     def _simulate(self, src: torch.Tensor, pos: torch.Tensor, action: torch.Tensor,
                   future: torch.Tensor, end_c: torch.Tensor, end_o: torch.Tensor) -> torch.Tensor:
-        """Total times ``[p, K]`` of starting task ``action [p]`` in env ``src [p]`` of the
-        scheduled batch (state ``pos [p]`` of the look-ahead), then following the rule."""
+        """The clock when the current folder ends ``[p, K]`` after starting task ``action [p]``
+        in env ``src [p]`` of the scheduled batch (state ``pos [p]`` of the look-ahead), then
+        following the rule."""
         K, p = self.samples, action.numel()
         sim, rule = self._sim(p * K)
         # the observable state only; the hidden durations are this look-ahead's own draws
@@ -214,7 +231,8 @@ class RolloutScheduler(Scheduler):
         pos = pos.repeat_interleave(K)
         k = torch.arange(K, device=pos.device).repeat(p)
         hidden = sim.state["hidden"]
-        hidden["op_times"][:, 0] = future[pos, k]
+        folder = sim.state["iter_index"].clone()  # the folder being looked ahead in
+        hidden["op_times"][torch.arange(p * K, device=pos.device), folder] = future[pos, k]
         hidden["busy_end"][:, COBOT] = end_c[pos]
         hidden["busy_end"][:, OPERATOR] = end_o[pos, k]
         td = TensorDict({"action": action.repeat_interleave(K) + 1}, batch_size=[p * K],
@@ -225,8 +243,7 @@ class RolloutScheduler(Scheduler):
         def policy(t: TensorDictBase) -> TensorDictBase:
             return t.set("action", rule.act(t))
 
-        ep = run_to_termination(sim, policy, td=td)
-        return ep["total_time"].double().view(p, K)
+        return run_to_folder_end(sim, policy, td, folder).double().view(p, K)
 
     def _start_continuations(self, rule: DispatchScheduler, sim: HRCSchedulingEnv,
                              src: torch.Tensor, action: torch.Tensor) -> None:
@@ -237,8 +254,8 @@ class RolloutScheduler(Scheduler):
         """A simulation env of ``size`` envs (cached per size) and the rule bound to it."""
         if size not in self._sims:
             env = self.env
-            problem = Problem(env.assembly, self.model, iterations=1, stress=env.stress_cfg,
-                              waiting=env.wait_enabled)
+            problem = Problem(env.assembly, self.model, iterations=env.iterations,
+                              stress=env.stress_cfg, waiting=env.wait_enabled)
             sim = HRCSchedulingEnv(problem, num_envs=size, device=env.device, seed=0)
             rule = self._base_rule()
             rule.reset(sim)
@@ -257,12 +274,16 @@ class HedgedRolloutScheduler(RolloutScheduler):
         super().__init__(operator_model, **kwargs)
         self.prior = prior
 
-    def reset(self, env) -> None:
+    def _check_env(self, env) -> None:
+        """Any number of folders per episode, but no stress setup (its rests and stress costs
+        lie beyond the folder's end); no interruptions."""
+        if env.stress_cfg.enabled:
+            raise ValueError(f"{self.name}: the stress setup is not supported (its look-ahead "
+                             f"ends at the folder's end, before the rests and stress costs)")
         if self.prior.delay > 0 or self.prior.outlier_rate > 0:
             raise ValueError(f"{self.name}: operator models with interruptions are not "
                              f"supported (the prior's mean delay is {self.prior.delay:g} min, "
                              f"its outlier rate {self.prior.outlier_rate:g}; expected 0)")
-        super().reset(env)
 
     def _base_rule(self) -> AdaptiveDispatchScheduler:
         return AdaptiveDispatchScheduler(self.prior, hedge=True, operator_means=self.operator_means,

@@ -86,9 +86,9 @@ def _setup1_only(what: str) -> Callable[[Problem, bool], str | None]:
 
 
 def _rollout_hedged_applies(problem: Problem, has_policy: bool) -> str | None:
-    setup1 = _setup1_only("rollout_hedged simulates one folder per episode (setup 1) only")
-    if (why := setup1(problem, has_policy)) is not None:
-        return why
+    if problem.stress.enabled:
+        return ("rollout_hedged looks ahead to the folder's end only, not to the stress "
+                "setup's rests and stress costs")
     if float(getattr(problem.operator_model, "interruption_rate", 0.0)) > 0:
         return ("rollout_hedged does not draw interruptions (the operator model's "
                 "interruption_rate is > 0)")
