@@ -366,7 +366,7 @@ def test_rollout_hedged_gate_validity_and_what_it_never_reads() -> None:
     assert (run_scheduler(problem, cautious, times).total_time == ref).all()
     assert cautious.counts["looked_ahead"] > 0 and cautious.counts["switched"] == 0
     r = registry.build("rollout_hedged", inputs)[0]
-    r.z, r.samples = 0.0, 2
+    r.z = 0.0
     ours = run_scheduler(problem, r, times, check_actions=True).total_time
     assert r.counts["switched"] > 0 and (ours != ref).any()
     assert (ours >= run_bound(problem, Clairvoyant(), times).total_time - 1e-4).all()
