@@ -7,6 +7,7 @@
     python benchmarks/pace_headroom.py --prior-outlier-rate 0 \
         scenario.operator_model.interruption_rate=0.03
     python benchmarks/pace_headroom.py --scenario shift --prior-population fitted.yaml
+    python benchmarks/pace_headroom.py --scenario shift --explore-sample --explore-optimism 0.25 1
 
 On the evaluation's folders (the same ``eval_seed`` and sampler as ``python -m
 hrc_torchrl.evaluate``) it runs ``dispatch`` (the population's expected times),
@@ -22,6 +23,11 @@ it works with; what is left is the task-level noise and the certainty-equivalent
 the expected makespan under the task-level noise alone). ``--prior-population`` adds
 ``dispatch_hedged`` on the prior of another population block (``operator_model`` YAML, e.g.
 written by ``python -m hrc_torchrl.fit``): a site's fitted population run on the true one.
+``--explore-sample`` / ``--explore-optimism K ...`` add ``dispatch_hedged`` variants that
+explore to learn the operator's task profile sooner
+(:class:`~hrc_torchrl.schedulers.adaptive.ExploringDispatchScheduler`: posterior sampling per
+folder; optimism of ``K`` posterior sds on each task's profile), each paired with
+``dispatch_hedged``: what exploring is worth against planning on the posterior mean.
 Scenarios with a population operator model only (``kind: population``); ``key=value``
 arguments are config overrides for every scenario.
 """
@@ -47,6 +53,7 @@ from hrc_torchrl.problem.pace import PacePrior
 from hrc_torchrl.schedulers import registry
 from hrc_torchrl.schedulers.adaptive import (
     AdaptiveDispatchScheduler,
+    ExploringDispatchScheduler,
     FolderClairvoyant,
     PaceOracleDispatchScheduler,
 )
@@ -57,7 +64,8 @@ from hrc_torchrl.schedulers.solver import nominal_schedule
 def headroom(scenario: str, episodes: int, eval_seed: int, resamples: int,
              overrides: tuple[str, ...] = (), prior_sd_task: tuple[float, ...] = (),
              prior_outlier_rate: tuple[float, ...] = (),
-             prior_population: tuple[str, ...] = ()) -> list[dict]:
+             prior_population: tuple[str, ...] = (), explore_sample: bool = False,
+             explore_optimism: tuple[float, ...] = ()) -> list[dict]:
     """One row per scheduler: ``name``, ``mean``, ``vs_dispatch`` / ``p95_vs_dispatch``
     (paired, with CIs), ``closes`` (share of ``dispatch``'s gap to the bound closed); a row
     with another prior also ``vs_hedged`` (paired with ``dispatch_hedged`` on the model's own).
@@ -66,7 +74,9 @@ def headroom(scenario: str, episodes: int, eval_seed: int, resamples: int,
     ``prior_outlier_rate``: the same with the estimate's outlier rate (0: the plain filter,
     which believes every completion) instead of the model's interruption rate;
     ``prior_population``: the same on the prior (and the expected times before any
-    observation) of each of these population blocks (YAML files)."""
+    observation) of each of these population blocks (YAML files). ``explore_sample`` /
+    ``explore_optimism``: also the exploring variants of ``dispatch_hedged`` (posterior sampling;
+    optimism of each of these ``kappa``), paired with it too."""
     cfg = compose_config([f"scenario={scenario}", *overrides], config_name="evaluate")
     problem = problem_from_cfg(cfg)
     model = problem.operator_model
@@ -100,6 +110,9 @@ def headroom(scenario: str, episodes: int, eval_seed: int, resamples: int,
         rule = registry.build("dispatch_hedged", told)[0]
         rule.name = f"dispatch_hedged (prior {Path(path).name})"
         schedulers.append(rule)
+    explore = [{"explore": "sample"}] if explore_sample else []
+    explore += [{"explore": "optimism", "kappa": k} for k in explore_optimism]
+    schedulers += [ExploringDispatchScheduler(prior, operator_means=means, **kw) for kw in explore]
     schedulers += [PaceOracleDispatchScheduler(prior, level.cpu(), operator_means=means),
                   PaceOracleDispatchScheduler(prior, level.cpu(), hedge=True, operator_means=means,
                                               name="dispatch_pace_oracle_hedged")]
@@ -149,6 +162,10 @@ def main() -> None:
                     help="add dispatch_hedged with these outlier rates in its prior")
     ap.add_argument("--prior-population", nargs="+", default=[],
                     help="add dispatch_hedged on the prior of these population blocks (YAML)")
+    ap.add_argument("--explore-sample", action="store_true",
+                    help="add dispatch_hedged exploring by posterior sampling (a draw per folder)")
+    ap.add_argument("--explore-optimism", type=float, nargs="+", default=[],
+                    help="add dispatch_hedged exploring by optimism of these many posterior sds")
     argv = sys.argv[1:]  # key=value anywhere on the line: config overrides
     overrides = [a for a in argv if "=" in a and not a.startswith("-")]
     args = ap.parse_args([a for a in argv if a not in overrides])
@@ -160,7 +177,8 @@ def main() -> None:
     for scenario in args.scenario:
         for r in headroom(scenario, args.episodes, args.eval_seed, args.resamples,
                           tuple(overrides), tuple(args.prior_sd_task),
-                          tuple(args.prior_outlier_rate), tuple(args.prior_population)):
+                          tuple(args.prior_outlier_rate), tuple(args.prior_population),
+                          args.explore_sample, tuple(args.explore_optimism)):
             d, q, h = r.get("vs_dispatch"), r.get("p95_vs_dispatch"), r.get("vs_hedged")
             cells = [scenario, r["name"], f"{r['mean']:.3f}", f"{r['p95']:.3f}",
                      f"{d['mean']:+.3f} [{d['ci_low']:+.3f}, {d['ci_high']:+.3f}]" if d else "—",

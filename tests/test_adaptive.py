@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import math
 
 import numpy as np
@@ -15,6 +16,7 @@ from hrc_torchrl.problem.pace import PaceEstimate, PacePrior
 from hrc_torchrl.schedulers import registry
 from hrc_torchrl.schedulers.adaptive import (
     AdaptiveDispatchScheduler,
+    ExploringDispatchScheduler,
     FolderClairvoyant,
     PaceOracleDispatchScheduler,
 )
@@ -386,6 +388,54 @@ def test_learning_the_task_profile_shortens_shifts(folder_assembly) -> None:
     assert diff.mean() < -4 * diff.std() / math.sqrt(len(diff))
 
 
+def test_exploring_rules_reduce_to_dispatch_hedged_and_draw_one_profile_per_folder(
+        folder_assembly) -> None:
+    """``ExploringDispatchScheduler`` (benchmarks/pace_headroom.py ``--explore-*``): no optimism
+    is ``dispatch_hedged`` exactly, and so is posterior sampling where the prior has no
+    profile to sample; with one, each env plans every folder on one draw of the profile, a new
+    one at every folder, the same for the same seed, and takes valid actions only."""
+    problem, inputs = _problem("shift", "scenario.operator_model.sd_operator_task=0.1",
+                               "scenario.operator_model.task_log_sd=0.08")
+    times = sample_folders(problem, 8, 5)
+    prior, means = registry.pace_prior(inputs), registry.dispatch_means(inputs)
+    hedged = run_scheduler(problem, registry.build("dispatch_hedged", inputs)[0], times)
+    none = ExploringDispatchScheduler(prior, explore="optimism", kappa=0.0, operator_means=means)
+    assert np.array_equal(run_scheduler(problem, none, times).total_time, hedged.total_time)
+    flat = dataclasses.replace(prior, sd_task=0.0)
+    plain = AdaptiveDispatchScheduler(flat, hedge=True, operator_means=means, name="flat")
+    sampled = ExploringDispatchScheduler(flat, explore="sample", operator_means=means)
+    assert np.array_equal(run_scheduler(problem, sampled, times).total_time,
+                          run_scheduler(problem, plain, times).total_time)
+
+    class Recording(ExploringDispatchScheduler):
+        def _follow(self):
+            super()._follow()
+            self.seen.append((self.env.state["iter_index"].clone(), self.profile.clone()))
+
+    def run(seed):
+        rule = Recording(prior, explore="sample", seed=seed, operator_means=means)
+        rule.seen = []
+        return run_scheduler(problem, rule, times, check_actions=True).total_time, rule.seen
+
+    total, seen = run(0)
+    assert np.array_equal(run(0)[0], total) and not np.array_equal(run(1)[0], total)
+    folders = torch.stack([f for f, _ in seen])  # [decisions, N]
+    profiles = torch.stack([p for _, p in seen])  # [decisions, N, T]
+    ops = torch.tensor(problem.assembly.operator_tasks)
+    for e in range(times.shape[0]):
+        drawn = {}
+        for f, p in zip(folders[:, e].tolist(), profiles[:, e], strict=True):
+            drawn.setdefault(f, p)
+            assert torch.equal(p, drawn[f])  # one draw for the whole folder
+        assert len(drawn) == problem.iterations
+        draws = torch.stack(list(drawn.values()))[:, ops]
+        assert bool((draws[1:] != draws[:-1]).all())  # a new draw at every folder
+    with pytest.raises(ValueError, match="explore must be one of"):
+        ExploringDispatchScheduler(prior, explore="greedy")
+    with pytest.raises(ValueError, match="kappa must be >= 0"):
+        ExploringDispatchScheduler(prior, explore="optimism", kappa=-1.0)
+
+
 @pytest.mark.parametrize("scenario", ["population", "shift", "stress_fatigue"])
 def test_existing_rules_and_bounds_run_on_the_new_scenarios(scenario, folder_assembly) -> None:
     problem, inputs = _problem(scenario)
@@ -457,8 +507,6 @@ def test_adaptive_never_reads_the_hidden_durations(folder_assembly) -> None:
 
 
 def test_problem_keeps_fatigue_and_prior_when_the_model_is_replaced(folder_assembly) -> None:
-    import dataclasses
-
     from hrc_torchrl.errors import ConfigError
     from hrc_torchrl.problem.operator_models import OperatorTimeBank
     from hrc_torchrl.problem.problem import Problem
@@ -610,8 +658,14 @@ def test_pace_headroom_benchmark_rows(folder_assembly, tmp_path) -> None:
     rows = {r["name"]: r for r in bench.headroom(
         "shift", 8, 7, resamples=50, overrides=("scenario.operator_model.sd_operator_task=0.1",
                                                 "scenario.operator_model.interruption_rate=0.05"),
-        prior_sd_task=(0.1, 0.0), prior_outlier_rate=(0.05, 0.0))}
+        prior_sd_task=(0.1, 0.0), prior_outlier_rate=(0.05, 0.0), explore_sample=True,
+        explore_optimism=(0.0, 1.0))}
     hedged = rows["dispatch_hedged"]["mean"]
+    # the exploring variants, paired with dispatch_hedged: no optimism is it exactly
+    assert rows["dispatch_hedged (explore: optimism 0)"]["mean"] == hedged
+    for name in ("dispatch_hedged (explore: posterior sample)",
+                 "dispatch_hedged (explore: optimism 1)"):
+        assert rows[name]["mean"] != hedged and "vs_hedged" in rows[name]
     assert rows["dispatch_hedged (prior sd_task=0.1)"]["mean"] == hedged
     assert rows["dispatch_hedged (prior sd_task=0)"]["mean"] != hedged
     # and on the outlier rate: the model's interruption rate is the default

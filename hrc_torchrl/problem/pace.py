@@ -263,19 +263,26 @@ class PaceEstimate:
         cross = c[:, 0, 2:] + c[:, 1, 2:]
         return mean.unsqueeze(-1) + self.mean[:, 2:], var.unsqueeze(-1) + diag + 2.0 * cross
 
-    def sample_task_levels(self, rows: torch.Tensor, samples: int,
-                           generator: torch.Generator | None) -> torch.Tensor:
-        """``samples`` draws ``[n, samples, T]`` float64 of each task's level ``u + v + w_k +
-        l_i`` from the joint posterior of the envs ``rows`` (int64 ``[n]``): the state ``[u, v,
-        w]`` drawn from ``N(mean, cov)`` (through ``cov``'s eigendecomposition, which allows its
-        zero rows: the tasks the operator cannot do, NaN in the result), so that the tasks'
-        levels are as correlated as the estimate says."""
+    def sample_state(self, rows: torch.Tensor, samples: int,
+                     generator: torch.Generator | None) -> torch.Tensor:
+        """``samples`` draws ``[n, samples, D]`` float64 of the state ``[u, v, w]`` of the envs
+        ``rows`` (int64 ``[n]``) from ``N(mean, cov)``, through ``cov``'s eigendecomposition,
+        which allows its zero rows (the tasks the operator cannot do: ``w_k = 0`` in every
+        draw)."""
         mean, cov = self.mean[rows], self.cov[rows]
         vals, vecs = torch.linalg.eigh(cov)
         root = vecs * vals.clamp(min=0.0).sqrt().unsqueeze(-2)  # [n, D, D], root root^T = cov
         eps = torch.randn((rows.numel(), samples, self.dim), generator=generator,
                           device=self.device, dtype=torch.float64)
-        x = mean.unsqueeze(1) + torch.einsum("nde,nke->nkd", root, eps)  # [n, K, D]
+        return mean.unsqueeze(1) + torch.einsum("nde,nke->nkd", root, eps)
+
+    def sample_task_levels(self, rows: torch.Tensor, samples: int,
+                           generator: torch.Generator | None) -> torch.Tensor:
+        """``samples`` draws ``[n, samples, T]`` float64 of each task's level ``u + v + w_k +
+        l_i`` from the joint posterior of the envs ``rows`` (int64 ``[n]``; :meth:`sample_state`),
+        so that the tasks' levels are as correlated as the estimate says; NaN where the
+        operator cannot work."""
+        x = self.sample_state(rows, samples, generator)  # [n, K, D]
         off = self._offset()[rows].view(-1, 1, 1)
         level = x[..., :1] + x[..., 1:2] + x[..., 2:] + off
         return torch.where(torch.isfinite(self.prior.base), level,

@@ -1,8 +1,9 @@
 """Adaptive dispatching (docs/populations.md §4): ``dispatch`` re-planning on an online estimate
 of *this* operator's pace (``dispatch_adaptive``), ``dispatch`` with a rest rule that
 anticipates the next folder's stress (``dispatch_rest_ahead``), the per-folder clairvoyant
-bound summed over an episode of several folders (:class:`FolderClairvoyant`), and a reference
-that is told the operator's true pace (:class:`PaceOracleDispatchScheduler`)."""
+bound summed over an episode of several folders (:class:`FolderClairvoyant`), a reference
+that is told the operator's true pace (:class:`PaceOracleDispatchScheduler`) and one that
+explores to learn it sooner (:class:`ExploringDispatchScheduler`)."""
 
 from __future__ import annotations
 
@@ -118,12 +119,17 @@ class AdaptiveDispatchScheduler(DispatchScheduler):
     def act(self, td: TensorDictBase) -> torch.Tensor:
         if self.adapt:
             self._observe()
-            self.estimate.follow(self.pace, self.hedge)
+            self._follow()
         action = super().act(td)
         if self.rest_ahead:
             action = torch.where(self._rest_ahead(td), torch.zeros_like(action), action)
         self.tracker.record(td["agent"], action)
         return action
+
+    def _follow(self) -> None:
+        """Give the makespan estimate the expected times (and, hedged, the uncertainty) that this
+        rule plans on: the pace estimate's."""
+        self.estimate.follow(self.pace, self.hedge)
 
     def _stress_gain(self) -> torch.Tensor:
         """Expected stress added by the next folder ``[N]``: λ × its expected stressing work
@@ -186,6 +192,70 @@ class PaceOracleDispatchScheduler(AdaptiveDispatchScheduler):
         else:
             self.estimate.set_means(mu)
         return DispatchScheduler.act(self, td)
+
+
+class ExploringDispatchScheduler(AdaptiveDispatchScheduler):
+    """A reference for the value of exploring, not a registry entry: ``dispatch_hedged`` that
+    plans on expected times chosen to *learn* the operator's task profile ``w`` sooner, at some
+    cost now (``benchmarks/pace_headroom.py --explore-sample / --explore-optimism``). The
+    estimate itself is ``dispatch_hedged``'s, updated from the same completions.
+
+    - ``explore="sample"``: posterior sampling (Thompson sampling, one draw per folder and env):
+      at each folder's first decision a profile ``w~`` is drawn from the estimate's posterior
+      (:meth:`~hrc_torchrl.problem.pace.PaceEstimate.sample_state`), and the folder is planned
+      as if the task levels were the folder level's posterior mean plus ``w~``: the operator gets
+      the tasks it *may* be fast at, and its completions say whether it is. The hedge keeps the
+      task-level noise and the level's uncertainty, not the profile's (the draw stands for it).
+    - ``explore="optimism"``: optimism under uncertainty, at every decision: each task's level
+      is its posterior mean minus ``kappa`` times its posterior sd beyond the folder level's (the
+      profile's uncertainty: large for tasks the operator has rarely done); variances as
+      ``dispatch_hedged``'s. ``kappa = 0`` is ``dispatch_hedged`` (tested).
+
+    ``seed``: the draws' generator (re-seeded at every :meth:`reset`)."""
+
+    EXPLORE = ("sample", "optimism")
+
+    def __init__(self, prior: PacePrior, *, explore: str, kappa: float = 1.0, seed: int = 0,
+                 operator_means: Sequence[float] | None = None, name: str | None = None):
+        if explore not in self.EXPLORE:
+            raise ValueError(f"ExploringDispatchScheduler: explore must be one of "
+                             f"{list(self.EXPLORE)}, got {explore!r}")
+        if not kappa >= 0.0:
+            raise ValueError(f"ExploringDispatchScheduler: kappa must be >= 0, got {kappa!r}")
+        label = "posterior sample" if explore == "sample" else f"optimism {kappa:g}"
+        super().__init__(prior, hedge=True, operator_means=operator_means,
+                         name=name or f"dispatch_hedged (explore: {label})")
+        self.explore, self.kappa, self.seed = explore, float(kappa), int(seed)
+
+    def reset(self, env) -> None:
+        super().reset(env)
+        self.gen = torch.Generator(device=env.device).manual_seed(self.seed)
+        self.profile = torch.zeros(env.num_envs, env.T, dtype=torch.float64, device=env.device)
+        self.drawn_for = torch.full((env.num_envs,), -1, dtype=torch.long, device=env.device)
+        self.clock = torch.full((env.num_envs,), torch.inf, device=env.device)
+
+    def _follow(self) -> None:
+        pace, prior = self.pace, self.prior
+        mean, var = pace.theta()
+        mean_k, var_k = pace._task_levels(mean, var)  # [N, T]
+        profile_var = (var_k - var.unsqueeze(-1)).clamp(min=0.0)
+        if self.explore == "sample":
+            # a fresh draw where a folder starts (another folder index, or the clock went back:
+            # a new episode)
+            folder, clock = self.env.state["iter_index"], self.env.state["clock"]
+            new = (folder != self.drawn_for) | (clock < self.clock)
+            if bool(new.any()):
+                rows = new.nonzero().squeeze(-1)
+                self.profile[rows] = pace.sample_state(rows, 1, self.gen)[:, 0, 2:]
+            self.drawn_for, self.clock = folder.clone(), clock.clone()
+            level = mean.unsqueeze(-1) + self.profile
+            mu = prior.expected(level, var.unsqueeze(-1).expand_as(level))
+            task_var = prior.task_variance(mu)
+        else:
+            sd = profile_var.sqrt()
+            mu = prior.expected(mean_k - self.kappa * sd, var_k)
+            task_var = prior.task_variance(mu, profile_var)
+        self.estimate.set_means(mu, task_var, torch.expm1(var))
 
 
 class FolderClairvoyant(Clairvoyant):
