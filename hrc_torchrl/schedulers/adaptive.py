@@ -236,9 +236,7 @@ class ExploringDispatchScheduler(AdaptiveDispatchScheduler):
 
     def _follow(self) -> None:
         pace, prior = self.pace, self.prior
-        mean, var = pace.theta()
-        mean_k, var_k = pace._task_levels(mean, var)  # [N, T]
-        profile_var = (var_k - var.unsqueeze(-1)).clamp(min=0.0)
+        mean, var = pace.theta()  # [N] the folder level's posterior
         if self.explore == "sample":
             # a fresh draw where a folder starts (another folder index, or the clock went back:
             # a new episode)
@@ -248,12 +246,13 @@ class ExploringDispatchScheduler(AdaptiveDispatchScheduler):
                 rows = new.nonzero().squeeze(-1)
                 self.profile[rows] = pace.sample_state(rows, 1, self.gen)[:, 0, 2:]
             self.drawn_for, self.clock = folder.clone(), clock.clone()
-            level = mean.unsqueeze(-1) + self.profile
+            level = mean.unsqueeze(-1) + self.profile  # [N, T]
             mu = prior.expected(level, var.unsqueeze(-1).expand_as(level))
             task_var = prior.task_variance(mu)
         else:
-            sd = profile_var.sqrt()
-            mu = prior.expected(mean_k - self.kappa * sd, var_k)
+            mean_k, var_k = pace.task_theta()  # [N, T]
+            profile_var = (var_k - var.unsqueeze(-1)).clamp(min=0.0)
+            mu = prior.expected(mean_k - self.kappa * profile_var.sqrt(), var_k)
             task_var = prior.task_variance(mu, profile_var)
         self.estimate.set_means(mu, task_var, torch.expm1(var))
 
