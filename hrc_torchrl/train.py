@@ -49,7 +49,7 @@ from hrc_torchrl.files import write_json, write_text
 from hrc_torchrl.learn import validator as validation
 from hrc_torchrl.learn.checkpoint import FORMAT, CheckpointError, check_compatible, load_policy
 from hrc_torchrl.learn.checkpointer import Checkpointer, open_resume, seed_everything
-from hrc_torchrl.learn.dqn import PRIOR_RULES, EpsilonSchedule
+from hrc_torchrl.learn.dqn import PRIOR_REST_RULE, PRIOR_RULES, EpsilonSchedule
 from hrc_torchrl.learn.learner import Learner
 from hrc_torchrl.learn.settings import TrainSettings
 from hrc_torchrl.learn.state import RecentEpisodes, TrainState
@@ -323,6 +323,7 @@ def final_summary(cfg: DictConfig, s: TrainSettings, state: TrainState, run_dir:
             "run_dir": str(run_dir), "checkpoint": str(path), "final_checkpoint": str(final_path),
             "episodes_evaluated": n, "eval_seed": s.eval_seed, "obs_mode": env.obs_mode,
             "network_prior": str(OmegaConf.select(cfg, "network.prior", default="none")),
+            "observes_stress_gain": "stress_gain" in env.obs_layout,
             "frames": state.frames, "train_episodes": state.episodes,
             "updates": state.updates, "wall_s": round(state.wall_s, 2),
             "best_checkpoint_frames": state.best_frames,
@@ -357,6 +358,8 @@ def format_summary(summary: dict[str, Any], overrides: list[str] | None = None) 
     if (ckpt.name == "best.pt" and summary["best_checkpoint_frames"] == 0
             and summary.get("network_prior") == "makespan"):
         rule = PRIOR_RULES.get(summary.get("obs_mode"), "its rule")
+        if summary.get("observes_stress_gain"):
+            rule += f" with {PRIOR_REST_RULE}"
         which += (f": the untrained residual, i.e. {rule}; no trained network beat it on the "
                   "validation folders" + (" with a paired 95 % interval above 0"
                                           if summary.get("best_gate") == "paired" else ""))

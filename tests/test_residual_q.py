@@ -300,7 +300,7 @@ def test_residual_on_the_adaptive_observation_reads_this_operators_regret():
 
 @pytest.mark.parametrize(("scenario", "obs_mode"), [
     ("population", "adaptive"), ("population", "hedged"), ("shift", "adaptive"),
-    ("shift", "hedged")])
+    ("shift", "hedged"), ("stress_fatigue", "hedged")])
 def test_untrained_residual_on_the_pace_layouts_is_the_adaptive_rule(scenario, obs_mode):
     """On ``adaptive`` / ``hedged`` the zero-initialised residual's greedy action is that of
     ``dispatch_adaptive`` / ``dispatch_hedged``. In one folder at every decision; in a shift the
@@ -308,17 +308,52 @@ def test_untrained_residual_on_the_pace_layouts_is_the_adaptive_rule(scenario, o
     decisions only, knows some of them (an operator finishing with nothing to start) only to an
     interval, so the two pace estimates drift apart slightly and a few near-ties differ (the
     more so as the operator x task term lets one task's time move that task's estimate: 1 of
-    12 800 decisions without it, 36 with the default ``sd_operator_task`` 0.05, 51 with 0.1)."""
+    12 800 decisions without it, 36 with the default ``sd_operator_task`` 0.05, 51 with 0.1).
+    With rests (``stress_fatigue``) the rule rests ahead as ``dispatch_rest_ahead`` does."""
     from hrc_torchrl.schedulers.adaptive import AdaptiveDispatchScheduler
 
-    env = make_env(scenario, num_envs=64, seed=3, obs_mode=obs_mode)
+    env = make_env(scenario, num_envs=8 if scenario == "stress_fatigue" else 64, seed=3,
+                   obs_mode=obs_mode)
     torch.manual_seed(0)
     actor = make_qvalue_actor(env.obs_dim, env.action_spec_unbatched, RESIDUAL, env=env)
     rule = AdaptiveDispatchScheduler(env.pace.prior, hedge=obs_mode == "hedged",
+                                     rest_ahead="stress_gain" in env.obs_layout,
                                      operator_means=env.estimate.mu.tolist())
     decisions, differ = _decisions_unlike_dispatch(env, actor, rule)
-    assert decisions >= 64 * env.T * env.iterations // 2
+    assert decisions >= env.num_envs * env.T * env.iterations // 2
     assert differ == 0 if env.iterations == 1 else differ <= 5e-3 * decisions
+
+
+def test_untrained_residual_with_rests_rests_ahead_as_dispatch_rest_ahead():
+    """With rests (the paper's ``stress`` scenario) the planning layout ends with
+    ``stress_gain`` (the next folder's expected stress gain, the anticipating rest rule's), and
+    the zero-initialised residual takes ``dispatch_rest_ahead``'s action at every decision, its
+    rests included (``stress_fatigue``, on the pace layouts: the test above)."""
+    from hrc_torchrl.problem.pace import PacePrior
+    from hrc_torchrl.schedulers.adaptive import RestAheadDispatchScheduler
+
+    env = make_env("stress", num_envs=16, seed=3, obs_mode="planning")
+    assert list(env.obs_layout)[-1] == "stress_gain"
+    assert "stress_gain" not in make_env("high_variance", obs_mode="planning").obs_layout
+    rule = RestAheadDispatchScheduler(PacePrior.from_model(env.problem.operator_model,
+                                                           env.iterations),
+                                      operator_means=env.estimate.mu.tolist())
+    td = env.reset()
+    rule.reset(env)
+    gain = td["observation"][:, env.obs_layout["stress_gain"]].squeeze(-1)
+    torch.testing.assert_close(gain, rule.estimate.stress_gain(env.stress_cfg).float())
+    torch.manual_seed(0)
+    actor = make_qvalue_actor(env.obs_dim, env.action_spec_unbatched, RESIDUAL, env=env)
+    rests = decisions = 0
+    while not bool(td["done"].all()):
+        live = ~td["done"].squeeze(-1)
+        want = rule.act(td)
+        with torch.no_grad():
+            assert torch.equal(actor(td.clone())["action"][live], want[live])
+        rests += int(((want == 0) & live).sum())
+        decisions += int(live.sum())
+        td = env.step(td.set("action", want))["next"]
+    assert rests >= env.num_envs * 5 and decisions > rests  # the rule rests, and works
 
 
 def test_summary_says_when_the_kept_policy_is_the_untrained_residual():
@@ -332,6 +367,10 @@ def test_summary_says_when_the_kept_policy_is_the_untrained_residual():
     text = format_summary({**base, "best_checkpoint_frames": 0, "network_prior": "makespan",
                            "obs_mode": "hedged"})
     assert "frame 0: the untrained residual, i.e. dispatch_hedged; no trained network" in text
+    rests = format_summary({**base, "best_checkpoint_frames": 0, "network_prior": "makespan",
+                            "obs_mode": "hedged", "observes_stress_gain": True})
+    assert ("i.e. dispatch_hedged with the anticipating rest rule of dispatch_rest_ahead; no"
+            in rests)
     for other in ({"best_checkpoint_frames": 5120, "network_prior": "makespan"},
                   {"best_checkpoint_frames": 0, "network_prior": "none"}):
         assert "untrained residual" not in format_summary({**base, "obs_mode": "hedged", **other})

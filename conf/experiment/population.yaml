@@ -12,8 +12,8 @@
 #   the rule only with a paired 95 % interval above 0: checkpointing.best_gate). A plain MLP on
 #   the same observation (measured on adaptive) trails dispatch (docs/populations.md §7):
 #   network.prior=none.
-# The scenario's own budget is kept (6000 folders: 1-2.5 min on the 2-core CPU). Not for
-# stress_fatigue: there the paper's learner does better (docs/populations.md §7).
+# The scenario's own budget is kept (6000 folders: 1-2.5 min on the 2-core CPU). On
+# stress_fatigue the residual's rule rests as dispatch_rest_ahead's does (docs/populations.md §6).
 env:
   obs_mode: hedged
 reward:

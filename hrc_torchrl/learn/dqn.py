@@ -33,7 +33,7 @@ from torchrl.objectives import DQNLoss, SoftUpdate
 from torchrl.objectives.utils import distance_loss
 
 from hrc_torchrl.errors import ConfigError
-from hrc_torchrl.sim.makespan_estimate import tie_break_rank
+from hrc_torchrl.sim.makespan_estimate import rests_ahead, tie_break_rank
 
 ACTIVATIONS = {"relu": nn.ReLU, "tanh": nn.Tanh, "elu": nn.ELU}
 PRIORS = ("none", "makespan")
@@ -41,8 +41,10 @@ PRIORS = ("none", "makespan")
 # residual prior reads: ``planning`` (population means), ``adaptive`` (this operator's pace) and
 # ``hedged`` (its pace and the uncertainty of it)
 PRIOR_OBS_MODES = ("planning", "adaptive", "hedged")
-#: the rule the untrained residual's greedy policy is, per layout
+#: the rule the untrained residual's greedy policy is, per layout (with rests, the same with the
+#: anticipating rest rule: :data:`PRIOR_REST_RULE`)
 PRIOR_RULES = {"planning": "dispatch", "adaptive": "dispatch_adaptive", "hedged": "dispatch_hedged"}
+PRIOR_REST_RULE = "the anticipating rest rule of dispatch_rest_ahead"
 LOSS_FUNCTIONS = ("l2", "l1", "smooth_l1")
 LOSS_IMPLS = ("fused", "torchrl")
 BOOTSTRAPS = ("greedy", "rule")  # the next action of the TD target (loss.bootstrap)
@@ -91,19 +93,37 @@ class ResidualQNet(nn.Module):
     not put in the prior, where float32 would round the tie-break away). :func:`make_qvalue_actor`
     zeroes the MLP's output layer, so the untrained greedy policy is ``dispatch``. The prior has
     no trainable parameters: the target network shares it exactly.
+
+    With rests (``rest``: the columns of ``stress``, ``at_boundary`` and ``stress_gain``, the
+    threshold Λ* and a margin, the tie-break's scale), the prior also holds the anticipating
+    rest rule (:func:`~hrc_torchrl.sim.makespan_estimate.rests_ahead`): at a folder boundary the
+    rest action's prior is the largest task prior plus the margin where the rule rests, and the
+    smallest minus it where it does not, so that the untrained greedy policy rests exactly
+    where ``dispatch_rest_ahead`` (on the layout's expected times) does. Elsewhere action 0's
+    prior stays 0.
     """
 
-    def __init__(self, mlp: nn.Module, regret: slice, agent: slice, tie_break: torch.Tensor):
+    def __init__(self, mlp: nn.Module, regret: slice, agent: slice, tie_break: torch.Tensor,
+                 rest: tuple[int, int, int, float, float] | None = None):
         super().__init__()
         self.mlp = mlp
         self.regret_lo, self.regret_hi = int(regret.start), int(regret.stop)
         self.agent_lo, self.agent_hi = int(agent.start), int(agent.stop)
         self.register_buffer("tie_break", tie_break.float(), persistent=False)  # [2, A]
+        self.rest = rest  # (stress col, at_boundary col, stress_gain col, threshold, margin)
 
     def prior(self, obs: torch.Tensor) -> torch.Tensor:
         """The rule's advantage ``[*, A]`` (minutes) from ``obs [*, D]``."""
         regret = torch.nn.functional.pad(obs[..., self.regret_lo:self.regret_hi], (1, 0))
-        return obs[..., self.agent_lo:self.agent_hi] @ self.tie_break - regret
+        q = obs[..., self.agent_lo:self.agent_hi] @ self.tie_break - regret
+        if self.rest is None:
+            return q
+        stress, boundary, gain, threshold, margin = self.rest
+        rests = rests_ahead(obs[..., stress], obs[..., gain], threshold)
+        tasks = q[..., 1:]
+        rest_q = torch.where(rests, tasks.max(-1).values + margin, tasks.min(-1).values - margin)
+        q0 = torch.where(obs[..., boundary] > 0.5, rest_q, q[..., 0])
+        return torch.cat([q0.unsqueeze(-1), tasks], dim=-1)
 
     def forward(self, obs: torch.Tensor) -> torch.Tensor:
         return self.mlp(obs) + self.prior(obs)
@@ -124,7 +144,12 @@ def _residual_on_dispatch(mlp: nn.Module, env, tie_eps: float) -> ResidualQNet:
         for last in ((mlp.value, mlp.advantage) if isinstance(mlp, DuelingQNet) else (mlp[-1],)):
             last.weight.zero_()
             last.bias.zero_()
-    return ResidualQNet(mlp, env.obs_layout["candidate_regret"], env.obs_layout["agent"], tie)
+    layout = env.obs_layout
+    rest = None
+    if "stress_gain" in layout:  # the stress setup's rests: the anticipating rest rule too
+        rest = (layout["stress"].start, layout["at_boundary"].start, layout["stress_gain"].start,
+                float(env.stress_cfg.threshold), tie_eps)
+    return ResidualQNet(mlp, layout["candidate_regret"], layout["agent"], tie, rest)
 
 
 class MeanQNet(nn.Module):

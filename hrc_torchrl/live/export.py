@@ -340,6 +340,9 @@ _FIELDS: dict[str, tuple[str, str]] = {  # observation field -> (meaning, units)
              "(0: the population average), from its completed tasks", "log scale"),
     "pace_count": ("operator completions observed this episode / the operator's task count",
                    "folders"),
+    "stress_gain": ("the next folder's expected stress gain: the stress rate times the "
+                    "operator's expected load in the best split of a fresh folder (plus the "
+                    "cobot's work where it stresses too)", "dimensionless"),
 }
 
 

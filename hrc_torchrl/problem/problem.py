@@ -91,7 +91,10 @@ class Problem:
         ``iteration_index`` 1, ``at_boundary`` 1; planning: ``candidate_regret`` T,
         ``minutes_left`` 1; adaptive: the planning fields (computed on this operator's expected
         times) and ``pace`` 2 (posterior mean and sd of the log pace), ``pace_count`` 1; hedged:
-        the adaptive fields, the planning ones on the hedged estimate."""
+        the adaptive fields, the planning ones on the hedged estimate. With rests (the stress
+        setup's rest model), the planning, adaptive and hedged layouts end with ``stress_gain`` 1:
+        the next folder's expected stress gain on the layout's expected times (what the
+        anticipating rest rule adds to Λ)."""
         asm = self.assembly
         tc, to = len(asm.cobot_tasks), len(asm.operator_tasks)
         widths = {"cobot_done": tc, "operator_done": to, "cobot_busy": tc + 1,
@@ -102,6 +105,8 @@ class Problem:
             widths.update(candidate_regret=asm.num_tasks, minutes_left=1)
         if self.obs_mode in ADAPTIVE_OBS_MODES:
             widths.update(pace=2, pace_count=1)
+        if self.obs_mode in ("planning", *ADAPTIVE_OBS_MODES) and self.stress.rest_enabled:
+            widths.update(stress_gain=1)
         layout, start = {}, 0
         for name, w in widths.items():
             layout[name] = slice(start, start + w)

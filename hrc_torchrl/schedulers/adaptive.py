@@ -16,7 +16,7 @@ from hrc_torchrl.problem.assembly import COBOT, OPERATOR
 from hrc_torchrl.problem.pace import PaceEstimate, PacePrior
 from hrc_torchrl.schedulers.bounds import Clairvoyant
 from hrc_torchrl.schedulers.dispatch import DispatchScheduler
-from hrc_torchrl.sim.makespan_estimate import PerEnvMakespanPotential
+from hrc_torchrl.sim.makespan_estimate import PerEnvMakespanPotential, rests_ahead
 
 
 class CompletionTracker:
@@ -131,27 +131,18 @@ class AdaptiveDispatchScheduler(DispatchScheduler):
         rule plans on: the pace estimate's."""
         self.estimate.follow(self.pace, self.hedge)
 
-    def _stress_gain(self) -> torch.Tensor:
-        """Expected stress added by the next folder ``[N]``: λ × its expected stressing work
-        (the operator's load in the best split; with ``source=both`` the cobot's work too)."""
-        cfg = self.env.stress_cfg
-        work = self.estimate.operator_share()
-        if cfg.source == "both":
-            work = work + float(self.cob.sum())
-        return cfg.rate * work
-
     def _rest_ahead(self, td: TensorDictBase) -> torch.Tensor:
-        """[N] bool: at a boundary where rest is valid, rest while Λ plus the next folder's
-        expected stress gain would reach Λ*; where even Λ = 0 would reach it, the reactive rule
-        (rest while Λ ≥ Λ*)."""
+        """[N] bool: at a boundary where rest is valid, the anticipating rest rule
+        (:func:`~hrc_torchrl.sim.makespan_estimate.rests_ahead`) on Λ and the next folder's
+        expected stress gain under this rule's expected times
+        (:meth:`~hrc_torchrl.sim.makespan_estimate.MakespanPotential.stress_gain`)."""
         env = self.env
         if not env.stress_cfg.rest_enabled:
             return torch.zeros(td.batch_size, dtype=torch.bool, device=td.device)
-        thr = env.stress_cfg.threshold
         stress = td["observation"][:, env.obs_layout["stress"]].squeeze(-1).double()
-        gain = self._stress_gain()
-        cross = torch.where(gain < thr, stress + gain >= thr, stress >= thr)
-        return env.at_boundary & td["action_mask"][:, 0] & cross
+        rest = rests_ahead(stress, self.estimate.stress_gain(env.stress_cfg),
+                           env.stress_cfg.threshold)
+        return env.at_boundary & td["action_mask"][:, 0] & rest
 
 
 class PaceOracleDispatchScheduler(AdaptiveDispatchScheduler):

@@ -97,6 +97,11 @@ class HRCSchedulingEnv(EnvBase):
     layout, its planning fields on the *hedged* estimate (the expected makespan under the pace
     estimate's predictive uncertainty,
     :class:`~hrc_torchrl.sim.makespan_estimate.PerEnvMakespanPotential`).
+    With rests (the stress setup's rest model) these three layouts end with ``stress_gain`` (1):
+    the next folder's expected stress gain, λ × the operator's load in the best split of a fresh
+    folder on the layout's expected times (+ the cobot's work with ``source="both"``), what the
+    anticipating rest rule adds to Λ
+    (:meth:`~hrc_torchrl.sim.makespan_estimate.MakespanPotential.stress_gain`).
     The operator's sampled durations are not part of the observation. Note that with stress
     enabled Λ jumps by λΔ when an operator task is assigned (docs/model.md §4, eq. 1), so Δ can be read
     off the stress field, and ``reward=task_duration`` reveals Δ in the reward.
@@ -581,6 +586,8 @@ class HRCSchedulingEnv(EnvBase):
             mean, var = self.pace.theta()
             parts += [torch.stack([mean, var.sqrt(), self.pace.count.double() / self.To], -1)
                       .to(f32)]
+        if "stress_gain" in self.obs_layout:
+            parts += [self.estimate.stress_gain(self.stress_cfg).to(f32).unsqueeze(-1)]
         obs = torch.cat(parts, dim=-1)
         obs[:, self.obs_layout["stress"].start] = self.stress
         return obs

@@ -44,6 +44,15 @@ def tie_break_rank(durations: torch.Tensor, exclusive: torch.Tensor) -> torch.Te
     return 2.0 * exclusive + durations / durations.max().clamp(min=1e-9)
 
 
+def rests_ahead(stress: torch.Tensor, gain: torch.Tensor, threshold: float) -> torch.Tensor:
+    """The anticipating rest rule (``dispatch_rest_ahead``; docs/populations.md §4), bool like
+    ``stress``: at a folder boundary, rest while Λ plus the next folder's expected stress gain
+    would reach Λ* = ``threshold`` (``stress + gain >= threshold``); where even Λ = 0 would
+    reach it (``gain >= threshold``), the reactive rule instead (rest while Λ ≥ Λ*). ``stress``
+    and ``gain`` broadcast together (any float dtype)."""
+    return torch.where(gain < threshold, stress + gain >= threshold, stress >= threshold)
+
+
 class MakespanPotential:
     """Estimated minutes left ``[N]`` (float64) of the episode of each env of ``env``.
 
@@ -145,6 +154,25 @@ class MakespanPotential:
         end = self._best_split(commit_c, commit_o, rc)
         to_start = (env.iterations - 1 - state["iter_index"]).double().view(N, 1)
         return end - t + to_start * self.fresh_iteration
+
+    def operator_share(self) -> torch.Tensor:
+        """The operator's load ``[N]`` (minutes) in the best split of a fresh iteration
+        (certainty-equivalent; here the same for every env)."""
+        c = self.cob[self.common_idx]
+        cob_load = self.excl_c.sum() + c.sum() - c @ self.bits.T  # [2^k]
+        op_load = self.excl_o.sum() + self.mu[self.common_idx] @ self.bits.T  # [2^k]
+        best = torch.maximum(cob_load, op_load).argmin()
+        return op_load[best].expand(self.env.num_envs)
+
+    def stress_gain(self, stress) -> torch.Tensor:
+        """The next folder's expected stress gain ``[N]`` (float64) under the stress setup
+        ``stress`` (:class:`~hrc_torchrl.problem.settings.StressConfig`): λ × its expected
+        stressing work, the operator's load in the best split (:meth:`operator_share`) and, with
+        ``source="both"``, the cobot's work too."""
+        work = self.operator_share()
+        if stress.source == "both":
+            work = work + self.cob.sum()
+        return stress.rate * work
 
     def wait_left(self, agent: torch.Tensor) -> torch.Tensor:
         """Estimated minutes left ``[N]`` (float64) if ``agent [N]`` (idle, being decided for)
