@@ -139,11 +139,14 @@ def test_batch_size_is_dynamic(exported):
             assert np.asarray(q).shape == (b, env.A) and np.asarray(action).shape == (b,), fmt
 
 
-@pytest.mark.parametrize(("dueling", "prior"), [(True, "none"), (False, "makespan"),
-                                                (True, "makespan")])
-def test_dueling_and_residual_networks_export_exactly(dueling, prior):
-    cfg = compose_config(["env.obs_mode=planning", f"network.prior={prior}",
-                          f"network.dueling={str(dueling).lower()}"])
+@pytest.mark.parametrize(("dueling", "prior", "scenario"), [
+    (True, "none", "high_variance"), (False, "makespan", "high_variance"),
+    (True, "makespan", "high_variance"), (False, "makespan", "stress")])
+def test_dueling_and_residual_networks_export_exactly(dueling, prior, scenario):
+    """Exported dueling and residual networks give the actor's Q-values and actions, the
+    residual with the rest rule too (``stress``: the recorded states reach folder boundaries)."""
+    cfg = compose_config([f"scenario={scenario}", "env.obs_mode=planning",
+                          f"network.prior={prior}", f"network.dueling={str(dueling).lower()}"])
     env = make_env_from_cfg(cfg, num_envs=1, seed=0)
     torch.manual_seed(0)
     actor = make_qvalue_actor(env.obs_dim, env.action_spec_unbatched, cfg.network, env=env)

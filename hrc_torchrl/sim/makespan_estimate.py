@@ -49,8 +49,11 @@ def rests_ahead(stress: torch.Tensor, gain: torch.Tensor, threshold: float) -> t
     ``stress``: at a folder boundary, rest while Λ plus the next folder's expected stress gain
     would reach Λ* = ``threshold`` (``stress + gain >= threshold``); where even Λ = 0 would
     reach it (``gain >= threshold``), the reactive rule instead (rest while Λ ≥ Λ*). ``stress``
-    and ``gain`` broadcast together (any float dtype)."""
-    return torch.where(gain < threshold, stress + gain >= threshold, stress >= threshold)
+    and ``gain`` broadcast together (any float dtype). Written with ``&`` / ``|`` rather than a
+    ``where`` on booleans, which ONNX Runtime does not implement (the exported residual holds
+    this rule)."""
+    ahead = gain < threshold
+    return (ahead & (stress + gain >= threshold)) | (~ahead & (stress >= threshold))
 
 
 class MakespanPotential:
